@@ -1,0 +1,18 @@
+"""CF-VLA for LeRobot: coarse-to-fine two-step action generation (``--policy.type=cfvla``).
+
+Importing the package registers the ``cfvla`` config type and the custom processor steps, which is what
+LeRobot's plugin discovery (any installed ``lerobot_policy_*`` distribution) relies on.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .configuration_cfvla import CFVLAConfig
+from .modeling_cfvla import CFVLAPolicy
+from .processor_cfvla import ByteTaskTokenizerStep, make_cfvla_pre_post_processors
+
+try:
+    __version__ = version("lerobot_policy_cfvla")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0"
+
+__all__ = ["ByteTaskTokenizerStep", "CFVLAConfig", "CFVLAPolicy", "make_cfvla_pre_post_processors"]

@@ -1,0 +1,27 @@
+"""The backbone contract: encode an observation once, then predict at (context, x, t) as often as asked.
+
+A backbone knows nothing about CF, flow matching or MIP; methods know nothing about backbones.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+from torch import Tensor, nn
+
+from ..methods.base import Prediction
+
+
+class Backbone(nn.Module, ABC):
+    """An observation encoder plus an action expert over chunks of shape (B, H, action_dim)."""
+
+    action_dim: int
+
+    @abstractmethod
+    def encode(self, batch: dict[str, Any]) -> Any:
+        """Encode a normalised LeRobot batch into a context reused by every ``predict`` of the chunk."""
+
+    @abstractmethod
+    def predict(self, context: Any, x: Tensor, t: Tensor) -> Prediction:
+        """Velocity (and log-variance if the expert has that head) at ``x`` (B, H, A) and time ``t`` (B,)."""

@@ -1,0 +1,237 @@
+"""``lite``: a compact VLA-shaped backbone that trains from scratch on a CPU.
+
+Observation encoder (run once per chunk): per-camera CNN (or torchvision ResNet-18) patch tokens, one robot
+state token, byte-level task tokens, mixed by a transformer encoder -> context tokens (B, N, D).
+Action expert (run once per NFE): a transformer over the H action tokens, time-conditioned by adaptive
+layer norm, cross-attending to the cached context; a velocity head and an optional log-variance head.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
+from torch import Tensor, nn
+
+from ..configuration_cfvla import CFVLAConfig
+from ..methods.base import Prediction
+from .base import Backbone
+
+BYTE_VOCAB_SIZE = 257  # 0 = padding, 1..256 = UTF-8 bytes + 1
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class LiteContext:
+    """Cached observation encoding."""
+
+    tokens: Tensor  # (B, N, D)
+    padding: Tensor  # (B, N) True where a token is padding
+
+
+def _require(batch: dict, key: str) -> Tensor:
+    if key not in batch:
+        raise KeyError(
+            f"The batch has no '{key}'. Run the policy's preprocessor (make_pre_post_processors) on raw "
+            f"observations before calling the policy; got keys {sorted(batch)}."
+        )
+    return batch[key]
+
+
+class ConvEncoder(nn.Module):
+    """Four stride-2 conv blocks: (B, C, S, S) -> (B, D, S/16, S/16)."""
+
+    def __init__(self, in_channels: int, dim: int) -> None:
+        super().__init__()
+        widths = [32, 64, 128, dim]
+        layers: list[nn.Module] = []
+        prev = in_channels
+        for i, width in enumerate(widths):
+            layers += [
+                nn.Conv2d(prev, width, kernel_size=5 if i == 0 else 3, stride=2, padding=2 if i == 0 else 1),
+                nn.GroupNorm(8, width),
+                nn.SiLU(),
+            ]
+            prev = width
+        self.net = nn.Sequential(*layers)
+        self.downsample = 16
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.net((images - 0.5) / 0.5)
+
+
+class ResNetEncoder(nn.Module):
+    """torchvision ResNet-18 trunk (no download unless ``pretrained``): (B, 3, S, S) -> (B, D, S/32, S/32)."""
+
+    def __init__(self, in_channels: int, dim: int, pretrained: bool) -> None:
+        super().__init__()
+        import torchvision
+
+        if in_channels != 3:
+            raise ValueError(f"lite_vision_encoder=resnet18 needs RGB images, got {in_channels} channels.")
+        weights = torchvision.models.ResNet18_Weights.DEFAULT if pretrained else None
+        resnet = torchvision.models.resnet18(weights=weights)
+        self.trunk = nn.Sequential(*list(resnet.children())[:-2])
+        self.proj = nn.Conv2d(512, dim, kernel_size=1)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.downsample = 32
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.proj(self.trunk((images - self.mean) / self.std))
+
+
+def time_embedding(t: Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> Tensor:
+    """Sinusoidal embedding of t in [0, 1]: (B,) -> (B, dim), periods spaced geometrically."""
+    half = dim // 2
+    fraction = torch.linspace(0.0, 1.0, half, device=t.device, dtype=torch.float32)
+    period = min_period * (max_period / min_period) ** fraction
+    angle = 2 * math.pi * t.float()[:, None] / period[None, :]
+    return torch.cat([torch.sin(angle), torch.cos(angle)], dim=-1)
+
+
+class ExpertBlock(nn.Module):
+    """Self-attention over action tokens, cross-attention to the context, MLP; adaLN time modulation."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, dropout: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.self_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim)
+        self.cross_attn = nn.MultiheadAttention(dim, heads, dropout=dropout, batch_first=True)
+        self.norm3 = nn.LayerNorm(dim, elementwise_affine=False)
+        hidden = int(dim * mlp_ratio)
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, hidden), nn.GELU(), nn.Dropout(dropout), nn.Linear(hidden, dim)
+        )
+        self.modulation = nn.Linear(dim, 6 * dim)
+        nn.init.zeros_(self.modulation.weight)
+        nn.init.zeros_(self.modulation.bias)
+
+    def forward(self, x: Tensor, cond: Tensor, context: LiteContext) -> Tensor:
+        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(cond)[:, None].chunk(6, dim=-1)
+        h = self.norm1(x) * (1 + scale1) + shift1
+        x = x + (1 + gate1) * self.self_attn(h, h, h, need_weights=False)[0]
+        h = self.norm2(x)
+        x = (
+            x
+            + self.cross_attn(
+                h, context.tokens, context.tokens, key_padding_mask=context.padding, need_weights=False
+            )[0]
+        )
+        h = self.norm3(x) * (1 + scale2) + shift2
+        return x + (1 + gate2) * self.mlp(h)
+
+
+class LiteBackbone(Backbone):
+    """Compact vision-language-state encoder + time-conditioned action-expert transformer."""
+
+    def __init__(self, config: CFVLAConfig, action_dim: int, log_var_init: float | None) -> None:
+        super().__init__()
+        dim = config.lite_dim
+        self.action_dim = action_dim
+        self.chunk_size = config.chunk_size
+        self.image_size = config.lite_image_size
+        self.image_keys = sorted(config.image_features)
+        self.state_keys = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in (config.input_features or {})]
+
+        self.vision = nn.ModuleDict()
+        for i, key in enumerate(self.image_keys):
+            channels = config.image_features[key].shape[0]
+            if config.lite_vision_encoder == "resnet18":
+                encoder = ResNetEncoder(channels, dim, config.lite_pretrained_vision_weights)
+            else:
+                encoder = ConvEncoder(channels, dim)
+            self.vision[str(i)] = encoder
+        num_patches = self._num_patches()
+        self.image_pos = nn.Parameter(torch.randn(max(1, len(self.image_keys)), num_patches, dim) * 0.02)
+        self.state_proj = nn.ModuleDict(
+            {str(i): nn.Linear(config.input_features[k].shape[0], dim) for i, k in enumerate(self.state_keys)}
+        )
+        self.state_type = nn.Parameter(torch.randn(max(1, len(self.state_keys)), dim) * 0.02)
+        self.token_embed = nn.Embedding(BYTE_VOCAB_SIZE, dim, padding_idx=0)
+        self.token_pos = nn.Parameter(torch.randn(config.lite_max_task_tokens, dim) * 0.02)
+        layer = nn.TransformerEncoderLayer(
+            dim,
+            config.lite_heads,
+            int(dim * config.lite_mlp_ratio),
+            config.lite_dropout,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+        )
+        self.encoder = nn.TransformerEncoder(layer, config.lite_encoder_layers, enable_nested_tensor=False)
+        self.encoder_norm = nn.LayerNorm(dim)
+
+        self.action_in = nn.Linear(action_dim, dim)
+        self.action_pos = nn.Parameter(torch.randn(config.chunk_size, dim) * 0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.blocks = nn.ModuleList(
+            ExpertBlock(dim, config.lite_heads, config.lite_mlp_ratio, config.lite_dropout)
+            for _ in range(config.lite_expert_layers)
+        )
+        self.out_norm = nn.LayerNorm(dim)
+        self.velocity_head = nn.Linear(dim, action_dim)
+        self.log_var_head: nn.Linear | None = None
+        if log_var_init is not None:
+            # Start the coarse posterior at the target variance sigma_noise^2.
+            self.log_var_head = nn.Linear(dim, action_dim)
+            nn.init.zeros_(self.log_var_head.weight)
+            nn.init.constant_(self.log_var_head.bias, log_var_init)
+
+    @torch.no_grad()
+    def _num_patches(self) -> int:
+        """Tokens per camera, measured with one tiny dry run of the (first) image encoder."""
+        if not self.image_keys:
+            return 1
+        encoder = self.vision["0"]
+        channels = next(m for m in encoder.modules() if isinstance(m, nn.Conv2d)).in_channels
+        probe = torch.zeros(1, channels, self.image_size, self.image_size)
+        was_training = encoder.training
+        encoder.eval()  # keep BatchNorm running statistics untouched by the probe
+        patches = int(encoder(probe).shape[-2:].numel())
+        encoder.train(was_training)
+        return patches
+
+    def _image_tokens(self, batch: dict) -> list[Tensor]:
+        tokens = []
+        for i, key in enumerate(self.image_keys):
+            images = _require(batch, key)  # (B, C, H, W) in [0, 1]
+            if images.shape[-2:] != (self.image_size, self.image_size):
+                images = F.interpolate(
+                    images, size=(self.image_size, self.image_size), mode="bilinear", antialias=True
+                )
+            features = self.vision[str(i)](images)  # (B, D, g, g)
+            tokens.append(features.flatten(2).transpose(1, 2) + self.image_pos[i])
+        return tokens
+
+    def encode(self, batch: dict) -> LiteContext:
+        """Images + state + task tokens -> (B, N, D) context and its padding mask."""
+        token_ids = _require(batch, OBS_LANGUAGE_TOKENS)  # (B, L)
+        token_mask = _require(batch, OBS_LANGUAGE_ATTENTION_MASK).bool()  # (B, L)
+        parts = self._image_tokens(batch)
+        for i, key in enumerate(self.state_keys):
+            state = _require(batch, key)  # (B, S)
+            parts.append((self.state_proj[str(i)](state) + self.state_type[i])[:, None])
+        length = token_ids.shape[1]
+        parts.append(self.token_embed(token_ids) + self.token_pos[:length])
+        tokens = torch.cat(parts, dim=1)
+        batch_size, num_obs = tokens.shape[0], tokens.shape[1] - length
+        obs_pad = torch.zeros(batch_size, num_obs, dtype=torch.bool, device=tokens.device)
+        padding = torch.cat([obs_pad, ~token_mask], dim=1)
+        tokens = self.encoder_norm(self.encoder(tokens, src_key_padding_mask=padding))
+        return LiteContext(tokens=tokens, padding=padding)
+
+    def predict(self, context: LiteContext, x: Tensor, t: Tensor) -> Prediction:
+        """Action expert at (context, x (B, H, A), t (B,))."""
+        h = self.action_in(x) + self.action_pos[: x.shape[1]]
+        cond = self.time_mlp(time_embedding(t, h.shape[-1]).to(h.dtype))
+        for block in self.blocks:
+            h = block(h, cond, context)
+        h = self.out_norm(h)
+        log_var = self.log_var_head(h) if self.log_var_head is not None else None
+        return Prediction(velocity=self.velocity_head(h), log_var=log_var)

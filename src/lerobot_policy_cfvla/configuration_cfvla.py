@@ -1,0 +1,244 @@
+"""Configuration of the CF-VLA policy: every part of the method and every ablation is a field here.
+
+Time convention (shared with pi0 / pi0.5): ``x_t = t * noise + (1 - t) * action``; t=1 is noise, t=0 is data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.utils.constants import ACTION
+
+METHODS = ("cf", "flow", "mip")
+BACKBONES = ("lite",)
+COARSE_INPUTS = ("gaussian", "zeros")
+COARSE_INFERENCE = ("sample", "mean")
+RECIPES = ("paper", "release")
+LITE_VISION_ENCODERS = ("cnn", "resnet18")
+
+# Values the paper's public release uses where the paper leaves a choice open (see README, "Paper vs release").
+RELEASE_RECIPE = {"coarse_input": "zeros", "coarse_inference": "mean", "fine_step_size": "fine_time"}
+PAPER_RECIPE = {"coarse_input": "gaussian", "coarse_inference": "sample", "fine_step_size": 1.0}
+
+
+def _choice(name: str, value: object, choices: tuple) -> None:
+    if value not in choices:
+        raise ValueError(f"Unknown {name} {value!r}. Choose one of {list(choices)}: --policy.{name}=<value>.")
+
+
+@PreTrainedConfig.register_subclass("cfvla")
+@dataclass
+class CFVLAConfig(PreTrainedConfig):
+    """CF-VLA: coarse-to-fine two-step action generation (see README for each field)."""
+
+    # --- Inputs / outputs -------------------------------------------------------------------------
+    n_obs_steps: int = 1
+    chunk_size: int = 50
+    n_action_steps: int = 50
+    max_action_dim: int = 32
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+    task_when_missing: str | None = None
+
+    # --- Network ----------------------------------------------------------------------------------
+    backbone: str = "lite"
+
+    # --- Method -----------------------------------------------------------------------------------
+    method: str = "cf"
+    num_inference_steps: int = 10
+    recipe: str = "paper"
+
+    # CF coarse stage (t = 1)
+    coarse_input: str | None = None
+    coarse_inference: str | None = None
+    noise_variance: float = 1.0 / 81.0
+    kl_weight: float = 0.1
+    variance_modeling: bool = True
+    detach_coarse_sample: bool = False
+    log_var_min: float = -5.0
+    log_var_max: float = 20.0
+
+    # CF fine stage (t = t_f)
+    fine_time: float = 0.1
+    fine_step_size: float | str | None = None
+    refinement: bool = True
+
+    # CF stepwise training
+    phase1_steps: int = 5000
+    force_phase: int | None = None
+    proxy_weight: float = 1.0
+    phase1_log_var_weight: float = 0.01
+
+    # flow baseline
+    flow_time_beta_alpha: float = 1.5
+    flow_time_beta_beta: float = 1.0
+
+    # MIP baseline
+    mip_fine_time: float = 0.1
+
+    # --- lite backbone ----------------------------------------------------------------------------
+    lite_dim: int = 256
+    lite_heads: int = 4
+    lite_encoder_layers: int = 2
+    lite_expert_layers: int = 2
+    lite_mlp_ratio: float = 4.0
+    lite_dropout: float = 0.0
+    lite_image_size: int = 96
+    lite_vision_encoder: str = "cnn"
+    lite_pretrained_vision_weights: bool = False
+    lite_max_task_tokens: int = 48
+
+    # --- Optimisation -----------------------------------------------------------------------------
+    optimizer_lr: float = 3e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.95)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 1.0
+    scheduler_warmup_steps: int = 500
+    scheduler_decay_steps: int = 30_000
+    scheduler_decay_lr: float = 3e-5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _choice("backbone", self.backbone, BACKBONES)
+        _choice("method", self.method, METHODS)
+        _choice("recipe", self.recipe, RECIPES)
+        recipe = RELEASE_RECIPE if self.recipe == "release" else PAPER_RECIPE
+        # Fields left unset take the recipe's value; fields set explicitly win over the recipe.
+        if self.coarse_input is None:
+            self.coarse_input = recipe["coarse_input"]
+        if self.coarse_inference is None:
+            self.coarse_inference = recipe["coarse_inference"]
+        if self.fine_step_size is None:
+            self.fine_step_size = recipe["fine_step_size"]
+        if self.fine_step_size == "fine_time":
+            self.fine_step_size = self.fine_time
+        self._validate()
+
+    def _validate(self) -> None:
+        _choice("coarse_input", self.coarse_input, COARSE_INPUTS)
+        _choice("coarse_inference", self.coarse_inference, COARSE_INFERENCE)
+        _choice("lite_vision_encoder", self.lite_vision_encoder, LITE_VISION_ENCODERS)
+        if not 0.0 < self.fine_time < 1.0:
+            raise ValueError(
+                f"fine_time (t_f) must lie in (0, 1), got {self.fine_time}. The release uses 0.1."
+            )
+        if not 0.0 < self.mip_fine_time < 1.0:
+            raise ValueError(f"mip_fine_time must lie in (0, 1), got {self.mip_fine_time}.")
+        try:
+            self.fine_step_size = float(self.fine_step_size)
+        except (TypeError, ValueError) as e:
+            raise ValueError(
+                f"fine_step_size must be a number in (0, 1] or 'fine_time', got {self.fine_step_size!r}."
+            ) from e
+        if not 0.0 < self.fine_step_size <= 1.0:
+            raise ValueError(
+                f"fine_step_size must lie in (0, 1], got {self.fine_step_size}. 1.0 removes the whole predicted "
+                "residual (consistent with the fine loss); 'fine_time' reproduces the release."
+            )
+        if not self.noise_variance > 0.0:
+            raise ValueError(
+                f"noise_variance (sigma_noise^2) must be positive, got {self.noise_variance}. "
+                "The release uses 1/81 = 0.0123."
+            )
+        for name in ("kl_weight", "proxy_weight", "phase1_log_var_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}.")
+        if self.log_var_min >= self.log_var_max:
+            raise ValueError(
+                f"log_var_min ({self.log_var_min}) must be below log_var_max ({self.log_var_max})."
+            )
+        if self.num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}.")
+        if self.phase1_steps < 0:
+            raise ValueError(f"phase1_steps must be >= 0 (0 skips the warm-up), got {self.phase1_steps}.")
+        if self.force_phase not in (None, 1, 2):
+            raise ValueError(f"force_phase must be 1, 2 or null, got {self.force_phase}.")
+        if self.chunk_size < 1:
+            raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}.")
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) must lie in [1, chunk_size={self.chunk_size}]: "
+                "a chunk cannot serve more actions than it predicts."
+            )
+        if self.n_obs_steps != 1:
+            raise ValueError(
+                f"CF-VLA conditions on the current observation only: n_obs_steps must be 1, got {self.n_obs_steps}."
+            )
+        if self.lite_dim % self.lite_heads != 0:
+            raise ValueError(
+                f"lite_dim ({self.lite_dim}) must be divisible by lite_heads ({self.lite_heads})."
+            )
+        for name in ("lite_encoder_layers", "lite_expert_layers", "lite_image_size", "lite_max_task_tokens"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        if self.task_when_missing is not None and not self.task_when_missing.strip():
+            raise ValueError("task_when_missing must be a non-empty instruction or null.")
+
+    # --- Derived ----------------------------------------------------------------------------------
+    @property
+    def uses_log_variance(self) -> bool:
+        """Whether the expert needs a log-variance head (CF with variance modelling)."""
+        return self.method == "cf" and self.variance_modeling
+
+    def validate_features(self) -> None:
+        """Check the dataset/env features against what the policy supports; called by the policy."""
+        if not self.output_features or ACTION not in self.output_features:
+            raise ValueError(
+                f"CF-VLA needs an '{ACTION}' output feature, got {list(self.output_features or {})}. "
+                "Train on a dataset with an 'action' column (or rename yours with --rename_map)."
+            )
+        action_shape = self.output_features[ACTION].shape
+        if len(action_shape) != 1:
+            raise ValueError(f"'{ACTION}' must be a flat vector, got shape {tuple(action_shape)}.")
+        if action_shape[0] > self.max_action_dim:
+            raise ValueError(
+                f"Action dimension {action_shape[0]} is larger than max_action_dim={self.max_action_dim}. "
+                f"Raise it with --policy.max_action_dim={action_shape[0]}."
+            )
+        inputs = self.input_features or {}
+        if not any(ft.type in (FeatureType.VISUAL, FeatureType.STATE) for ft in inputs.values()):
+            raise ValueError(
+                f"CF-VLA needs at least one image or 'observation.state' input, got {list(inputs)}."
+            )
+        for key, ft in self.image_features.items():
+            if len(ft.shape) != 3:
+                raise ValueError(f"Image feature '{key}' must have shape (C, H, W), got {tuple(ft.shape)}.")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+        )
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None

@@ -1,0 +1,60 @@
+"""pi0.5-style flow matching: Beta time sampling for training, Euler integration from t=1 to 0 for sampling."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from lerobot.policies.common.flow_matching import euler_integrate, sample_time_beta
+from torch import Tensor
+
+from .base import LossOutput, Predictor, masked_mean
+
+
+@dataclass
+class FlowSettings:
+    """Flow-matching switches (pi0.5 defaults)."""
+
+    num_inference_steps: int = 10
+    time_beta_alpha: float = 1.5
+    time_beta_beta: float = 1.0
+
+
+def flow_matching_loss(predict: Predictor, actions: Tensor, noise: Tensor, time: Tensor) -> Tensor:
+    """``|pi_u(o, x_t, t) - (eps - a)|^2`` with ``x_t = t eps + (1 - t) a`` (elementwise, (B, H, A))."""
+    t = time[:, None, None]
+    x_t = t * noise + (1.0 - t) * actions
+    return (predict(x_t, time).velocity - (noise - actions)).pow(2)
+
+
+class FlowMethod:
+    """Flow matching with ``t = Beta(1.5, 1) * 0.999 + 0.001`` and N Euler steps (the pi0.5 baseline)."""
+
+    def __init__(self, settings: FlowSettings) -> None:
+        self.s = settings
+
+    def sample_time(self, batch_size: int, device: torch.device) -> Tensor:
+        """pi0.5 training time: ``Beta(alpha, beta) * 0.999 + 0.001``, shape (B,)."""
+        return sample_time_beta(
+            batch_size,
+            device,
+            alpha=self.s.time_beta_alpha,
+            beta=self.s.time_beta_beta,
+            scale=0.999,
+            offset=0.001,
+        )
+
+    def loss(
+        self, predict: Predictor, actions: Tensor, noise: Tensor, mask: Tensor, phase: int
+    ) -> LossOutput:
+        time = self.sample_time(actions.shape[0], actions.device)
+        loss = masked_mean(flow_matching_loss(predict, actions, noise, time), mask)
+        return LossOutput(per_sample=loss, logs={"loss_flow": loss.mean().item()})
+
+    @torch.no_grad()
+    def sample(self, predict: Predictor, noise: Tensor, phase: int) -> Tensor:
+        """Euler: ``x <- x - (1/N) pi_u(o, x, t)`` for t = 1, 1 - 1/N, ..., 1/N."""
+        return euler_integrate(lambda x, t: predict(x, t).velocity, noise, self.s.num_inference_steps)
+
+    def num_evaluations(self, phase: int) -> int:
+        return self.s.num_inference_steps

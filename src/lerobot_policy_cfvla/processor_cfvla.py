@@ -1,0 +1,152 @@
+"""Pre/post-processing pipelines for CF-VLA, built from LeRobot's own processor steps.
+
+Pre: rename -> add batch dim -> task tokenizer (byte-level for ``lite``) -> device -> normalize.
+Post: unnormalize -> cpu.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from lerobot.configs.types import FeatureType, NormalizationMode, PipelineFeatureType, PolicyFeature
+from lerobot.processor import (
+    ObservationProcessorStep,
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStepRegistry,
+)
+from lerobot.processor import TransitionKey
+from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+
+from .configuration_cfvla import CFVLAConfig
+
+# Statistics each normalisation mode reads (LeRobot's NormalizerProcessorStep silently skips a feature whose
+# stats are missing, so they are checked here, before training starts).
+REQUIRED_STATS = {
+    NormalizationMode.MEAN_STD: ("mean", "std"),
+    NormalizationMode.MIN_MAX: ("min", "max"),
+    NormalizationMode.QUANTILES: ("q01", "q99"),
+    NormalizationMode.QUANTILE10: ("q10", "q90"),
+    NormalizationMode.IDENTITY: (),
+}
+
+
+@dataclass
+@ProcessorStepRegistry.register(name="cfvla_byte_task_tokenizer")
+class ByteTaskTokenizerStep(ObservationProcessorStep):
+    """Tokenize the task string as UTF-8 bytes (ids 1..256, 0 = padding); needs no download.
+
+    Adds ``observation.language.tokens`` (B, max_length) int64 and ``observation.language.attention_mask``
+    (B, max_length) bool. An empty task is an error unless ``task_when_missing`` names the instruction to use.
+    """
+
+    max_length: int = 48
+    task_when_missing: str | None = None
+    task_key: str = "task"
+
+    def _tasks(self) -> list[str]:
+        data = self.transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
+        task = data.get(self.task_key)
+        tasks = [task] if isinstance(task, str) else list(task) if task is not None else [""]
+        if not all(isinstance(t, str) for t in tasks):
+            raise TypeError(
+                f"The '{self.task_key}' entry must be a string or a list of strings, got {task!r}."
+            )
+        filled = []
+        for t in tasks:
+            if not t.strip():
+                if self.task_when_missing is None:
+                    raise ValueError(
+                        "The observation has an empty task string, and CF-VLA conditions on language. The env "
+                        "gives no task description (PushT does not). Train with "
+                        "--policy.task_when_missing='<the instruction of your dataset>' or, for an existing "
+                        "checkpoint, set 'task_when_missing' of the cfvla_byte_task_tokenizer step in "
+                        "policy_preprocessor.json."
+                    )
+                t = self.task_when_missing
+            filled.append(t)
+        return filled
+
+    def tokenize(self, tasks: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Byte ids (B, max_length) and attention mask (B, max_length); long tasks are truncated."""
+        ids = torch.zeros(len(tasks), self.max_length, dtype=torch.long)
+        for i, task in enumerate(tasks):
+            data = list(task.encode("utf-8"))[: self.max_length]
+            ids[i, : len(data)] = torch.tensor(data, dtype=torch.long) + 1
+        return ids, ids != 0
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        ids, mask = self.tokenize(self._tasks())
+        observation = dict(observation)
+        observation[OBS_LANGUAGE_TOKENS] = ids
+        observation[OBS_LANGUAGE_ATTENTION_MASK] = mask
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "max_length": self.max_length,
+            "task_when_missing": self.task_when_missing,
+            "task_key": self.task_key,
+        }
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        for key in (OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK):
+            features[PipelineFeatureType.OBSERVATION][key] = PolicyFeature(
+                type=FeatureType.LANGUAGE, shape=(self.max_length,)
+            )
+        return features
+
+
+def check_dataset_stats(config: CFVLAConfig, dataset_stats: dict[str, dict[str, Any]] | None) -> None:
+    """Raise if the stats lack what the configured normalisation of any input/output feature needs."""
+    features = {**(config.input_features or {}), **(config.output_features or {})}
+    needed = {
+        key: REQUIRED_STATS[config.normalization_mapping.get(ft.type.value, NormalizationMode.IDENTITY)]
+        for key, ft in features.items()
+    }
+    needed = {key: stats for key, stats in needed.items() if stats}
+    if needed and not dataset_stats:
+        raise ValueError(
+            f"CF-VLA needs dataset statistics to normalise {sorted(needed)}, but none were given. "
+            "lerobot-train passes the dataset's meta/stats.json; when building processors yourself pass "
+            "dataset_stats=LeRobotDataset(...).meta.stats."
+        )
+    for key, stat_names in needed.items():
+        missing = [s for s in stat_names if s not in (dataset_stats or {}).get(key, {})]
+        if missing:
+            mode = config.normalization_mapping[features[key].type.value]
+            raise ValueError(
+                f"Dataset stats for '{key}' lack {missing}, which {mode.value} normalisation needs. Recompute the "
+                "dataset statistics (LeRobotDataset.finalize() writes them) or choose another mode with "
+                "--policy.normalization_mapping."
+            )
+
+
+def make_cfvla_pre_post_processors(
+    config: CFVLAConfig,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """Build the CF-VLA pipelines; saved pipelines reload with ``make_pre_post_processors(pretrained_path=...)``."""
+    check_dataset_stats(config, dataset_stats)
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    tokenizer = ByteTaskTokenizerStep(
+        max_length=config.lite_max_task_tokens, task_when_missing=config.task_when_missing
+    )
+    return make_policy_processor_pipelines(
+        input_steps=[
+            steps.rename_observations,
+            steps.add_batch_dim,
+            tokenizer,
+            steps.to_device,
+            steps.normalize,
+        ],
+        output_steps=[steps.unnormalize, steps.to_cpu],
+    )
