@@ -86,7 +86,7 @@ class CFVLAConfig(PreTrainedConfig):
     mip_fine_time: float = 0.1
 
     # --- lite backbone ----------------------------------------------------------------------------
-    lite_dim: int = 256
+    lite_dim: int = 192
     lite_heads: int = 4
     lite_encoder_layers: int = 2
     lite_expert_layers: int = 2

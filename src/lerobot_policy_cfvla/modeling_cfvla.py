@@ -128,7 +128,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         missing, unexpected = load_model(model, model_file, strict=False, device=device)
         if missing or unexpected:
             raise RuntimeError(
-                f"{model_file} does not match this CF-VLA config: missing keys {missing[:8]}, unexpected keys "
-                f"{unexpected[:8]}. Was it saved with other backbone sizes or another method?"
+                f"{model_file} does not match this CF-VLA config: missing keys {sorted(missing)[:8]}, unexpected "
+                f"keys {sorted(unexpected)[:8]}. Was it saved with other backbone sizes or another method?"
             )
         return model

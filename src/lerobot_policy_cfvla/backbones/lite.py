@@ -228,8 +228,8 @@ class LiteBackbone(Backbone):
 
     def predict(self, context: LiteContext, x: Tensor, t: Tensor) -> Prediction:
         """Action expert at (context, x (B, H, A), t (B,))."""
-        h = self.action_in(x) + self.action_pos[: x.shape[1]]
-        cond = self.time_mlp(time_embedding(t, h.shape[-1]).to(h.dtype))
+        cond = self.time_mlp(time_embedding(t, self.action_pos.shape[-1]).to(x.dtype))  # (B, D)
+        h = self.action_in(x) + self.action_pos[: x.shape[1]] + cond[:, None]
         for block in self.blocks:
             h = block(h, cond, context)
         h = self.out_norm(h)

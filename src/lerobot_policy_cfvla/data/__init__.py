@@ -1,0 +1,1 @@
+"""Demonstration recording utilities (simulated experts written as LeRobot datasets)."""

@@ -1,0 +1,82 @@
+import math
+
+import pytest
+import torch
+from helpers import CHUNK, raw_batch, tiny_config, tiny_stats
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_policy_cfvla import make_cfvla_pre_post_processors
+from lerobot_policy_cfvla.backbones import make_backbone
+from lerobot_policy_cfvla.backbones.lite import LiteBackbone, time_embedding
+
+
+def _encoded(config, batch_size=2):
+    backbone = make_backbone(config, action_dim=2)
+    pre, _ = make_cfvla_pre_post_processors(config, tiny_stats())
+    return backbone, backbone.encode(pre(raw_batch(batch_size, with_actions=False)))
+
+
+def test_context_and_prediction_shapes_and_variance_init():
+    config = tiny_config()
+    backbone, context = _encoded(config)
+    assert isinstance(backbone, LiteBackbone)
+    # 4 image patches (32 / 16)^2 + 1 state token + 16 task tokens
+    assert context.tokens.shape == (2, 4 + 1 + 16, 32) and context.padding.shape == (2, 21)
+    x = torch.randn(2, CHUNK, 2)
+    out = backbone.predict(context, x, torch.ones(2))
+    assert out.velocity.shape == (2, CHUNK, 2) and out.log_var.shape == (2, CHUNK, 2)
+    torch.testing.assert_close(out.log_var, torch.full_like(out.log_var, math.log(1 / 81)))
+
+
+def test_prediction_depends_on_time_and_input():
+    backbone, context = _encoded(tiny_config())
+    x = torch.randn(2, CHUNK, 2)
+    v1 = backbone.predict(context, x, torch.ones(2)).velocity
+    assert not torch.allclose(v1, backbone.predict(context, x, torch.full((2,), 0.1)).velocity)
+    assert not torch.allclose(v1, backbone.predict(context, x + 1, torch.ones(2)).velocity)
+
+
+def test_task_padding_does_not_leak_into_context():
+    config = tiny_config()
+    backbone = make_backbone(config, action_dim=2).eval()
+    pre, _ = make_cfvla_pre_post_processors(config, tiny_stats())
+    batch = pre(raw_batch(1, with_actions=False))
+    ctx_a = backbone.encode(batch)
+    batch["observation.language.tokens"] = batch["observation.language.tokens"].clone()
+    pad = ~batch["observation.language.attention_mask"]
+    batch["observation.language.tokens"][pad] = 7  # garbage under the padding mask
+    ctx_b = backbone.encode(batch)
+    x = torch.randn(1, CHUNK, 2)
+    torch.testing.assert_close(
+        backbone.predict(ctx_a, x, torch.ones(1)).velocity, backbone.predict(ctx_b, x, torch.ones(1)).velocity
+    )
+
+
+def test_resnet_encoder_builds_offline_and_resizes_non_square_images():
+    inputs = {
+        "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 48, 64)),
+        "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 48, 64)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
+    }
+    config = tiny_config(input_features=inputs, lite_vision_encoder="resnet18", lite_image_size=64)
+    backbone = make_backbone(config, action_dim=2)
+    batch = {
+        "observation.images.top": torch.rand(2, 3, 48, 64),
+        "observation.images.wrist": torch.rand(2, 3, 48, 64),
+        "observation.state": torch.randn(2, 2),
+        "observation.language.tokens": torch.ones(2, 5, dtype=torch.long),
+        "observation.language.attention_mask": torch.ones(2, 5, dtype=torch.bool),
+    }
+    context = backbone.encode(batch)
+    assert context.tokens.shape == (2, 2 * 4 + 1 + 5, 32)  # two cameras x (64/32)^2 patches
+
+
+def test_time_embedding_distinguishes_times():
+    emb = time_embedding(torch.tensor([0.0, 0.1, 1.0]), 32)
+    assert emb.shape == (3, 32)
+    assert torch.cdist(emb, emb)[0, 1] > 0.5 and torch.cdist(emb, emb)[1, 2] > 0.5
+
+
+def test_unknown_backbone_rejected():
+    with pytest.raises(ValueError, match="Unknown backbone"):
+        tiny_config(backbone="gpt")

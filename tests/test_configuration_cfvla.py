@@ -1,0 +1,89 @@
+import pytest
+from helpers import tiny_config
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
+
+from lerobot_policy_cfvla import CFVLAConfig
+
+
+def test_registered_as_cfvla_with_paper_defaults():
+    assert PreTrainedConfig.get_choice_class("cfvla") is CFVLAConfig
+    config = CFVLAConfig(device="cpu")
+    assert config.type == "cfvla"
+    assert (config.method, config.num_inference_steps, config.backbone) == ("cf", 10, "lite")
+    assert (config.coarse_input, config.coarse_inference, config.fine_step_size) == (
+        "gaussian",
+        "sample",
+        1.0,
+    )
+    assert (config.fine_time, config.noise_variance, config.kl_weight, config.proxy_weight) == (
+        0.1,
+        1 / 81,
+        0.1,
+        1.0,
+    )
+
+
+def test_release_recipe_sets_the_release_switches_and_explicit_fields_win():
+    release = CFVLAConfig(device="cpu", recipe="release")
+    assert (release.coarse_input, release.coarse_inference, release.fine_step_size) == ("zeros", "mean", 0.1)
+    mixed = CFVLAConfig(device="cpu", recipe="release", coarse_inference="sample", fine_time=0.2)
+    assert (mixed.coarse_inference, mixed.fine_step_size) == ("sample", 0.2)
+    assert CFVLAConfig(device="cpu", fine_step_size="fine_time", fine_time=0.3).fine_step_size == 0.3
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"backbone": "resnet"}, "Unknown backbone 'resnet'"),
+        ({"method": "ddpm"}, "Unknown method 'ddpm'"),
+        ({"fine_time": 1.0}, "fine_time"),
+        ({"fine_time": 0.0}, "fine_time"),
+        ({"noise_variance": 0.0}, "noise_variance"),
+        ({"noise_variance": -1.0}, "must be positive"),
+        ({"fine_step_size": 1.5}, "fine_step_size"),
+        ({"fine_step_size": "half"}, "fine_step_size"),
+        ({"coarse_input": "uniform"}, "coarse_input"),
+        ({"coarse_inference": "mode"}, "coarse_inference"),
+        ({"num_inference_steps": 0}, "num_inference_steps"),
+        ({"phase1_steps": -1}, "phase1_steps"),
+        ({"force_phase": 3}, "force_phase"),
+        ({"n_action_steps": 20, "chunk_size": 10}, "n_action_steps"),
+        ({"kl_weight": -0.1}, "kl_weight"),
+        ({"log_var_min": 1.0, "log_var_max": 0.0}, "log_var_min"),
+        ({"lite_dim": 30, "lite_heads": 4}, "divisible"),
+        ({"task_when_missing": "  "}, "task_when_missing"),
+    ],
+)
+def test_bad_settings_raise_clear_errors(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        CFVLAConfig(device="cpu", **overrides)
+
+
+def test_missing_action_feature_is_named():
+    config = tiny_config(output_features={})
+    with pytest.raises(ValueError, match="needs an 'action' output feature"):
+        config.validate_features()
+
+
+def test_action_dim_above_limit_names_the_fix():
+    config = tiny_config(output_features={"action": PolicyFeature(FeatureType.ACTION, (40,))})
+    with pytest.raises(ValueError, match="max_action_dim=40"):
+        config.validate_features()
+    tiny_config(
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (40,))}, max_action_dim=40
+    ).validate_features()
+
+
+def test_needs_an_observation_input():
+    config = tiny_config(input_features={})
+    with pytest.raises(ValueError, match="at least one image"):
+        config.validate_features()
+
+
+def test_presets_and_delta_indices():
+    config = tiny_config(chunk_size=6, n_action_steps=3, optimizer_lr=1e-3)
+    assert config.action_delta_indices == list(range(6))
+    assert config.observation_delta_indices is None and config.reward_delta_indices is None
+    assert config.get_optimizer_preset().lr == 1e-3
+    assert config.get_scheduler_preset().peak_lr == 1e-3

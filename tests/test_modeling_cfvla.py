@@ -1,0 +1,189 @@
+import pytest
+import torch
+from helpers import CHUNK, raw_batch, tiny_config
+
+from lerobot_policy_cfvla import CFVLAPolicy
+
+
+def _count_calls(policy):
+    """Wrap the backbone's encode/predict to count calls and record the times asked for."""
+    counts = {"encode": 0, "predict": []}
+    backbone = policy.model.backbone
+    encode, predict = backbone.encode, backbone.predict
+
+    def counting_encode(batch):
+        counts["encode"] += 1
+        return encode(batch)
+
+    def counting_predict(context, x, t):
+        counts["predict"].append(round(float(t[0]), 4))
+        return predict(context, x, t)
+
+    backbone.encode, backbone.predict = counting_encode, counting_predict
+    return counts
+
+
+@pytest.mark.parametrize(
+    ("overrides", "expected_times"),
+    [
+        ({"method": "cf"}, [1.0, 0.1]),
+        ({"method": "cf", "refinement": False}, [1.0]),
+        ({"method": "cf", "force_phase": 1, "fine_time": 0.25}, [1.0, 0.25]),
+        ({"method": "flow", "num_inference_steps": 10}, [round(1 - i / 10, 4) for i in range(10)]),
+        ({"method": "flow", "num_inference_steps": 2}, [1.0, 0.5]),
+        ({"method": "mip"}, [1.0, 0.1]),
+    ],
+)
+def test_expert_evaluations_per_chunk_and_one_encoding(make_policy, overrides, expected_times):
+    policy, pre, _ = make_policy(**overrides)
+    policy.eval()
+    counts = _count_calls(policy)
+    chunk = policy.predict_action_chunk(pre(raw_batch(3, with_actions=False)))
+    assert chunk.shape == (3, CHUNK, 2)
+    assert counts["encode"] == 1
+    assert counts["predict"] == expected_times
+    assert policy.method.num_evaluations(policy.phase) == len(expected_times)
+
+
+def test_training_encodes_once_and_runs_phase_specific_passes(make_policy):
+    policy, pre, _ = make_policy(phase1_steps=1)
+    counts = _count_calls(policy)
+    batch = pre(raw_batch(4))
+    loss, logs = policy.forward(batch)
+    assert logs["phase"] == 1.0 and {"loss_endpoint", "loss_proxy"} <= set(logs)
+    assert counts["encode"] == 1 and counts["predict"] == [1.0, 0.1]
+    policy.update()
+    loss, logs = policy.forward(batch)
+    assert logs["phase"] == 2.0 and {"loss_fine", "loss_kl"} <= set(logs)
+    assert counts["encode"] == 2 and counts["predict"][2:] == [1.0, 0.1]
+
+
+def test_phase_switches_after_k_optimizer_steps_and_force_phase(make_policy):
+    policy, pre, _ = make_policy(phase1_steps=3)
+    batch = pre(raw_batch(2))
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-3)
+    phases = []
+    for _ in range(5):
+        loss, logs = policy.forward(batch)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        policy.update()
+        phases.append(logs["phase"])
+    assert phases == [1.0, 1.0, 1.0, 2.0, 2.0]
+    assert policy.trained_steps == 5
+    policy.config.force_phase = 1
+    assert policy.forward(batch)[1]["phase"] == 1.0
+    policy.config.force_phase = None
+    policy.config.phase1_steps = 0  # "w/o Phase I": joint objective from step 0
+    assert policy.phase == 2
+
+
+def test_gradients_reach_every_parameter_in_phase_two(make_policy):
+    policy, pre, _ = make_policy(phase1_steps=0)
+    loss, _ = policy.forward(pre(raw_batch(4)))
+    loss.backward()
+    missing = [n for n, p in policy.named_parameters() if p.grad is None or p.grad.abs().sum() == 0]
+    assert missing == []
+
+
+def test_variance_head_only_with_variance_modelling(make_policy):
+    assert make_policy()[0].model.backbone.log_var_head is not None
+    assert make_policy(variance_modeling=False)[0].model.backbone.log_var_head is None
+    assert make_policy(method="flow")[0].model.backbone.log_var_head is None
+    policy, pre, _ = make_policy(variance_modeling=False, phase1_steps=0)
+    loss, logs = policy.forward(pre(raw_batch(2)))
+    assert torch.isfinite(loss) and abs(logs["coarse_std"] - (1 / 81) ** 0.5) < 1e-6
+
+
+def test_save_load_gives_identical_actions_and_keeps_phase_counter(make_policy, tmp_path):
+    policy, pre, _ = make_policy(phase1_steps=2)
+    for _ in range(3):
+        policy.update()
+    policy.save_pretrained(tmp_path)
+    loaded = CFVLAPolicy.from_pretrained(tmp_path)
+    assert loaded.trained_steps == 3 and loaded.phase == 2
+    policy.eval()
+    batch = pre(raw_batch(2, with_actions=False))
+    torch.manual_seed(7)
+    expected = policy.predict_action_chunk(batch)
+    torch.manual_seed(7)
+    actual = loaded.predict_action_chunk(batch)
+    torch.testing.assert_close(actual, expected, rtol=0, atol=0)
+    for name, tensor in policy.state_dict().items():
+        assert torch.equal(tensor, loaded.state_dict()[name]), name
+
+
+def test_loading_refuses_missing_or_mismatched_weights(make_policy, tmp_path):
+    policy, _, _ = make_policy()
+    policy.save_pretrained(tmp_path)
+    (tmp_path / "model.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match="No weights file"):
+        CFVLAPolicy.from_pretrained(tmp_path)
+    policy.save_pretrained(tmp_path)
+    bigger = tiny_config(lite_dim=64)
+    with pytest.raises(RuntimeError, match="does not match"):
+        CFVLAPolicy.from_pretrained(tmp_path, config=tiny_config(variance_modeling=False))
+    with pytest.raises(RuntimeError):
+        CFVLAPolicy.from_pretrained(tmp_path, config=bigger)
+
+
+def test_select_action_serves_queue_and_reset_clears_it(make_policy):
+    policy, pre, _ = make_policy(n_action_steps=3)
+    policy.eval()
+    counts = _count_calls(policy)
+    batch = pre(raw_batch(2, with_actions=False))
+    torch.manual_seed(0)
+    first = [policy.select_action(batch) for _ in range(3)]
+    assert counts["encode"] == 1
+    policy.select_action(batch)
+    assert counts["encode"] == 2
+    policy.reset()
+    torch.manual_seed(0)
+    again = policy.select_action(batch)
+    torch.testing.assert_close(again, first[0], rtol=0, atol=0)
+    assert first[0].shape == (2, 2)
+
+
+def test_batched_chunks_match_single_observations(make_policy):
+    policy, pre, _ = make_policy(coarse_inference="mean")
+    policy.eval()
+    raw = raw_batch(3, with_actions=False)
+    noise = torch.randn(3, CHUNK, 2)
+    batched = policy.predict_action_chunk(pre(dict(raw)), noise=noise)
+    for i in range(3):
+        single = {
+            "observation.image": raw["observation.image"][i : i + 1],
+            "observation.state": raw["observation.state"][i : i + 1],
+            "task": [raw["task"][i]],
+        }
+        out = policy.predict_action_chunk(pre(single), noise=noise[i : i + 1])
+        torch.testing.assert_close(out, batched[i : i + 1], rtol=1e-4, atol=1e-5)
+
+
+def test_policy_rejects_unprocessed_batches_and_bad_shapes(make_policy):
+    policy, pre, _ = make_policy()
+    with pytest.raises(KeyError, match="preprocessor"):
+        policy.predict_action_chunk(raw_batch(2, with_actions=False))
+    batch = pre(raw_batch(2))
+    batch["action"] = batch["action"][:, :3]
+    with pytest.raises(ValueError, match="chunk_size"):
+        policy.forward(batch)
+
+
+def test_padded_steps_do_not_change_the_loss(make_policy):
+    policy, pre, _ = make_policy(phase1_steps=0)
+    batch = pre(raw_batch(2))
+    batch["action_is_pad"][:, 5:] = True
+    torch.manual_seed(0)
+    base, _ = policy.forward(batch)
+    batch["action"][:, 5:] += 100.0
+    torch.manual_seed(0)
+    changed, _ = policy.forward(batch)
+    torch.testing.assert_close(base, changed)
+
+
+def test_reduction_none_gives_per_sample_losses(make_policy):
+    policy, pre, _ = make_policy()
+    losses, _ = policy.forward(pre(raw_batch(5)), reduction="none")
+    assert losses.shape == (5,)
