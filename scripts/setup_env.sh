@@ -5,26 +5,25 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${1:-${CFVLA_VENV:-$ROOT/.venv}}"
 
+runs_py312_plus() {
+    [ -n "$1" ] && [ "$("$1" -c 'import sys; print(sys.version_info >= (3, 12))' 2>/dev/null)" = "True" ]
+}
+
 find_python() {
-    local candidate version
-    for candidate in "${PYTHON:-}" python3.12 python3.13 python3; do
-        [ -n "$candidate" ] || continue
-        if version=$("$candidate" -c 'import sys; print(sys.version_info >= (3, 12))' 2>/dev/null) \
-            && [ "$version" = "True" ]; then
-            command -v "$candidate"
-            return 0
+    # Prefer 3.12 (what LeRobot 0.6 is tested on), then any newer 3.x; PATH first, then pyenv's installs
+    # (pyenv shims on PATH fail unless a version is selected, so call the interpreters directly).
+    local minor candidate version
+    if runs_py312_plus "${PYTHON:-}"; then command -v "$PYTHON"; return 0; fi
+    for minor in 12 13 14; do
+        if runs_py312_plus "python3.$minor"; then command -v "python3.$minor"; return 0; fi
+        if command -v pyenv >/dev/null 2>&1; then
+            for version in $(pyenv versions --bare 2>/dev/null | grep -E "^3\.$minor(\.|$)" | sort -rV); do
+                candidate="$(pyenv root)/versions/$version/bin/python"
+                if runs_py312_plus "$candidate"; then echo "$candidate"; return 0; fi
+            done
         fi
     done
-    # pyenv installs whose shims fail unless a version is selected
-    if command -v pyenv >/dev/null 2>&1; then
-        for version in $(pyenv versions --bare 2>/dev/null | grep -E '^3\.(1[2-9])(\.|$)' | sort -rV); do
-            candidate="$(pyenv root)/versions/$version/bin/python"
-            if [ -x "$candidate" ]; then
-                echo "$candidate"
-                return 0
-            fi
-        done
-    fi
+    if runs_py312_plus python3; then command -v python3; return 0; fi
     return 1
 }
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_policy_cfvla import CFVLAConfig, CFVLAPolicy, make_cfvla_pre_post_processors
+from lerobot_policy_cfvla import CFVLAConfig
 from lerobot_policy_cfvla.methods import Prediction
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")

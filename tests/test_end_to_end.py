@@ -80,10 +80,15 @@ def trained_run(tmp_path_factory):
 
 
 def test_train_writes_checkpoints_logs_phases_and_resumes_across_the_switch(trained_run):
-    work, out_dir, first, resumed = trained_run
+    _work, out_dir, first, resumed = trained_run
     for step, expected_counter in (("000002", 2), ("000004", 4)):
         pretrained = out_dir / "checkpoints" / step / "pretrained_model"
-        for name in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json"):
+        for name in (
+            "config.json",
+            "model.safetensors",
+            "policy_preprocessor.json",
+            "policy_postprocessor.json",
+        ):
             assert (pretrained / name).is_file(), name
         assert _trained_steps(pretrained) == expected_counter
         assert json.loads((pretrained / "config.json").read_text())["type"] == "cfvla"
@@ -103,7 +108,11 @@ def test_checkpoint_reloads_and_predicts(trained_run):
     policy = CFVLAPolicy.from_pretrained(pretrained)
     assert policy.trained_steps == 4 and policy.phase == 2
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(pretrained))
-    obs = {"observation.image": torch.rand(1, 3, 384, 384), "observation.state": torch.tensor([[200.0, 300.0]]), "task": [""]}
+    obs = {
+        "observation.image": torch.rand(1, 3, 384, 384),
+        "observation.state": torch.tensor([[200.0, 300.0]]),
+        "task": [""],
+    }
     action = post(policy.select_action(pre(obs)))
     assert action.shape == (1, 2) and torch.isfinite(action).all()
 

@@ -49,11 +49,11 @@ def test_training_encodes_once_and_runs_phase_specific_passes(make_policy):
     policy, pre, _ = make_policy(phase1_steps=1)
     counts = _count_calls(policy)
     batch = pre(raw_batch(4))
-    loss, logs = policy.forward(batch)
+    _, logs = policy.forward(batch)
     assert logs["phase"] == 1.0 and {"loss_endpoint", "loss_proxy"} <= set(logs)
     assert counts["encode"] == 1 and counts["predict"] == [1.0, 0.1]
     policy.update()
-    loss, logs = policy.forward(batch)
+    _loss, logs = policy.forward(batch)
     assert logs["phase"] == 2.0 and {"loss_fine", "loss_kl"} <= set(logs)
     assert counts["encode"] == 2 and counts["predict"][2:] == [1.0, 0.1]
 

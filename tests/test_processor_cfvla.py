@@ -14,7 +14,7 @@ def test_byte_tokenizer_roundtrips_utf8_and_pads():
     assert ids.shape == (2, 12) and mask.dtype == torch.bool
     assert bytes((ids[0][mask[0]] - 1).tolist()).decode("utf-8") == "héllo"
     assert mask.sum(1).tolist() == [6, 1]
-    long_ids, long_mask = step.tokenize(["x" * 100])
+    _long_ids, long_mask = step.tokenize(["x" * 100])
     assert long_mask.all()
 
 
@@ -54,7 +54,7 @@ def test_missing_stats_are_named():
         make_cfvla_pre_post_processors(tiny_config(), stats)
     stats = tiny_stats()
     del stats["observation.state"]
-    with pytest.raises(ValueError, match="observation.state"):
+    with pytest.raises(ValueError, match=r"observation\.state"):
         make_cfvla_pre_post_processors(tiny_config(), stats)
 
 

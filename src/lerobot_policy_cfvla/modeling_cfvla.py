@@ -61,7 +61,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         return 1 if self.trained_steps < self.config.phase1_steps else 2
 
     def update(self) -> None:
-        """Called by lerobot-train after every optimizer step: advance the phase counter."""
+        """Advance the phase counter (lerobot-train calls this after every optimizer step)."""
         before = self.phase
         self.model.trained_steps += 1
         if self.config.method == "cf" and self.phase != before:

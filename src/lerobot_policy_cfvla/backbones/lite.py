@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F  # noqa: N812
+import torch.nn.functional as F
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
@@ -227,7 +227,7 @@ class LiteBackbone(Backbone):
         return LiteContext(tokens=tokens, padding=padding)
 
     def predict(self, context: LiteContext, x: Tensor, t: Tensor) -> Prediction:
-        """Action expert at (context, x (B, H, A), t (B,))."""
+        """Run the action expert at (context, x (B, H, A), t (B,))."""
         cond = self.time_mlp(time_embedding(t, self.action_pos.shape[-1]).to(x.dtype))  # (B, D)
         h = self.action_in(x) + self.action_pos[: x.shape[1]] + cond[:, None]
         for block in self.blocks:

@@ -183,8 +183,12 @@ def dataset_features(use_videos: bool = False) -> dict[str, dict[str, Any]]:
 
     cfg = MetaworldEnvConfig()
     env_features = cfg.features
-    assert cfg.features_map["pixels/top"] == OBS_IMAGE_KEY and cfg.features_map["agent_pos"] == OBS_STATE_KEY
-    assert cfg.features_map["action"] == ACTION_KEY
+    expected_map = {"pixels/top": OBS_IMAGE_KEY, "agent_pos": OBS_STATE_KEY, "action": ACTION_KEY}
+    if any(cfg.features_map.get(k) != v for k, v in expected_map.items()):
+        raise RuntimeError(
+            f"LeRobot's MetaworldEnv features_map {cfg.features_map} no longer maps {expected_map}: "
+            "update this recorder to the installed LeRobot version."
+        )
     return {
         OBS_IMAGE_KEY: {
             "dtype": "video" if use_videos else "image",
@@ -207,8 +211,11 @@ def make_recording_env(task: str) -> Any:
     """Build LeRobot's MetaWorld env for ``task`` exactly as lerobot-eval does, exposing ``last_raw_obs``."""
     from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 
-    cfg = MetaworldEnvConfig(task=task)
-    return _recording_env_class()(task=task, **cfg.gym_kwargs)
+    resolved = resolve_tasks([task])
+    if len(resolved) != 1:
+        raise ValueError(f"make_recording_env takes one task, {task!r} names {len(resolved)}")
+    cfg = MetaworldEnvConfig(task=resolved[0])
+    return _recording_env_class()(task=resolved[0], **cfg.gym_kwargs)
 
 
 def _reset(env: Any, seed: int) -> dict[str, Any]:
@@ -449,7 +456,6 @@ def build_parser() -> argparse.ArgumentParser:
             "observation.image, observation.state, action and the eval task string. Sets MUJOCO_GL=egl "
             "unless MUJOCO_GL is already set."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument(
         "--tasks",
@@ -464,20 +470,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--root", type=Path, required=True, help="New dataset directory (must not exist or be empty)."
     )
     parser.add_argument(
-        "--repo-id", default="local/metaworld_demos", help="Dataset repo id stored in the metadata."
+        "--repo-id",
+        default="local/metaworld_demos",
+        help="Dataset repo id stored in the metadata (default: %(default)s).",
     )
     parser.add_argument(
         "--seed",
         type=int,
         default=0,
-        help="Base seed: attempt k of each task uses env seed SEED+k (lerobot-eval uses 1000+ by default).",
+        help="Base seed (default: %(default)s): attempt k of each task resets the env with seed SEED+k; "
+        "lerobot-eval seeds its episodes from 1000 upwards by default.",
     )
     parser.add_argument(
         "--action-noise-std",
         type=float,
         default=0.0,
         help="Std of Gaussian noise added to each expert action dim (then clipped to [-1, 1]; the executed "
-        "action is recorded).",
+        "action is recorded; default: %(default)s).",
     )
     parser.add_argument(
         "--max-steps",

@@ -43,7 +43,7 @@ class Method(Protocol):
         ...
 
     def sample(self, predict: Predictor, noise: Tensor, phase: int) -> Tensor:
-        """Action chunk (B, H, A) from ``noise`` (B, H, A)."""
+        """Sample an action chunk (B, H, A) from ``noise`` (B, H, A)."""
         ...
 
     def num_evaluations(self, phase: int) -> int:
@@ -58,5 +58,5 @@ def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
 
 
 def full_time(x: Tensor, value: float) -> Tensor:
-    """A (B,) float32 time tensor filled with ``value`` on x's device."""
+    """Return a (B,) float32 time tensor filled with ``value`` on x's device."""
     return torch.full((x.shape[0],), value, dtype=torch.float32, device=x.device)
