@@ -36,6 +36,8 @@ if [ ! -x "$VENV/bin/python" ]; then
     echo "[setup] creating $VENV with $PY ($("$PY" --version))"
     "$PY" -m venv "$VENV"
 fi
+# venvs made by uv have no pip: bootstrap it from the standard library first
+"$VENV/bin/python" -m pip --version >/dev/null 2>&1 || "$VENV/bin/python" -m ensurepip --upgrade >/dev/null
 "$VENV/bin/python" -m pip install --quiet --upgrade pip uv
 # uv resolves and installs LeRobot + torch in seconds; never let it download a Python.
 UV_PYTHON_DOWNLOADS=never "$VENV/bin/uv" pip install --quiet -p "$VENV/bin/python" -e "$ROOT[test]"

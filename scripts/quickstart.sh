@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# One command, fresh machine: set up the venv, record MetaWorld scripted-expert demos as a LeRobotDataset,
+# train CF-VLA (lite backbone) with lerobot-train, evaluate it with lerobot-eval, print the success rate.
+# Knobs (environment variables): QUICKSTART_TASK, QUICKSTART_EPISODES, QUICKSTART_STEPS, QUICKSTART_EVAL_EPISODES,
+# QUICKSTART_OUT (output folder; a finished stage is skipped when its output exists), CFVLA_VENV.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="${CFVLA_VENV:-$ROOT/.venv}"
+TASK="${QUICKSTART_TASK:-button-press-topdown-v3}"
+EPISODES="${QUICKSTART_EPISODES:-20}"
+STEPS="${QUICKSTART_STEPS:-1500}"
+EVAL_EPISODES="${QUICKSTART_EVAL_EPISODES:-10}"
+OUT="${QUICKSTART_OUT:-$ROOT/outputs/quickstart}"
+export HF_HUB_OFFLINE=1 WANDB_MODE=disabled MUJOCO_GL="${MUJOCO_GL:-egl}"
+
+bash "$ROOT/scripts/setup_env.sh" "$VENV"
+BIN="$VENV/bin"
+mkdir -p "$OUT"
+
+if [ ! -f "$OUT/dataset/meta/info.json" ]; then
+    rm -rf "$OUT/dataset"
+    echo "[quickstart] 1/3 recording $EPISODES scripted-expert episodes of $TASK"
+    "$BIN/python" -m lerobot_policy_cfvla.data.metaworld_demos --tasks "$TASK" \
+        --episodes-per-task "$EPISODES" --root "$OUT/dataset" --repo-id local/cfvla_quickstart
+fi
+
+CKPT="$OUT/train/checkpoints/last/pretrained_model"
+if [ ! -f "$CKPT/model.safetensors" ]; then
+    rm -rf "$OUT/train"
+    echo "[quickstart] 2/3 training cfvla (lite) for $STEPS steps"
+    "$BIN/lerobot-train" --policy.type=cfvla --policy.backbone=lite --policy.device=cpu \
+        --policy.push_to_hub=false --policy.chunk_size=20 --policy.n_action_steps=10 \
+        --policy.phase1_steps=$((STEPS / 3)) \
+        --dataset.repo_id=local/cfvla_quickstart --dataset.root="$OUT/dataset" \
+        --output_dir="$OUT/train" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
+        --batch_size=32 --num_workers=2 --seed=0
+fi
+
+echo "[quickstart] 3/3 evaluating on $EVAL_EPISODES MetaWorld episodes"
+rm -rf "$OUT/eval"
+"$BIN/lerobot-eval" --policy.path="$CKPT" --policy.device=cpu --env.type=metaworld --env.task="$TASK" \
+    --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size=1 --eval.use_async_envs=false \
+    --output_dir="$OUT/eval" --seed=1000
+
+"$BIN/python" - "$OUT/eval/eval_info.json" "$TASK" "$STEPS" <<'PY'
+import json, sys
+info = json.load(open(sys.argv[1]))["overall"]
+print(f"\n[quickstart] cfvla (lite, NFE 2) on {sys.argv[2]} after {sys.argv[3]} steps: "
+      f"{info['pc_success']:.0f}% success over {info['n_episodes']} episodes "
+      f"(avg max reward {info['avg_max_reward']:.2f}); videos in {sys.argv[1].rsplit('/', 1)[0]}/videos")
+PY
