@@ -6,9 +6,13 @@ LeRobot's plugin discovery (any installed ``lerobot_policy_*`` distribution) rel
 
 from importlib.metadata import PackageNotFoundError, version
 
-from .configuration_cfvla import CFVLAConfig
-from .modeling_cfvla import CFVLAPolicy
-from .processor_cfvla import ByteTaskTokenizerStep, make_cfvla_pre_post_processors
+from ._compat import check_lerobot_api
+
+check_lerobot_api()
+
+from .configuration_cfvla import CFVLAConfig  # noqa: E402 (after the LeRobot check)
+from .modeling_cfvla import CFVLAPolicy  # noqa: E402
+from .processor_cfvla import ByteTaskTokenizerStep, make_cfvla_pre_post_processors  # noqa: E402
 
 try:
     __version__ = version("lerobot_policy_cfvla")
