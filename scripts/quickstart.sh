@@ -21,7 +21,7 @@ if [ ! -f "$OUT/dataset/meta/info.json" ]; then
     rm -rf "$OUT/dataset"
     echo "[quickstart] 1/3 recording $EPISODES scripted-expert episodes of $TASK"
     "$BIN/python" -m lerobot_policy_cfvla.data.metaworld_demos --tasks "$TASK" \
-        --episodes-per-task "$EPISODES" --root "$OUT/dataset" --repo-id local/cfvla_quickstart
+        --episodes-per-task "$EPISODES" --root "$OUT/dataset" --repo-id local/cfvla_quickstart --image-size 96
 fi
 
 CKPT="$OUT/train/checkpoints/last/pretrained_model"

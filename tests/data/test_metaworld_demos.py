@@ -167,3 +167,18 @@ def test_failed_episodes_are_skipped_or_kept(tmp_path):
     assert ds.meta.total_episodes == 2 and ds.num_frames == 4
     assert not np.asarray(ds.hf_dataset["next.success"]).any()
     assert np.asarray(ds.hf_dataset["next.done"]).reshape(-1).tolist() == [False, True, False, True]
+
+
+def test_resized_recording_matches_the_policy_resize_of_eval_frames(tmp_path, eval_reset):
+    """Frames stored at image_size equal the lite backbone's resize of the full-size eval frame (to 1/255)."""
+    from lerobot_policy_cfvla.images import resize_square
+
+    ds = record_metaworld_demos(
+        [TASK], 1, tmp_path / "small", repo_id=REPO_ID, seed=SEED, image_size=32, progress=False
+    )
+    assert ds.meta.features["observation.image"]["shape"] == (32, 32, 3)
+    policy_obs, _ = eval_reset
+    expected = resize_square(policy_obs["observation.image"][:1], 32)[0]
+    torch.testing.assert_close(ds[0]["observation.image"], expected, rtol=0, atol=0.5 / 255 + 1e-6)
+    with pytest.raises(ValueError, match="image_size"):
+        record_metaworld_demos([TASK], 1, tmp_path / "tiny", image_size=2, progress=False)

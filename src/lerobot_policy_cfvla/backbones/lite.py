@@ -12,11 +12,11 @@ import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS, OBS_STATE
 from torch import Tensor, nn
 
 from ..configuration_cfvla import CFVLAConfig
+from ..images import resize_square
 from ..methods.base import Prediction
 from .base import Backbone
 
@@ -201,10 +201,7 @@ class LiteBackbone(Backbone):
         tokens = []
         for i, key in enumerate(self.image_keys):
             images = _require(batch, key)  # (B, C, H, W) in [0, 1]
-            if images.shape[-2:] != (self.image_size, self.image_size):
-                images = F.interpolate(
-                    images, size=(self.image_size, self.image_size), mode="bilinear", antialias=True
-                )
+            images = resize_square(images, self.image_size)
             features = self.vision[str(i)](images)  # (B, D, g, g)
             tokens.append(features.flatten(2).transpose(1, 2) + self.image_pos[i])
         return tokens

@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from ..images import resize_uint8_hwc
+
 logger = logging.getLogger(__name__)
 
 OBS_IMAGE_KEY = "observation.image"
@@ -172,7 +174,7 @@ def resolve_tasks(tasks: Sequence[str]) -> list[str]:
     return resolved
 
 
-def dataset_features(use_videos: bool = False) -> dict[str, dict[str, Any]]:
+def dataset_features(use_videos: bool = False, image_size: int | None = None) -> dict[str, dict[str, Any]]:
     """Return the LeRobotDataset feature dict, derived from LeRobot's ``MetaworldEnv`` env config.
 
     Shapes come from ``lerobot.envs.configs.MetaworldEnv().features`` (image HxWxC, 4-dim state and action),
@@ -192,7 +194,9 @@ def dataset_features(use_videos: bool = False) -> dict[str, dict[str, Any]]:
     return {
         OBS_IMAGE_KEY: {
             "dtype": "video" if use_videos else "image",
-            "shape": tuple(env_features["pixels/top"].shape),
+            "shape": tuple(env_features["pixels/top"].shape)
+            if image_size is None
+            else (image_size, image_size, env_features["pixels/top"].shape[-1]),
             "names": ["height", "width", "channels"],
         },
         OBS_STATE_KEY: {
@@ -241,6 +245,7 @@ def _rollout_into_buffer(
     seed: int,
     action_noise_std: float,
     max_steps: int,
+    image_size: int | None = None,
 ) -> tuple[bool, int]:
     """Roll out the expert for one episode, adding each frame to ``dataset``'s episode buffer.
 
@@ -263,7 +268,9 @@ def _rollout_into_buffer(
         done = bool(terminated or truncated or step + 1 >= max_steps)
         dataset.add_frame(
             {
-                OBS_IMAGE_KEY: obs["pixels"],
+                OBS_IMAGE_KEY: obs["pixels"]
+                if image_size is None
+                else resize_uint8_hwc(obs["pixels"], image_size),
                 OBS_STATE_KEY: np.asarray(obs["agent_pos"], dtype=np.float32),
                 ACTION_KEY: action,
                 "next.reward": np.array([reward], dtype=np.float32),
@@ -280,7 +287,12 @@ def _rollout_into_buffer(
 
 
 def _validate_args(
-    episodes_per_task: int, root: Path, repo_id: str, action_noise_std: float, max_steps: int | None
+    episodes_per_task: int,
+    root: Path,
+    repo_id: str,
+    action_noise_std: float,
+    max_steps: int | None,
+    image_size: int | None = None,
 ) -> None:
     """Raise ``ValueError`` on arguments that cannot give a valid dataset."""
     if isinstance(episodes_per_task, bool) or not isinstance(episodes_per_task, int) or episodes_per_task < 1:
@@ -289,6 +301,8 @@ def _validate_args(
         raise ValueError(f"repo_id must be a non-empty string, got {repo_id!r}")
     if not np.isfinite(action_noise_std) or action_noise_std < 0:
         raise ValueError(f"action_noise_std must be a finite float >= 0, got {action_noise_std!r}")
+    if image_size is not None and image_size < 8:
+        raise ValueError(f"image_size must be >= 8 pixels or None, got {image_size!r}")
     if max_steps is not None and max_steps < 1:
         raise ValueError(f"max_steps must be >= 1 or None, got {max_steps!r}")
     if root.exists() and (not root.is_dir() or any(root.iterdir())):
@@ -306,6 +320,7 @@ def _record(
     only_successful: bool,
     use_videos: bool,
     progress: bool,
+    image_size: int | None = None,
 ) -> RecordingSummary:
     """Record the demos (see ``record_metaworld_demos``) and return what was recorded."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -313,7 +328,7 @@ def _record(
     from tqdm.auto import tqdm
 
     root = Path(root).expanduser().resolve()
-    _validate_args(episodes_per_task, root, repo_id, action_noise_std, max_steps)
+    _validate_args(episodes_per_task, root, repo_id, action_noise_std, max_steps, image_size)
     task_names = resolve_tasks(tasks)
     max_attempts = 10 * episodes_per_task + MAX_ATTEMPTS_WITHOUT_SUCCESS
 
@@ -322,7 +337,7 @@ def _record(
     dataset = LeRobotDataset.create(
         repo_id=repo_id,
         fps=MetaworldEnvConfig().fps,
-        features=dataset_features(use_videos),
+        features=dataset_features(use_videos, image_size),
         root=root,
         robot_type=ROBOT_TYPE,
         use_videos=use_videos,
@@ -355,7 +370,7 @@ def _record(
                         # metaworld.policies warns whenever its P-controller output exceeds [-1, 1].
                         warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
                         success, num_frames = _rollout_into_buffer(
-                            env, dataset, episode_seed, action_noise_std, limit
+                            env, dataset, episode_seed, action_noise_std, limit, image_size
                         )
                     stats.attempts += 1
                     stats.successes += int(success)
@@ -397,6 +412,7 @@ def record_metaworld_demos(
     only_successful: bool = True,
     use_videos: bool = False,
     progress: bool = True,
+    image_size: int | None = None,
 ) -> Any:
     """Record scripted-expert MetaWorld demos through LeRobot's MetaWorld env into a new LeRobotDataset.
 
@@ -418,6 +434,10 @@ def record_metaworld_demos(
             attempts, raises ``RuntimeError``.
         use_videos: Store images as MP4 video (needs a working video encoder/decoder) instead of PNG frames.
         progress: Show a tqdm progress bar.
+        image_size: Store frames resized to image_size x image_size with ``images.resize_square`` (the lite
+            backbone's own resize, so full-size eval frames are resized identically). ``None`` keeps the env's
+            480x480. LeRobot 0.6.1 decodes every frame of an action chunk's rows when reading image datasets,
+            so smaller stored frames make training several times faster.
 
     Returns:
         The finalized dataset, reloaded read-only from ``root`` as ``LeRobotDataset(repo_id, root=root)``.
@@ -441,6 +461,7 @@ def record_metaworld_demos(
         only_successful,
         use_videos,
         progress,
+        image_size,
     )
     logger.info("%s", summary.format())
     return LeRobotDataset(repo_id, root=summary.root)
@@ -504,6 +525,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="Store images as MP4 videos instead of PNG frames (needs a working video encoder and decoder).",
     )
+    parser.add_argument(
+        "--image-size",
+        type=int,
+        default=None,
+        help="Store frames resized to SIZE x SIZE with the lite backbone's resize (default: the env's 480x480). "
+        "Use the policy's --policy.lite_image_size for the fastest training.",
+    )
     parser.add_argument("--no-progress", action="store_true", help="Disable the tqdm progress bar.")
     return parser
 
@@ -524,6 +552,7 @@ def main(argv: Sequence[str] | None = None) -> RecordingSummary:
         only_successful=not args.keep_failed,
         use_videos=args.use_videos,
         progress=not args.no_progress,
+        image_size=args.image_size,
     )
     print(summary.format())
     return summary
