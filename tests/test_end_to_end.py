@@ -142,3 +142,33 @@ def test_eval_runs_an_episode_in_pusht(trained_run):
     assert overall["avg_max_reward"] > 0.0  # the policy moved the agent: PushT rewards block coverage
     assert [task["task_group"] for task in info["per_task"]] == ["pusht"]
     assert all(Path(p).is_file() and Path(p).stat().st_size > 0 for p in overall["video_paths"])
+
+
+def test_multi_process_training_with_accelerate(tmp_path):
+    """`accelerate launch` (2 CPU processes, DDP over gloo) trains across the phase switch and checkpoints."""
+    write_tiny_dataset(tmp_path / "dataset", episodes=2, frames=16)
+    out_dir = tmp_path / "train"
+    log = _run(
+        [
+            str(BIN / "accelerate"),
+            "launch",
+            "--cpu",
+            "--num_processes=2",
+            "--num_machines=1",
+            "--mixed_precision=no",
+            "--dynamo_backend=no",
+            str(BIN / "lerobot-train"),
+            *[arg.replace("phase1_steps=3", "phase1_steps=2") for arg in TINY],
+            "--dataset.repo_id=local/cfvla_tiny",
+            f"--dataset.root={tmp_path / 'dataset'}",
+            f"--output_dir={out_dir}",
+            "--steps=4",
+            "--save_freq=4",
+            "--log_freq=1",
+            "--batch_size=2",
+            "--num_workers=0",
+        ],
+        tmp_path,
+    )
+    assert "loss_proxy" in log and "loss_fine" in log
+    assert _trained_steps(out_dir / "checkpoints" / "000004" / "pretrained_model") == 4
