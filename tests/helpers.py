@@ -139,3 +139,126 @@ def write_tiny_dataset(root: Path, episodes: int = 3, frames: int = 24, image_si
         dataset.save_episode()
     dataset.finalize()
     return dataset
+
+
+# --- pi05 backbone ------------------------------------------------------------------------------------------
+
+
+def tiny_pi05_fields() -> dict:
+    """The ``pi05_*`` size fields of the tiny pi0.5 (``TINY_SIZES``) used by the pi05 tests."""
+    from lerobot_policy_cfvla.backbones.pi05_network import TINY_SIZES
+
+    return {f"pi05_{name}": value for name, value in vars(TINY_SIZES).items()}
+
+
+def tiny_pi05_config(**overrides) -> CFVLAConfig:
+    """A CF-VLA config on a tiny pi05 backbone (real-dim actions padded to 32, as pi0.5)."""
+    fields = {"backbone": "pi05", **tiny_pi05_fields(), "pi05_tokenizer_max_length": 48}
+    fields.update(overrides)
+    return tiny_config(**fields)
+
+
+def tiny_pi05_stats() -> dict:
+    """Stats with everything both normalisations read (pi05 uses QUANTILES: q01 / q99)."""
+    stats = tiny_stats()
+    for entry in stats.values():
+        entry["q01"], entry["q99"] = entry["min"], entry["max"]
+    return stats
+
+
+def pi05_batch(batch_size: int = 3, seed: int = 0, with_actions: bool = True) -> dict:
+    """A preprocessed batch for the tiny pi05: images in [0, 1], prompt tokens with right padding."""
+    g = torch.Generator().manual_seed(seed)
+    length = 12
+    mask = torch.zeros(batch_size, length, dtype=torch.bool)
+    for i in range(batch_size):
+        mask[i, : length - 4 * (i % 3)] = True
+    batch = {
+        "observation.image": torch.rand(batch_size, 3, 40, 48, generator=g),
+        "observation.state": torch.randn(batch_size, STATE_DIM, generator=g),
+        "observation.language.tokens": torch.randint(0, 500, (batch_size, length), generator=g) * mask,
+        "observation.language.attention_mask": mask,
+    }
+    if with_actions:
+        batch["action"] = torch.randn(batch_size, CHUNK, ACTION_DIM, generator=g)
+        batch["action_is_pad"] = torch.zeros(batch_size, CHUNK, dtype=torch.bool)
+    return batch
+
+
+def lerobot_pi05_at_tiny_sizes():
+    """Patch LeRobot's pi05 modules (test-only) so that ``PI05Policy`` builds at ``TINY_SIZES``.
+
+    LeRobot 0.6.1 knows only the full Gemma variants and a full-size SigLIP; the patch swaps in the plugin's
+    size-configurable ``PaliGemmaWithExpertModel`` subclass, so LeRobot's own ``PI05Pytorch`` / ``PI05Policy``
+    code (prefix/suffix embedding, denoise step, sampler, loss, loading) runs unchanged on a tiny network.
+    """
+    from contextlib import ExitStack
+    from unittest import mock
+
+    from lerobot.policies.pi05 import modeling_pi05
+
+    from lerobot_policy_cfvla.backbones.pi05_network import TINY_SIZES, SizedPaliGemmaWithExpert
+
+    def sized(vlm, expert, use_adarms=None, precision="float32", image_size=224, **flags):
+        return SizedPaliGemmaWithExpert(TINY_SIZES, precision, **flags)
+
+    def gemma(variant: str):
+        return TINY_SIZES.gemma("vlm" if variant == "gemma_2b" else "expert")
+
+    stack = ExitStack()
+    stack.enter_context(mock.patch.object(modeling_pi05, "get_gemma_config", gemma))
+    stack.enter_context(mock.patch.object(modeling_pi05, "PaliGemmaWithExpertModel", sized))
+    return stack
+
+
+def save_tiny_lerobot_pi05(path: Path, seed: int = 0, **config_overrides) -> Path:
+    """Build LeRobot's own ``PI05Policy`` at tiny sizes and save it as a pi0.5 checkpoint in ``path``."""
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+    from lerobot_policy_cfvla.backbones.pi05_network import TINY_SIZES
+
+    inputs, outputs = tiny_features()
+    torch.manual_seed(seed)
+    with lerobot_pi05_at_tiny_sizes():
+        config = PI05Config(
+            device="cpu",
+            chunk_size=CHUNK,
+            n_action_steps=CHUNK,
+            image_resolution=(TINY_SIZES.image_size, TINY_SIZES.image_size),
+            input_features=dict(inputs),
+            output_features=dict(outputs),
+            push_to_hub=False,
+            **config_overrides,
+        )
+        PI05Policy(config).save_pretrained(path)
+    return path
+
+
+def write_tiny_paligemma_tokenizer(path: Path, texts: list[str] | None = None, vocab_size: int = 400) -> Path:
+    """Train a byte-level BPE tokenizer with PaliGemma's special tokens and save it for AutoTokenizer.
+
+    Like PaliGemma's: <pad>=0, <eos>=1, <bos>=2, <unk>=3, a BOS before every prompt; byte-level, so any prompt
+    (task text and pi0.5's discretised state digits) tokenizes. Stays below the tiny VLM's 512-token vocab.
+    """
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    specials = ["<pad>", "<eos>", "<bos>", "<unk>"]
+    tokenizer = Tokenizer(models.BPE(unk_token="<unk>"))
+    tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
+    tokenizer.decoder = decoders.ByteLevel()
+    trainer = trainers.BpeTrainer(
+        vocab_size=vocab_size,
+        special_tokens=specials,
+        initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
+        show_progress=False,
+    )
+    corpus = texts or [f"Task: {TASK.lower()}, State: {i} {255 - i};\nAction: " for i in range(0, 256, 5)]
+    tokenizer.train_from_iterator(corpus, trainer=trainer)
+    tokenizer.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", 2)])
+    fast = PreTrainedTokenizerFast(
+        tokenizer_object=tokenizer, pad_token="<pad>", eos_token="<eos>", bos_token="<bos>", unk_token="<unk>"
+    )
+    fast.save_pretrained(path)
+    return path

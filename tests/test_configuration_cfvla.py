@@ -51,7 +51,8 @@ def test_release_recipe_sets_the_release_switches_and_explicit_fields_win():
         ({"n_action_steps": 20, "chunk_size": 10}, "n_action_steps"),
         ({"kl_weight": -0.1}, "kl_weight"),
         ({"log_var_min": 1.0, "log_var_max": 0.0}, "log_var_min"),
-        ({"lite_dim": 30, "lite_heads": 4}, "divisible"),
+        ({"lite_dim": 40, "lite_heads": 3}, "divisible"),
+        ({"lite_dim": 36}, "multiple of 8"),
         ({"task_when_missing": "  "}, "task_when_missing"),
     ],
 )

@@ -12,11 +12,21 @@ check_lerobot_api()
 
 from .configuration_cfvla import CFVLAConfig  # noqa: E402 (after the LeRobot check)
 from .modeling_cfvla import CFVLAPolicy  # noqa: E402
-from .processor_cfvla import ByteTaskTokenizerStep, make_cfvla_pre_post_processors  # noqa: E402
+from .processor_cfvla import (  # noqa: E402
+    ByteTaskTokenizerStep,
+    FillMissingTaskStep,
+    make_cfvla_pre_post_processors,
+)
 
 try:
     __version__ = version("lerobot_policy_cfvla")
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0"
 
-__all__ = ["ByteTaskTokenizerStep", "CFVLAConfig", "CFVLAPolicy", "make_cfvla_pre_post_processors"]
+__all__ = [
+    "ByteTaskTokenizerStep",
+    "CFVLAConfig",
+    "CFVLAPolicy",
+    "FillMissingTaskStep",
+    "make_cfvla_pre_post_processors",
+]

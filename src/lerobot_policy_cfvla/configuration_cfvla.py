@@ -8,21 +8,51 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.configs.types import FeatureType, NormalizationMode
+from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 METHODS = ("cf", "flow", "mip")
-BACKBONES = ("lite",)
+BACKBONES = ("lite", "pi05")
 COARSE_INPUTS = ("gaussian", "zeros")
 COARSE_INFERENCE = ("sample", "mean")
 RECIPES = ("paper", "release")
+EMPTY_CAMERA_TAG = (
+    "empty_camera"  # pi05_empty_cameras adds observation.images.empty_camera_<i> (always padding)
+)
 LITE_VISION_ENCODERS = ("cnn", "resnet18")
+PI05_DTYPES = ("float32", "bfloat16")
+PI05_COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 # Values the paper's public release uses where the paper leaves a choice open (see README, "Paper vs release").
 RELEASE_RECIPE = {"coarse_input": "zeros", "coarse_inference": "mean", "fine_step_size": "fine_time"}
 PAPER_RECIPE = {"coarse_input": "gaussian", "coarse_inference": "sample", "fine_step_size": 1.0}
+
+
+class DefaultNormalization(dict):
+    """The ``normalization_mapping`` default: a backbone may replace it with its own (pi05: quantiles).
+
+    A mapping given on the command line or read from a saved config is a plain dict and is kept as it is.
+    """
+
+
+def _default_normalization() -> DefaultNormalization:
+    return DefaultNormalization(
+        {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+
+
+# pi0.5 normalises state and action by their 1% / 99% quantiles (to [-1, 1], which its state prompt assumes).
+PI05_NORMALIZATION = {
+    "VISUAL": NormalizationMode.IDENTITY,
+    "STATE": NormalizationMode.QUANTILES,
+    "ACTION": NormalizationMode.QUANTILES,
+}
 
 
 def _choice(name: str, value: object, choices: tuple) -> None:
@@ -40,13 +70,8 @@ class CFVLAConfig(PreTrainedConfig):
     chunk_size: int = 50
     n_action_steps: int = 50
     max_action_dim: int = 32
-    normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {
-            "VISUAL": NormalizationMode.IDENTITY,
-            "STATE": NormalizationMode.MEAN_STD,
-            "ACTION": NormalizationMode.MEAN_STD,
-        }
-    )
+    # lite: MEAN_STD for state/action; pi05: QUANTILES (pi0.5's). A mapping set explicitly always wins.
+    normalization_mapping: dict[str, NormalizationMode] = field(default_factory=_default_normalization)
     task_when_missing: str | None = None
 
     # --- Network ----------------------------------------------------------------------------------
@@ -97,6 +122,37 @@ class CFVLAConfig(PreTrainedConfig):
     lite_pretrained_vision_weights: bool = False
     lite_max_task_tokens: int = 48
 
+    # --- pi05 backbone ----------------------------------------------------------------------------
+    # LeRobot's pi0.5 (PaliGemma + Gemma action expert with AdaRMS). Sizes default to pi0.5's; smaller ones build
+    # a structurally identical network (tests, CPU). The VLM and the expert have 8 query heads, 1 KV head.
+    pi05_weights: str | None = None  # pi0.5 checkpoint (hub id or local dir) to initialise a fresh model from
+    pi05_vlm_width: int = 2048
+    pi05_vlm_depth: int = 18  # also the expert's depth (the two share every attention layer)
+    pi05_vlm_mlp_dim: int = 16_384
+    pi05_expert_width: int = 1024
+    pi05_expert_mlp_dim: int = 4096
+    pi05_head_dim: int = 256
+    pi05_vision_width: int = 1152
+    pi05_vision_depth: int = 27
+    pi05_vision_heads: int = 16
+    pi05_vision_mlp_dim: int = 4304
+    pi05_vision_patch_size: int = 14
+    pi05_vocab_size: int = 257_152
+    pi05_image_size: int = 224  # square; images are resized with padding (aspect kept), as pi0.5 does
+    pi05_empty_cameras: int = 0  # extra all-padding camera slots (pi0.5's empty_cameras)
+    pi05_tokenizer_name_or_path: str = "google/paligemma-3b-pt-224"  # hub id or local directory
+    pi05_tokenizer_max_length: int = 200
+    pi05_max_state_dim: int = 32
+    pi05_dtype: str = "float32"  # or "bfloat16" (vision tower and norms stay float32, as in pi0.5)
+    pi05_gradient_checkpointing: bool = False
+    pi05_freeze_vision_encoder: bool = False
+    pi05_train_expert_only: bool = False
+    pi05_min_period: float = 4e-3  # sinusoidal time embedding periods
+    pi05_max_period: float = 4.0
+    pi05_compile_sampler: bool = False  # torch.compile the expert pass (static shapes)
+    pi05_compile_mode: str = "reduce-overhead"  # CUDA graphs on CUDA
+    # --- end pi05 backbone ------------------------------------------------------------------------
+
     # --- Optimisation -----------------------------------------------------------------------------
     optimizer_lr: float = 3e-4
     optimizer_betas: tuple[float, float] = (0.9, 0.95)
@@ -110,6 +166,8 @@ class CFVLAConfig(PreTrainedConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         _choice("backbone", self.backbone, BACKBONES)
+        if self.backbone == "pi05" and isinstance(self.normalization_mapping, DefaultNormalization):
+            self.normalization_mapping = dict(PI05_NORMALIZATION)
         _choice("method", self.method, METHODS)
         _choice("recipe", self.recipe, RECIPES)
         recipe = RELEASE_RECIPE if self.recipe == "release" else PAPER_RECIPE
@@ -174,6 +232,10 @@ class CFVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"CF-VLA conditions on the current observation only: n_obs_steps must be 1, got {self.n_obs_steps}."
             )
+        if self.lite_dim % 8 != 0:
+            raise ValueError(
+                f"lite_dim must be a multiple of 8 (GroupNorm groups of the CNN), got {self.lite_dim}."
+            )
         if self.lite_dim % self.lite_heads != 0:
             raise ValueError(
                 f"lite_dim ({self.lite_dim}) must be divisible by lite_heads ({self.lite_heads})."
@@ -183,6 +245,52 @@ class CFVLAConfig(PreTrainedConfig):
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
         if self.task_when_missing is not None and not self.task_when_missing.strip():
             raise ValueError("task_when_missing must be a non-empty instruction or null.")
+        self._validate_pi05()
+
+    def _validate_pi05(self) -> None:
+        _choice("pi05_dtype", self.pi05_dtype, PI05_DTYPES)
+        _choice("pi05_compile_mode", self.pi05_compile_mode, PI05_COMPILE_MODES)
+        for name in (
+            "pi05_vlm_width",
+            "pi05_vlm_depth",
+            "pi05_vlm_mlp_dim",
+            "pi05_expert_width",
+            "pi05_expert_mlp_dim",
+            "pi05_head_dim",
+            "pi05_vision_width",
+            "pi05_vision_depth",
+            "pi05_vision_heads",
+            "pi05_vision_mlp_dim",
+            "pi05_vision_patch_size",
+            "pi05_vocab_size",
+            "pi05_image_size",
+            "pi05_tokenizer_max_length",
+            "pi05_max_state_dim",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        if self.pi05_empty_cameras < 0:
+            raise ValueError(f"pi05_empty_cameras must be >= 0, got {self.pi05_empty_cameras}.")
+        if self.pi05_expert_width % 2:
+            raise ValueError(
+                f"pi05_expert_width must be even (sine/cosine time embedding), got {self.pi05_expert_width}."
+            )
+        if self.pi05_vision_width % self.pi05_vision_heads:
+            raise ValueError(
+                f"pi05_vision_width ({self.pi05_vision_width}) must be divisible by pi05_vision_heads "
+                f"({self.pi05_vision_heads})."
+            )
+        if self.pi05_image_size % self.pi05_vision_patch_size:
+            raise ValueError(
+                f"pi05_image_size ({self.pi05_image_size}) must be a multiple of pi05_vision_patch_size "
+                f"({self.pi05_vision_patch_size})."
+            )
+        if not 0.0 < self.pi05_min_period < self.pi05_max_period:
+            raise ValueError(
+                f"Need 0 < pi05_min_period < pi05_max_period, got {self.pi05_min_period}, {self.pi05_max_period}."
+            )
+        if self.pi05_weights is not None and not str(self.pi05_weights).strip():
+            raise ValueError("pi05_weights must be a hub id or a directory of a pi0.5 checkpoint, or null.")
 
     # --- Derived ----------------------------------------------------------------------------------
     @property
@@ -213,6 +321,29 @@ class CFVLAConfig(PreTrainedConfig):
         for key, ft in self.image_features.items():
             if len(ft.shape) != 3:
                 raise ValueError(f"Image feature '{key}' must have shape (C, H, W), got {tuple(ft.shape)}.")
+        if self.backbone == "pi05":
+            self._validate_pi05_features()
+
+    def _validate_pi05_features(self) -> None:
+        """pi0.5 needs RGB cameras and the robot state (it is written into the prompt); adds empty cameras."""
+        if OBS_STATE not in self.input_features:
+            raise ValueError(
+                f"backbone=pi05 needs '{OBS_STATE}': pi0.5 writes the discretised state into the prompt. "
+                f"Got inputs {list(self.input_features)}."
+            )
+        real = [key for key in self.image_features if EMPTY_CAMERA_TAG not in key]
+        if not real:
+            raise ValueError("backbone=pi05 needs at least one camera (an image input feature).")
+        for key in real:
+            if self.image_features[key].shape[0] != 3:
+                raise ValueError(
+                    f"backbone=pi05 needs RGB images; '{key}' has shape {self.image_features[key].shape}."
+                )
+        for i in range(self.pi05_empty_cameras):
+            key = f"{OBS_IMAGES}.{EMPTY_CAMERA_TAG}_{i}"
+            self.input_features[key] = PolicyFeature(
+                type=FeatureType.VISUAL, shape=(3, self.pi05_image_size, self.pi05_image_size)
+            )
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(

@@ -9,12 +9,13 @@ from functools import partial
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
 from safetensors.torch import load_model
 from torch import Tensor, nn
 
-from .backbones import Backbone, make_backbone
+from .backbones import Backbone, adopt_initialisation_checkpoint, loading_checkpoint, make_backbone
 from .configuration_cfvla import CFVLAConfig
 from .methods import Method, make_method
 
@@ -39,6 +40,11 @@ class CFVLAPolicy(PreTrainedPolicy):
     def __init__(
         self, config: CFVLAConfig, dataset_stats: Any = None, dataset_meta: Any = None, **kwargs: Any
     ):
+        if not isinstance(config, CFVLAConfig):
+            raise TypeError(
+                f"CFVLAPolicy needs a CFVLAConfig, got {type(config).__name__}. To start from a pi0.5 checkpoint, "
+                "use CFVLAConfig(backbone='pi05', pi05_weights=<its hub id or directory>, ...)."
+            )
         super().__init__(config)
         config.validate_features()
         self.config: CFVLAConfig = config
@@ -83,6 +89,9 @@ class CFVLAPolicy(PreTrainedPolicy):
         mask = torch.ones_like(actions)
         if "action_is_pad" in batch:
             mask = mask * (~batch["action_is_pad"]).to(actions.dtype)[..., None]  # padding past episode ends
+        # A backbone that pads actions (pi05) gets zero targets and zero mask in the extra dims.
+        extra = self.model.backbone.chunk_dim - self.action_dim
+        actions, mask = F.pad(actions, (0, extra)), F.pad(mask, (0, extra))
         noise = torch.randn_like(actions)
         context = self.model.backbone.encode(batch)
         out = self.method.loss(
@@ -100,12 +109,15 @@ class CFVLAPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Encode the observation once, then run the method's sampler: (B, chunk_size, action_dim)."""
         context = self.model.backbone.encode(batch)
-        noise = kwargs.get("noise")
+        noise = kwargs.get("noise")  # (B, H, A) or (B, H, chunk_dim); missing dims are zero
+        dim = self.model.backbone.chunk_dim
         if noise is None:
             batch_size = next(v for v in batch.values() if isinstance(v, Tensor)).shape[0]
-            shape = (batch_size, self.config.chunk_size, self.action_dim)
+            shape = (batch_size, self.config.chunk_size, dim)
             noise = torch.randn(shape, device=self.model.trained_steps.device, dtype=torch.float32)
-        return self.method.sample(partial(self.model.backbone.predict, context), noise, self.phase)
+        noise = F.pad(noise, (0, dim - noise.shape[-1]))
+        chunk = self.method.sample(partial(self.model.backbone.predict, context), noise, self.phase)
+        return chunk[..., : self.action_dim]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
@@ -116,6 +128,26 @@ class CFVLAPolicy(PreTrainedPolicy):
         return self._queue.popleft()
 
     # --- Checkpoints ------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path: str | os.PathLike, **kwargs: Any) -> CFVLAPolicy:
+        """Load a CF-VLA checkpoint (LeRobot's loader, strict), or start from the checkpoint a backbone builds on.
+
+        A pi0.5 checkpoint given as ``--policy.pretrained_path`` to a ``backbone=pi05`` config initialises a
+        fresh policy from it (``pi05_weights``); a CF-VLA checkpoint replaces every weight, so the backbone's own
+        initialisation checkpoint is not read then.
+        """
+        config = kwargs.get("config")
+        if config is not None and adopt_initialisation_checkpoint(config, pretrained_name_or_path):
+            logger.info(
+                f"{pretrained_name_or_path} is a pi0.5 checkpoint: initialising a fresh CF-VLA policy from it."
+            )
+            kwargs = {k: v for k, v in kwargs.items() if k in ("config", "dataset_stats", "dataset_meta")}
+            policy = cls(**kwargs)
+            policy.to(config.device)
+            return policy.eval()
+        with loading_checkpoint():
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+
     @classmethod
     def _load_as_safetensor(cls, model: CFVLAPolicy, model_file: str, map_location: str, strict: bool):
         """Load weights strictly: a missing file or a missing/unexpected key is an error, never random weights."""

@@ -1,7 +1,9 @@
 """Pre/post-processing pipelines for CF-VLA, built from LeRobot's own processor steps.
 
-Pre: rename -> add batch dim -> task tokenizer (byte-level for ``lite``) -> device -> normalize.
-Post: unnormalize -> cpu.
+``lite``: rename -> add batch dim -> byte-level task tokenizer -> device -> normalize; post: unnormalize -> cpu.
+``pi05`` (pi0.5's pipeline): rename -> add batch dim -> normalize (quantiles) -> fill empty tasks -> state
+discretised into the prompt (LeRobot's pi05 step) -> PaliGemma tokenizer (LeRobot's step, any hub id or local
+directory) -> device; post: unnormalize -> cpu.
 """
 
 from __future__ import annotations
@@ -11,11 +13,14 @@ from typing import Any
 
 import torch
 from lerobot.configs.types import FeatureType, NormalizationMode, PipelineFeatureType, PolicyFeature
+from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
 from lerobot.processor import (
+    ComplementaryDataProcessorStep,
     ObservationProcessorStep,
     PolicyAction,
     PolicyProcessorPipeline,
     ProcessorStepRegistry,
+    TokenizerProcessorStep,
     TransitionKey,
 )
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
@@ -102,6 +107,48 @@ class ByteTaskTokenizerStep(ObservationProcessorStep):
         return features
 
 
+@dataclass
+@ProcessorStepRegistry.register(name="cfvla_fill_missing_task")
+class FillMissingTaskStep(ComplementaryDataProcessorStep):
+    """Replace empty task strings by ``task_when_missing``; with none set, an empty task is an error.
+
+    The ``pi05`` pipeline runs it before pi0.5's prompt step, which would otherwise prompt with an empty task.
+    """
+
+    task_when_missing: str | None = None
+    task_key: str = "task"
+
+    def complementary_data(self, complementary_data: dict[str, Any]) -> dict[str, Any]:
+        task = complementary_data.get(self.task_key)
+        tasks = [task] if isinstance(task, str) else list(task) if task is not None else [""]
+        filled = []
+        for t in tasks:
+            if not isinstance(t, str):
+                raise TypeError(
+                    f"The '{self.task_key}' entry must be a string or a list of strings, got {task!r}."
+                )
+            if not t.strip():
+                if self.task_when_missing is None:
+                    raise ValueError(
+                        "The observation has an empty task string, and CF-VLA conditions on language. The env "
+                        "gives no task description (PushT does not). Train with "
+                        "--policy.task_when_missing='<the instruction of your dataset>' or, for an existing "
+                        "checkpoint, set 'task_when_missing' of the cfvla_fill_missing_task step in "
+                        "policy_preprocessor.json."
+                    )
+                t = self.task_when_missing
+            filled.append(t)
+        return {**complementary_data, self.task_key: filled}
+
+    def get_config(self) -> dict[str, Any]:
+        return {"task_when_missing": self.task_when_missing, "task_key": self.task_key}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+
 def check_dataset_stats(config: CFVLAConfig, dataset_stats: dict[str, dict[str, Any]] | None) -> None:
     """Raise if the stats lack what the configured normalisation of any input/output feature needs."""
     features = {**(config.input_features or {}), **(config.output_features or {})}
@@ -137,6 +184,19 @@ def make_cfvla_pre_post_processors(
     """Build the CF-VLA pipelines; saved pipelines reload with ``make_pre_post_processors(pretrained_path=...)``."""
     check_dataset_stats(config, dataset_stats)
     steps = make_default_policy_processor_steps(config, dataset_stats)
+    if config.backbone == "pi05":
+        return make_policy_processor_pipelines(
+            input_steps=[
+                steps.rename_observations,
+                steps.add_batch_dim,
+                steps.normalize,  # before the prompt step: it discretises the state normalised to [-1, 1]
+                FillMissingTaskStep(task_when_missing=config.task_when_missing),
+                Pi05PrepareStateTokenizerProcessorStep(max_state_dim=config.pi05_max_state_dim),
+                pi05_tokenizer_step(config),
+                steps.to_device,
+            ],
+            output_steps=[steps.unnormalize, steps.to_cpu],
+        )
     tokenizer = ByteTaskTokenizerStep(
         max_length=config.lite_max_task_tokens, task_when_missing=config.task_when_missing
     )
@@ -150,3 +210,27 @@ def make_cfvla_pre_post_processors(
         ],
         output_steps=[steps.unnormalize, steps.to_cpu],
     )
+
+
+def pi05_tokenizer_step(config: CFVLAConfig) -> TokenizerProcessorStep:
+    """LeRobot's tokenizer step with pi0.5's settings and ``pi05_tokenizer_name_or_path`` (hub id or directory)."""
+    try:
+        step = TokenizerProcessorStep(
+            tokenizer_name=config.pi05_tokenizer_name_or_path,
+            max_length=config.pi05_tokenizer_max_length,
+            padding_side="right",
+            padding="max_length",
+        )
+    except (OSError, ValueError) as e:
+        raise OSError(
+            f"Could not load the PaliGemma tokenizer {config.pi05_tokenizer_name_or_path!r} ({e}). Point "
+            "--policy.pi05_tokenizer_name_or_path at a local tokenizer directory when the hub is unreachable "
+            "(google/paligemma-3b-pt-224 is gated: accept its licence and log in first)."
+        ) from e
+    vocab = len(step.input_tokenizer)
+    if vocab > config.pi05_vocab_size:
+        raise ValueError(
+            f"The tokenizer {config.pi05_tokenizer_name_or_path!r} has {vocab} tokens but the pi05 VLM embeds only "
+            f"pi05_vocab_size={config.pi05_vocab_size}: raise pi05_vocab_size or use pi0.5's PaliGemma tokenizer."
+        )
+    return step

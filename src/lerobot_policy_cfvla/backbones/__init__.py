@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import math
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from typing import TYPE_CHECKING
 
 from .base import Backbone
@@ -10,7 +14,33 @@ from .base import Backbone
 if TYPE_CHECKING:
     from ..configuration_cfvla import CFVLAConfig
 
-__all__ = ["Backbone", "make_backbone"]
+__all__ = ["Backbone", "adopt_initialisation_checkpoint", "loading_checkpoint", "make_backbone"]
+
+# The LeRobot pi05 internals the pi05 backbone composes (checked when one is built, with the fix in the message).
+PI05_LEROBOT_API = (
+    ("lerobot.policies.pi05.modeling_pi05", "PaliGemmaWithExpertModel"),
+    ("lerobot.policies.pi05.modeling_pi05", "PI05Pytorch"),
+    ("lerobot.policies.pi05.modeling_pi05", "GemmaConfig"),
+    ("lerobot.policies.pi05.modeling_pi05", "PI05Policy"),
+    ("lerobot.policies.pi_gemma", "PaliGemmaForConditionalGenerationWithPiGemma"),
+    ("lerobot.policies.pi_gemma", "PiGemmaForCausalLM"),
+    ("lerobot.policies.common.vla_utils", "clone_past_key_values"),
+    ("lerobot.policies.common.vla_utils", "resize_with_pad_torch"),
+)
+
+# Set while a CF-VLA checkpoint is being loaded: its weights replace every initial weight, so a backbone
+# skips reading its initialisation checkpoint (pi05_weights), which may not even exist on this machine.
+_LOADING_CHECKPOINT: ContextVar[bool] = ContextVar("cfvla_loading_checkpoint", default=False)
+
+
+@contextmanager
+def loading_checkpoint() -> Iterator[None]:
+    """Backbones built inside this block skip their initialisation checkpoint (a checkpoint follows)."""
+    token = _LOADING_CHECKPOINT.set(True)
+    try:
+        yield
+    finally:
+        _LOADING_CHECKPOINT.reset(token)
 
 
 def make_backbone(config: CFVLAConfig, action_dim: int) -> Backbone:
@@ -20,4 +50,33 @@ def make_backbone(config: CFVLAConfig, action_dim: int) -> Backbone:
         from .lite import LiteBackbone
 
         return LiteBackbone(config, action_dim=action_dim, log_var_init=log_var_init)
+    if config.backbone == "pi05":
+        from .._compat import check_lerobot_api
+
+        check_lerobot_api(PI05_LEROBOT_API)
+        from .pi05 import Pi05Backbone
+
+        return Pi05Backbone(
+            config,
+            action_dim=action_dim,
+            log_var_init=log_var_init,
+            load_initial_weights=not _LOADING_CHECKPOINT.get(),
+        )
     raise ValueError(f"Unknown backbone {config.backbone!r}.")
+
+
+def adopt_initialisation_checkpoint(config: CFVLAConfig, path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a checkpoint of the policy the backbone is built on (pi0.5 for ``pi05``).
+
+    If it is, the config is turned into a fresh run initialised from it (``pi05_weights = path``,
+    ``pretrained_path = None``), which is what ``--policy.pretrained_path=<pi0.5 checkpoint>`` means.
+    """
+    if config.backbone != "pi05":
+        return False
+    from .pi05_checkpoint import checkpoint_type
+
+    if checkpoint_type(path) != "pi05":
+        return False
+    config.pi05_weights = str(path)
+    config.pretrained_path = None
+    return True

@@ -18,6 +18,15 @@ class Backbone(nn.Module, ABC):
 
     action_dim: int
 
+    @property
+    def chunk_dim(self) -> int:
+        """Width of the chunks the method works in: ``action_dim``, or wider for a backbone that pads actions.
+
+        pi05 integrates in ``max_action_dim`` dims as pi0.5 does (noise in the padded dims too); the policy pads
+        targets with zeros, keeps the padded dims out of every loss, and truncates sampled chunks.
+        """
+        return self.action_dim
+
     @abstractmethod
     def encode(self, batch: dict[str, Any]) -> Any:
         """Encode a normalised LeRobot batch into a context reused by every ``predict`` of the chunk."""

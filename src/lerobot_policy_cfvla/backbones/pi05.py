@@ -1,0 +1,276 @@
+"""``pi05``: CF-VLA on LeRobot's pi0.5 (PaliGemma prefix + Gemma action expert with AdaRMS time conditioning).
+
+encode(batch): images (SigLIP) + prompt tokens (state already written into the prompt by the processor) ->
+    one prefix pass of the VLM -> its KV cache and pad mask (the context).
+predict(context, x, t): one action-expert pass on a copy of that cache (as pi0.5's ``denoise_step``), then
+    pi0.5's ``action_out_proj`` (velocity) and the CF-only ``log_var_head`` on the same hidden states.
+
+Chunks live in ``max_action_dim`` (32) dims as in pi0.5 (``chunk_dim``): the policy draws noise in all of them,
+pads targets with zeros and keeps the padded dims out of the losses, so ``method=flow`` is pi0.5's training
+and sampling exactly. ``predict`` also accepts narrower ``x`` (zero-padded, outputs cut back to its width).
+
+Training shares the context as well: the cache is built with gradients, so the coarse and the fine (or proxy)
+expert passes both backpropagate through the cached keys/values into the VLM. With gradient checkpointing on,
+LeRobot's Gemma drops the cache in training, so the context then holds the prefix embeddings (images embedded
+once) and each ``predict`` runs pi0.5's joint prefix+suffix pass under checkpointing: one extra VLM pass per
+expert call, traded for checkpointed activation memory. Both give the same loss (tested).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from lerobot.policies.common.vla_utils import (
+    clone_past_key_values,
+    make_att_2d_masks,
+    pad_vector,
+    prepare_attention_masks_4d,
+    resize_with_pad_torch,
+)
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
+from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+from torch import Tensor, nn
+
+from ..configuration_cfvla import CFVLAConfig
+from ..methods.base import Prediction
+from .base import Backbone
+from .pi05_checkpoint import load_pi05_weights
+from .pi05_network import Pi05Sizes, SizedPI05
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class Pi05Context:
+    """The observation encoding shared by every expert pass of a chunk (or of a training batch)."""
+
+    prefix_pad_masks: Tensor  # (B, L) True for real prefix tokens
+    past_key_values: Any = None  # DynamicCache of the prefix pass (cached mode)
+    prefix_embs: Tensor | None = None  # (B, L, D) prefix embeddings (joint mode: gradient checkpointing)
+    prefix_att_masks: Tensor | None = None  # (B, L) pi0.5's autoregressive mask of the prefix (joint mode)
+
+
+def pi05_sizes(config: CFVLAConfig) -> Pi05Sizes:
+    """Read the network sizes from the ``pi05_*`` fields."""
+    return Pi05Sizes(
+        vlm_width=config.pi05_vlm_width,
+        vlm_depth=config.pi05_vlm_depth,
+        vlm_mlp_dim=config.pi05_vlm_mlp_dim,
+        expert_width=config.pi05_expert_width,
+        expert_mlp_dim=config.pi05_expert_mlp_dim,
+        head_dim=config.pi05_head_dim,
+        vision_width=config.pi05_vision_width,
+        vision_depth=config.pi05_vision_depth,
+        vision_heads=config.pi05_vision_heads,
+        vision_mlp_dim=config.pi05_vision_mlp_dim,
+        vision_patch_size=config.pi05_vision_patch_size,
+        vocab_size=config.pi05_vocab_size,
+        image_size=config.pi05_image_size,
+    )
+
+
+def pi05_config(config: CFVLAConfig) -> PI05Config:
+    """LeRobot's ``PI05Config`` for the pi0.5 modules, built from the cfvla fields it reads."""
+    return PI05Config(
+        device=config.device,
+        chunk_size=config.chunk_size,
+        n_action_steps=config.n_action_steps,
+        max_action_dim=config.max_action_dim,
+        max_state_dim=config.pi05_max_state_dim,
+        num_inference_steps=config.num_inference_steps,
+        time_sampling_beta_alpha=config.flow_time_beta_alpha,
+        time_sampling_beta_beta=config.flow_time_beta_beta,
+        min_period=config.pi05_min_period,
+        max_period=config.pi05_max_period,
+        image_resolution=(config.pi05_image_size, config.pi05_image_size),
+        empty_cameras=config.pi05_empty_cameras,
+        tokenizer_max_length=config.pi05_tokenizer_max_length,
+        dtype=config.pi05_dtype,
+        gradient_checkpointing=config.pi05_gradient_checkpointing,
+        freeze_vision_encoder=config.pi05_freeze_vision_encoder,
+        train_expert_only=config.pi05_train_expert_only,
+        input_features=dict(config.input_features or {}),
+        output_features=dict(config.output_features or {}),
+    )
+
+
+def preprocess_images(
+    batch: dict[str, Tensor], image_keys: list[str], size: int
+) -> tuple[list[Tensor], list[Tensor]]:
+    """pi0.5's image inputs: (B, 3, S, S) in [-1, 1] per camera and a (B,) mask (False for absent cameras).
+
+    Images in [0, 1] are resized with padding to ``size`` (LeRobot's ``resize_with_pad_torch``, aspect kept).
+    Cameras missing from the batch (e.g. ``pi05_empty_cameras``) become all -1 images with a False mask.
+    """
+    present = [key for key in image_keys if key in batch]
+    if not present:
+        raise KeyError(
+            f"The batch has none of the cameras {image_keys}. Run the policy's preprocessor on raw observations "
+            f"first; got keys {sorted(batch)}."
+        )
+    images, masks = [], []
+    for key in present:
+        image = batch[key].to(torch.float32)  # (B, 3, H, W) in [0, 1]
+        if image.shape[-2:] != (size, size):
+            image = resize_with_pad_torch(image, size, size)
+        images.append(image * 2.0 - 1.0)
+        masks.append(torch.ones(image.shape[0], dtype=torch.bool, device=image.device))
+    for _ in range(len(image_keys) - len(present)):
+        images.append(torch.full_like(images[0], -1.0))
+        masks.append(torch.zeros_like(masks[0]))
+    return images, masks
+
+
+class Pi05Backbone(Backbone):
+    """LeRobot's pi0.5 network behind the encode / predict seam, plus the CF log-variance head."""
+
+    def __init__(
+        self,
+        config: CFVLAConfig,
+        action_dim: int,
+        log_var_init: float | None,
+        load_initial_weights: bool = True,
+    ) -> None:
+        super().__init__()
+        if action_dim > config.max_action_dim:
+            raise ValueError(f"action_dim {action_dim} exceeds max_action_dim {config.max_action_dim}.")
+        self.action_dim = action_dim
+        self.padded_dim = config.max_action_dim
+        self.chunk_size = config.chunk_size
+        self.image_size = config.pi05_image_size
+        self.image_keys = list(config.image_features)  # pi0.5's camera order: the order of input_features
+        self.pi05 = SizedPI05(pi05_config(config), pi05_sizes(config))
+        if config.pi05_gradient_checkpointing:
+            self.pi05.gradient_checkpointing_enable()
+
+        fresh: dict[str, str] = {}
+        self.log_var_head: nn.Linear | None = None
+        if log_var_init is not None:
+            # CF-only: log-variance from the expert's hidden states; starts at log sigma_noise^2 everywhere.
+            self.log_var_head = nn.Linear(config.pi05_expert_width, self.padded_dim)
+            nn.init.zeros_(self.log_var_head.weight)
+            nn.init.constant_(self.log_var_head.bias, log_var_init)
+            fresh = {
+                "log_var_head.weight": "zeros",
+                "log_var_head.bias": f"log sigma_noise^2 = {log_var_init:.4f}",
+            }
+        if config.pi05_weights and load_initial_weights:
+            load_pi05_weights(self.pi05, config.pi05_weights, fresh)
+
+        self._compiled_expert_pass = None
+        if config.pi05_compile_sampler:
+            # Sampling only (no-grad): static shapes, one graph per (batch, chunk) shape; "reduce-overhead"
+            # replays it as a CUDA graph. Training keeps the eager pass.
+            self._compiled_expert_pass = torch.compile(
+                self._cached_expert_pass, mode=config.pi05_compile_mode, dynamic=False
+            )
+
+    # --- encode -----------------------------------------------------------------------------------
+    @property
+    def joint_passes(self) -> bool:
+        """Whether expert passes re-run the prefix (training with gradient checkpointing) instead of a cache."""
+        return self.pi05.gradient_checkpointing_enabled and self.training
+
+    def encode(self, batch: dict[str, Any]) -> Pi05Context:
+        """Embed cameras + prompt once; in cached mode also run the VLM prefix pass and keep its KV cache."""
+        for key in (OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK):
+            if key not in batch:
+                raise KeyError(
+                    f"The batch has no '{key}'. Run the policy's preprocessor (make_pre_post_processors) on raw "
+                    f"observations before calling the policy; got keys {sorted(batch)}."
+                )
+        images, image_masks = preprocess_images(batch, self.image_keys, self.image_size)
+        tokens, token_masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        embs, pad_masks, att_masks = self.pi05.embed_prefix(images, image_masks, tokens, token_masks)
+        if self.joint_passes:
+            if self.pi05.uses_bfloat16:
+                embs = embs.to(torch.bfloat16)
+            return Pi05Context(prefix_pad_masks=pad_masks, prefix_embs=embs, prefix_att_masks=att_masks)
+        att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
+        _, past_key_values = self.pi05.paligemma_with_expert.forward(
+            attention_mask=att_4d,
+            position_ids=torch.cumsum(pad_masks, dim=1) - 1,
+            past_key_values=None,
+            inputs_embeds=[embs, None],
+            use_cache=True,
+        )
+        return Pi05Context(prefix_pad_masks=pad_masks, past_key_values=past_key_values)
+
+    # --- predict ----------------------------------------------------------------------------------
+    def _cached_expert_pass(
+        self, prefix_pad_masks: Tensor, past_key_values: Any, x: Tensor, t: Tensor
+    ) -> Tensor:
+        """pi0.5's denoise step up to the expert's hidden states: (B, H, expert_width) float32.
+
+        The suffix attends to the prefix through a copy of the cache, so the context is never modified.
+        """
+        suffix_embs, suffix_pad, suffix_att, adarms_cond = self.pi05.embed_suffix(x, t)
+        batch_size, suffix_len = suffix_pad.shape
+        prefix_2d = prefix_pad_masks[:, None, :].expand(batch_size, suffix_len, prefix_pad_masks.shape[1])
+        att_2d = torch.cat([prefix_2d, make_att_2d_masks(suffix_pad, suffix_att)], dim=2)
+        position_ids = prefix_pad_masks.sum(dim=-1)[:, None] + torch.cumsum(suffix_pad, dim=1) - 1
+        (_, suffix_out), _ = self.pi05.paligemma_with_expert.forward(
+            attention_mask=prepare_attention_masks_4d(att_2d),
+            position_ids=position_ids,
+            past_key_values=clone_past_key_values(past_key_values),
+            inputs_embeds=[None, suffix_embs],
+            use_cache=False,
+            adarms_cond=[None, adarms_cond],
+        )
+        return suffix_out[:, -self.chunk_size :].to(torch.float32)
+
+    def _joint_expert_pass(self, context: Pi05Context, x: Tensor, t: Tensor) -> Tensor:
+        """pi0.5's training forward (prefix + suffix in one checkpointed pass) up to the expert's hidden states."""
+        suffix_embs, suffix_pad, suffix_att, adarms_cond = self.pi05.embed_suffix(x, t)
+        if self.pi05.uses_bfloat16:
+            suffix_embs = suffix_embs.to(torch.bfloat16)
+        pad_masks = torch.cat([context.prefix_pad_masks, suffix_pad], dim=1)
+        att_masks = torch.cat([context.prefix_att_masks, suffix_att], dim=1)
+        att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
+        position_ids = torch.cumsum(pad_masks, dim=1) - 1
+
+        def joint(
+            prefix_embs: Tensor, suffix_embs: Tensor, att_4d: Tensor, position_ids: Tensor, cond: Tensor
+        ):
+            (_, suffix_out), _ = self.pi05.paligemma_with_expert.forward(
+                attention_mask=att_4d,
+                position_ids=position_ids,
+                past_key_values=None,
+                inputs_embeds=[prefix_embs, suffix_embs],
+                use_cache=False,
+                adarms_cond=[None, cond],
+            )
+            return suffix_out
+
+        suffix_out = self.pi05._apply_checkpoint(
+            joint, context.prefix_embs, suffix_embs, att_4d, position_ids, adarms_cond
+        )
+        return suffix_out[:, -self.chunk_size :].to(torch.float32)
+
+    @property
+    def chunk_dim(self) -> int:
+        """pi0.5 integrates in ``max_action_dim`` dims (noise in the padded ones too)."""
+        return self.padded_dim
+
+    def predict(self, context: Pi05Context, x: Tensor, t: Tensor) -> Prediction:
+        """Velocity and log-variance at (context, x (B, H, W), t (B,)), from one action-expert pass.
+
+        ``x`` narrower than ``max_action_dim`` is zero-padded, and the outputs are cut back to its width W.
+        """
+        width = x.shape[-1]
+        x = pad_vector(x, self.padded_dim)  # (B, H, max_action_dim)
+        if context.past_key_values is None:
+            hidden = self._joint_expert_pass(context, x, t)
+        else:
+            expert_pass = self._cached_expert_pass
+            if self._compiled_expert_pass is not None and not torch.is_grad_enabled():
+                expert_pass = self._compiled_expert_pass
+            hidden = expert_pass(context.prefix_pad_masks, context.past_key_values, x, t)
+        velocity = self.pi05.action_out_proj(hidden)[..., :width]
+        log_var = None
+        if self.log_var_head is not None:
+            log_var = self.log_var_head(hidden)[..., :width]
+        return Prediction(velocity=velocity, log_var=log_var)

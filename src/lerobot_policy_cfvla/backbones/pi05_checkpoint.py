@@ -1,0 +1,102 @@
+"""Reading pi0.5 checkpoints (LeRobot's pi05 format) for the ``pi05`` backbone: JSON and safetensors only.
+
+A pi0.5 checkpoint is a directory or hub repo with ``config.json`` (``"type": "pi05"``) and ``model.safetensors``
+whose keys are ``model.<PI05Pytorch parameter>``. Loading is strict: a missing or unreadable file, a missing or
+unexpected key, or a shape mismatch is an error, never a silent random initialisation.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from types import SimpleNamespace
+
+from safetensors import SafetensorError
+from safetensors.torch import load_file
+from torch import Tensor, nn
+
+logger = logging.getLogger(__name__)
+
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+def _fetch(source: str | os.PathLike, filename: str) -> Path:
+    """``filename`` from a local checkpoint directory or a hub repo id (downloaded through the hub cache)."""
+    path = Path(source)
+    if path.is_dir():
+        file = path / filename
+        if not file.is_file():
+            raise FileNotFoundError(f"No {filename} in the pi0.5 checkpoint directory {path}.")
+        return file
+    if path.suffix == ".safetensors" and filename == WEIGHTS_FILE:
+        if not path.is_file():
+            raise FileNotFoundError(f"pi0.5 weights file {path} does not exist.")
+        return path
+    from huggingface_hub import hf_hub_download
+
+    try:
+        return Path(hf_hub_download(repo_id=str(source), filename=filename))
+    except Exception as e:  # offline, unknown repo, gated repo, invalid id: all end the same way
+        raise FileNotFoundError(
+            f"Could not get {filename} of the pi0.5 checkpoint {str(source)!r}: it is not a local directory and "
+            f"the hub download failed ({type(e).__name__}: {e})."
+        ) from e
+
+
+def checkpoint_type(source: str | os.PathLike) -> str | None:
+    """Return the policy ``type`` in a checkpoint's config.json, or None when it has no readable config."""
+    try:
+        config = json.loads(_fetch(source, CONFIG_FILE).read_text())
+    except (FileNotFoundError, OSError, json.JSONDecodeError):
+        return None
+    return config.get("type") if isinstance(config, dict) else None
+
+
+def read_pi05_state_dict(source: str | os.PathLike, pi05: nn.Module) -> dict[str, Tensor]:
+    """Read the tensors of a pi0.5 checkpoint's model.safetensors, keyed like ``PI05Pytorch.state_dict()``.
+
+    LeRobot's own key fixes for older pi0.5 exports (openpi names, the lm_head / embedding tie) run first, on
+    the keys as stored; they only read ``self.model.paligemma_with_expert``, so a stand-in holding ``pi05`` (a
+    ``SizedPI05``) is enough. Then LeRobot's ``model.`` prefix is dropped.
+    """
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+    file = _fetch(source, WEIGHTS_FILE)
+    try:
+        state = load_file(str(file))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise RuntimeError(f"Could not read the pi0.5 weights {file}: {e}") from e
+    state = PI05Policy._fix_pytorch_state_dict_keys(SimpleNamespace(model=pi05), state, None)
+    return {key.removeprefix("model."): value for key, value in state.items()}
+
+
+def load_pi05_weights(pi05: nn.Module, source: str | os.PathLike, fresh: dict[str, str]) -> None:
+    """Load every tensor of the pi0.5 checkpoint ``source`` into ``pi05`` (a ``SizedPI05``), strictly.
+
+    ``fresh`` names the CF-only parameters that the checkpoint cannot provide and how they were initialised;
+    they are logged so that a run's log says which weights did not come from pi0.5.
+    """
+    state = read_pi05_state_dict(source, pi05)
+    expected = pi05.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    mismatched = [
+        f"{key}: checkpoint {tuple(state[key].shape)} vs model {tuple(expected[key].shape)}"
+        for key in sorted(set(state) & set(expected))
+        if state[key].shape != expected[key].shape
+    ]
+    if missing or unexpected or mismatched:
+        raise RuntimeError(
+            f"The pi0.5 checkpoint {source} does not fit this pi05 backbone: {len(missing)} missing keys "
+            f"{missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}, {len(mismatched)} shape "
+            f"mismatches {mismatched[:3]}. Set the pi05_* size fields (and max_action_dim) to the checkpoint's."
+        )
+    pi05.load_state_dict(state, strict=True)
+    logger.info(
+        f"pi05 backbone initialised from the pi0.5 checkpoint {source}: all {len(state)} tensors loaded. "
+        f"CF-only parameters initialised here (not in pi0.5): "
+        + (", ".join(f"{name} ({how})" for name, how in fresh.items()) or "none")
+    )

@@ -1,0 +1,135 @@
+"""lerobot-train / lerobot-eval with backbone=pi05 (tiny sizes) started from a pi0.5 checkpoint, offline.
+
+The pi0.5 checkpoint is written by LeRobot's own PI05Policy, the PaliGemma-style tokenizer is trained here, the
+dataset is a LeRobotDataset written here; lerobot-eval runs one PushT episode.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+from helpers import (
+    TASK,
+    save_tiny_lerobot_pi05,
+    tiny_pi05_fields,
+    write_tiny_dataset,
+    write_tiny_paligemma_tokenizer,
+)
+from safetensors.torch import load_file
+from test_end_to_end import _run, _trained_steps
+
+pytestmark = pytest.mark.slow
+
+BIN = Path(sys.executable).parent
+
+
+def tiny_pi05_args(tokenizer_dir: Path) -> list[str]:
+    sizes = [f"--policy.{name}={value}" for name, value in tiny_pi05_fields().items()]
+    return [
+        "--policy.type=cfvla",
+        "--policy.backbone=pi05",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.chunk_size=8",
+        "--policy.n_action_steps=8",
+        *sizes,
+        f"--policy.pi05_tokenizer_name_or_path={tokenizer_dir}",
+        "--policy.pi05_tokenizer_max_length=48",
+        "--policy.phase1_steps=3",
+        f"--policy.task_when_missing={TASK}",
+    ]
+
+
+@pytest.fixture(scope="module")
+def pi05_run(tmp_path_factory):
+    work = tmp_path_factory.mktemp("e2e_pi05")
+    write_tiny_dataset(work / "dataset", episodes=3, frames=24)
+    tokenizer = write_tiny_paligemma_tokenizer(work / "tokenizer")
+    pi05 = save_tiny_lerobot_pi05(work / "pi05_checkpoint")
+    out_dir = work / "train"
+    first = _run(
+        [
+            str(BIN / "lerobot-train"),
+            *tiny_pi05_args(tokenizer),
+            f"--policy.pretrained_path={pi05}",
+            "--dataset.repo_id=local/cfvla_tiny",
+            f"--dataset.root={work / 'dataset'}",
+            f"--output_dir={out_dir}",
+            "--steps=2",
+            "--save_freq=2",
+            "--log_freq=1",
+            "--batch_size=2",
+            "--num_workers=0",
+            "--seed=0",
+        ],
+        work,
+    )
+    pi05_state = load_file(str(pi05 / "model.safetensors"))
+    shutil.rmtree(pi05)  # resume and eval must not need the pi0.5 checkpoint any more
+    config_path = out_dir / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
+    resumed = _run(
+        [
+            str(BIN / "lerobot-train"),
+            "--resume=true",
+            f"--config_path={config_path}",
+            "--steps=4",
+            "--save_freq=2",
+            "--log_freq=1",
+        ],
+        work,
+    )
+    return work, out_dir, first, resumed, pi05_state, pi05
+
+
+def test_train_from_a_pi05_checkpoint_checkpoints_and_resumes_across_the_phase_switch(pi05_run):
+    _, out_dir, first, resumed, pi05_state, pi05 = pi05_run
+    assert "is a pi0.5 checkpoint: initialising a fresh CF-VLA policy" in first
+    assert "CF-only parameters initialised here (not in pi0.5): log_var_head.weight (zeros)" in first
+    for step, counter in (("000002", 2), ("000004", 4)):
+        pretrained = out_dir / "checkpoints" / step / "pretrained_model"
+        assert _trained_steps(pretrained) == counter
+        config = json.loads((pretrained / "config.json").read_text())
+        assert (config["type"], config["backbone"], config["pi05_weights"]) == ("cfvla", "pi05", str(pi05))
+        assert config["normalization_mapping"]["ACTION"] == "QUANTILES"
+        steps = [
+            s["registry_name"]
+            for s in json.loads((pretrained / "policy_preprocessor.json").read_text())["steps"]
+        ]
+        assert "pi05_prepare_state_tokenizer_processor_step" in steps and "tokenizer_processor" in steps
+    # Phase I for steps 0..2, Phase II from step 3 (phase1_steps=3), split across the resume.
+    assert "loss_endpoint" in first and "loss_fine" not in first
+    assert "loss_fine" in resumed and "loss_kl" in resumed
+    assert re.search(r"Phase I warm-up done after 3 steps", resumed)
+    # the first checkpoint started from pi0.5: parameters the 2 optimizer steps cannot have moved far
+    saved = load_file(str(out_dir / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors"))
+    key = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"
+    drift = (saved[key.replace("model.", "model.backbone.pi05.", 1)] - pi05_state[key]).abs().max()
+    assert drift < 1e-2  # lr 3e-4 x 2 steps; a random init would differ by ~1
+
+
+def test_pi05_checkpoint_runs_in_lerobot_eval_on_pusht(pi05_run):
+    work, out_dir, *_ = pi05_run
+    pretrained = out_dir / "checkpoints" / "000004" / "pretrained_model"
+    eval_dir = work / "eval"
+    _run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={pretrained}",
+            "--policy.device=cpu",
+            "--env.type=pusht",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={eval_dir}",
+            "--seed=0",
+        ],
+        work,
+    )
+    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+    assert overall["n_episodes"] == 1 and overall["pc_success"] in (0.0, 100.0)
+    assert all(Path(p).is_file() for p in overall["video_paths"])

@@ -1,0 +1,183 @@
+"""backbone=pi05: its config fields, feature checks, and pi0.5's processor pipeline (offline tokenizer)."""
+
+from __future__ import annotations
+
+import draccus
+import pytest
+import torch
+from helpers import (
+    CHUNK,
+    STATE_DIM,
+    TASK,
+    pi05_batch,
+    raw_batch,
+    tiny_features,
+    tiny_pi05_config,
+    tiny_pi05_stats,
+    tiny_stats,
+    write_tiny_paligemma_tokenizer,
+)
+from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+from lerobot.policies.factory import make_pre_post_processors
+
+from lerobot_policy_cfvla import CFVLAConfig, CFVLAPolicy, make_cfvla_pre_post_processors
+from lerobot_policy_cfvla.backbones.pi05 import pi05_sizes
+from lerobot_policy_cfvla.backbones.pi05_network import FULL_SIZES
+
+
+@pytest.fixture(scope="module")
+def tokenizer_dir(tmp_path_factory):
+    return write_tiny_paligemma_tokenizer(tmp_path_factory.mktemp("tokenizer"))
+
+
+# --- config ----------------------------------------------------------------------------------------------
+
+
+def test_pi05_defaults_to_pi05_quantile_normalisation_and_an_explicit_mapping_wins():
+    assert CFVLAConfig(device="cpu").normalization_mapping["STATE"] is NormalizationMode.MEAN_STD
+    pi05 = CFVLAConfig(device="cpu", backbone="pi05")
+    assert pi05.normalization_mapping == {
+        "VISUAL": NormalizationMode.IDENTITY,
+        "STATE": NormalizationMode.QUANTILES,
+        "ACTION": NormalizationMode.QUANTILES,
+    }
+    assert pi05_sizes(pi05) == FULL_SIZES  # the defaults are pi0.5's sizes
+    mapping = '{"VISUAL": "IDENTITY", "STATE": "MEAN_STD", "ACTION": "MIN_MAX"}'
+    parsed = draccus.parse(
+        CFVLAConfig, args=["--backbone=pi05", "--device=cpu", f"--normalization_mapping={mapping}"]
+    )
+    assert parsed.normalization_mapping["ACTION"] is NormalizationMode.MIN_MAX
+    explicit = CFVLAConfig(
+        device="cpu", backbone="pi05", normalization_mapping={"ACTION": NormalizationMode.MEAN_STD}
+    )
+    assert explicit.normalization_mapping == {"ACTION": NormalizationMode.MEAN_STD}
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"pi05_dtype": "float16"}, "Unknown pi05_dtype"),
+        ({"pi05_compile_mode": "fast"}, "Unknown pi05_compile_mode"),
+        ({"pi05_image_size": 30, "pi05_vision_patch_size": 8}, "multiple of pi05_vision_patch_size"),
+        ({"pi05_vision_width": 30, "pi05_vision_heads": 4}, "divisible by pi05_vision_heads"),
+        ({"pi05_expert_width": 33}, "pi05_expert_width must be even"),
+        ({"pi05_vlm_depth": 0}, "pi05_vlm_depth must be >= 1"),
+        ({"pi05_empty_cameras": -1}, "pi05_empty_cameras"),
+        ({"pi05_min_period": 5.0}, "pi05_min_period"),
+        ({"pi05_weights": " "}, "pi05_weights"),
+    ],
+)
+def test_bad_pi05_settings_raise_clear_errors(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        CFVLAConfig(device="cpu", backbone="pi05", **overrides)
+
+
+def test_pi05_needs_state_and_a_camera_and_adds_empty_cameras():
+    inputs, _ = tiny_features()
+    no_state = {k: v for k, v in inputs.items() if k != "observation.state"}
+    with pytest.raises(ValueError, match="writes the discretised state into the prompt"):
+        tiny_pi05_config(input_features=no_state).validate_features()
+    no_camera = {"observation.state": inputs["observation.state"]}
+    with pytest.raises(ValueError, match="at least one camera"):
+        tiny_pi05_config(input_features=no_camera).validate_features()
+    gray = {**inputs, "observation.image": PolicyFeature(FeatureType.VISUAL, (1, 32, 32))}
+    with pytest.raises(ValueError, match="RGB"):
+        tiny_pi05_config(input_features=gray).validate_features()
+
+    torch.manual_seed(0)
+    policy = CFVLAPolicy(tiny_pi05_config(pi05_empty_cameras=1)).eval()
+    assert "observation.images.empty_camera_0" in policy.config.image_features
+    context = policy.model.backbone.encode(pi05_batch(with_actions=False))
+    tokens_per_camera = (32 // 8) ** 2
+    mask = context.prefix_pad_masks
+    assert mask[:, :tokens_per_camera].all() and not mask[:, tokens_per_camera : 2 * tokens_per_camera].any()
+    assert policy.predict_action_chunk(pi05_batch(with_actions=False)).shape == (3, CHUNK, 2)
+
+
+# --- processor -------------------------------------------------------------------------------------------
+
+
+def pi05_processors(tokenizer_dir, **overrides):
+    config = tiny_pi05_config(pi05_tokenizer_name_or_path=str(tokenizer_dir), **overrides)
+    return config, *make_cfvla_pre_post_processors(config, tiny_pi05_stats())
+
+
+def test_pi05_pipeline_is_pi05s(tokenizer_dir):
+    _, pre, post = pi05_processors(tokenizer_dir)
+    assert [type(step).__name__ for step in pre.steps] == [
+        "RenameObservationsProcessorStep",
+        "AddBatchDimensionProcessorStep",
+        "NormalizerProcessorStep",
+        "FillMissingTaskStep",
+        "Pi05PrepareStateTokenizerProcessorStep",
+        "TokenizerProcessorStep",
+        "DeviceProcessorStep",
+    ]
+    assert [type(step).__name__ for step in post.steps] == [
+        "UnnormalizerProcessorStep",
+        "DeviceProcessorStep",
+    ]
+
+
+def test_pi05_preprocessing_writes_the_state_into_the_tokenized_prompt(tokenizer_dir):
+    from transformers import AutoTokenizer
+
+    config, pre, _ = pi05_processors(tokenizer_dir)
+    batch = raw_batch(batch_size=2)
+    batch["observation.state"] = torch.tensor([[-1.0, 0.0], [0.5, 1.0]])  # stats: q01 = -1, q99 = 1
+    out = pre(batch)
+    tokens, mask = out["observation.language.tokens"], out["observation.language.attention_mask"]
+    assert tokens.shape == (2, config.pi05_tokenizer_max_length) and mask.dtype == torch.bool
+    assert mask[:, 0].all() and not mask[:, -1].any()  # right padding
+    text = AutoTokenizer.from_pretrained(tokenizer_dir).decode(tokens[0][mask[0]], skip_special_tokens=True)
+    assert text.startswith("Task: Push the T-shaped block")
+    torch.testing.assert_close(out["observation.state"], batch["observation.state"])  # [-1, 1] already
+    policy = CFVLAPolicy(config).eval()
+    assert policy.predict_action_chunk(out).shape == (2, CHUNK, 2)
+
+
+def test_pi05_prompt_discretises_the_normalised_state(tokenizer_dir):
+    _, pre, _ = pi05_processors(tokenizer_dir)
+    step = pre.steps[4]
+    batch = raw_batch(batch_size=1)
+    batch["observation.state"] = torch.tensor([[-1.0, 1.0]])
+    transition = pre.to_transition(batch)
+    for earlier in pre.steps[:4]:
+        transition = earlier(transition)
+    prompt = step(transition)["complementary_data"]["task"][0]
+    assert prompt == f"Task: {TASK}, State: 0 255;\nAction: "
+
+
+def test_empty_tasks_are_filled_or_rejected(tokenizer_dir):
+    _, pre, _ = pi05_processors(tokenizer_dir, task_when_missing=TASK)
+    batch = raw_batch(batch_size=1)
+    batch["task"] = [""]
+    assert pre(batch)["observation.language.attention_mask"].sum() > 5
+    _, strict, _ = pi05_processors(tokenizer_dir)
+    with pytest.raises(ValueError, match="empty task string"):
+        strict(batch)
+
+
+def test_missing_quantile_stats_are_a_clear_error(tokenizer_dir):
+    config = tiny_pi05_config(pi05_tokenizer_name_or_path=str(tokenizer_dir))
+    with pytest.raises(ValueError, match=r"lack \['q01', 'q99'\], which QUANTILES normalisation needs"):
+        make_cfvla_pre_post_processors(config, tiny_stats())
+
+
+def test_tokenizer_problems_are_clear_errors(tokenizer_dir, tmp_path):
+    with pytest.raises(OSError, match="pi05_tokenizer_name_or_path"):
+        pi05_processors(tmp_path / "no-tokenizer")
+    with pytest.raises(ValueError, match="raise pi05_vocab_size"):
+        pi05_processors(tokenizer_dir, pi05_vocab_size=100)
+
+
+def test_saved_pi05_pipeline_reloads(tokenizer_dir, tmp_path):
+    config, pre, post = pi05_processors(tokenizer_dir, task_when_missing=TASK)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    pre2, _ = make_pre_post_processors(config, pretrained_path=str(tmp_path))
+    batch = raw_batch(batch_size=2)
+    batch["task"] = ["", TASK]
+    a, b = pre(batch), pre2(batch)
+    assert torch.equal(a["observation.language.tokens"], b["observation.language.tokens"])
+    assert a["observation.state"].shape == (2, STATE_DIM)
