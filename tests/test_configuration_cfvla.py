@@ -88,3 +88,13 @@ def test_presets_and_delta_indices():
     assert config.observation_delta_indices is None and config.reward_delta_indices is None
     assert config.get_optimizer_preset().lr == 1e-3
     assert config.get_scheduler_preset().peak_lr == 1e-3
+
+
+def test_optimizer_defaults_follow_the_backbone_and_explicit_values_win():
+    lite = CFVLAConfig(device="cpu", backbone="lite")
+    pi05 = CFVLAConfig(device="cpu", backbone="pi05")
+    assert (lite.optimizer_lr, pi05.optimizer_lr) == (3e-4, 5e-5)
+    assert pi05.get_scheduler_preset().num_decay_steps == 60_000
+    assert CFVLAConfig(device="cpu", backbone="pi05", optimizer_lr=1e-5).optimizer_lr == 1e-5
+    with pytest.raises(ValueError, match="optimizer_lr"):
+        CFVLAConfig(device="cpu", optimizer_lr=0.0)

@@ -55,6 +55,26 @@ PI05_NORMALIZATION = {
 }
 
 
+# Per-backbone optimiser defaults. lite trains from scratch; pi05 fine-tunes pi0.5 with the paper's lr 5e-5
+# (60k steps; LeRobot shortens the schedule when --steps is smaller) and pi0.5's weight decay and warm-up.
+OPTIMIZER_DEFAULTS = {
+    "lite": {
+        "optimizer_lr": 3e-4,
+        "optimizer_weight_decay": 1e-4,
+        "scheduler_warmup_steps": 500,
+        "scheduler_decay_steps": 30_000,
+        "scheduler_decay_lr": 3e-5,
+    },
+    "pi05": {
+        "optimizer_lr": 5e-5,
+        "optimizer_weight_decay": 1e-2,
+        "scheduler_warmup_steps": 1_000,
+        "scheduler_decay_steps": 60_000,
+        "scheduler_decay_lr": 5e-6,
+    },
+}
+
+
 def _choice(name: str, value: object, choices: tuple) -> None:
     if value not in choices:
         raise ValueError(f"Unknown {name} {value!r}. Choose one of {list(choices)}: --policy.{name}=<value>.")
@@ -154,20 +174,24 @@ class CFVLAConfig(PreTrainedConfig):
     # --- end pi05 backbone ------------------------------------------------------------------------
 
     # --- Optimisation -----------------------------------------------------------------------------
-    optimizer_lr: float = 3e-4
+    # Fields left at null take the backbone's default (OPTIMIZER_DEFAULTS); values set explicitly win.
+    optimizer_lr: float | None = None
     optimizer_betas: tuple[float, float] = (0.9, 0.95)
     optimizer_eps: float = 1e-8
-    optimizer_weight_decay: float = 1e-4
+    optimizer_weight_decay: float | None = None
     optimizer_grad_clip_norm: float = 1.0
-    scheduler_warmup_steps: int = 500
-    scheduler_decay_steps: int = 30_000
-    scheduler_decay_lr: float = 3e-5
+    scheduler_warmup_steps: int | None = None
+    scheduler_decay_steps: int | None = None
+    scheduler_decay_lr: float | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _choice("backbone", self.backbone, BACKBONES)
         if self.backbone == "pi05" and isinstance(self.normalization_mapping, DefaultNormalization):
             self.normalization_mapping = dict(PI05_NORMALIZATION)
+        for name, value in OPTIMIZER_DEFAULTS[self.backbone].items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
         _choice("method", self.method, METHODS)
         _choice("recipe", self.recipe, RECIPES)
         recipe = RELEASE_RECIPE if self.recipe == "release" else PAPER_RECIPE
@@ -243,6 +267,11 @@ class CFVLAConfig(PreTrainedConfig):
         for name in ("lite_encoder_layers", "lite_expert_layers", "lite_image_size", "lite_max_task_tokens"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        if not self.optimizer_lr > 0 or not self.scheduler_decay_lr >= 0:
+            raise ValueError(
+                f"optimizer_lr must be > 0 and scheduler_decay_lr >= 0, got {self.optimizer_lr}, "
+                f"{self.scheduler_decay_lr}."
+            )
         if self.task_when_missing is not None and not self.task_when_missing.strip():
             raise ValueError("task_when_missing must be a non-empty instruction or null.")
         self._validate_pi05()
