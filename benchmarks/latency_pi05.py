@@ -17,6 +17,7 @@ import json
 import platform
 import statistics
 import subprocess
+import sys
 import time
 from dataclasses import replace
 from functools import partial
@@ -152,6 +153,7 @@ def environment(args: argparse.Namespace) -> dict[str, str | int]:
     import lerobot
 
     return {
+        "command": " ".join(["python", *sys.argv]),
         "git_commit": commit + ("+dirty" if dirty else ""),
         "torch": torch.__version__,
         "lerobot": lerobot.__version__,

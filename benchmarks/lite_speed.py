@@ -38,6 +38,7 @@ def build(row: dict, args: argparse.Namespace):
         "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
     }
     config = CFVLAConfig(
+        backbone="lite",
         device="cpu",
         input_features=features_in,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},

@@ -36,6 +36,7 @@ def main(argv: list[str] | None = None) -> None:
 
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.root)
     config = CFVLAConfig(
+        backbone="lite",
         device="cpu",
         chunk_size=args.chunk_size,
         n_action_steps=args.chunk_size // 2,

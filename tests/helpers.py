@@ -37,6 +37,7 @@ def tiny_config(**overrides) -> CFVLAConfig:
         "input_features": inputs,
         "output_features": outputs,
         "device": "cpu",
+        "backbone": "lite",
         "chunk_size": CHUNK,
         "n_action_steps": CHUNK,
         "lite_dim": 32,

@@ -10,7 +10,7 @@ def test_registered_as_cfvla_with_paper_defaults():
     assert PreTrainedConfig.get_choice_class("cfvla") is CFVLAConfig
     config = CFVLAConfig(device="cpu")
     assert config.type == "cfvla"
-    assert (config.method, config.num_inference_steps, config.backbone) == ("cf", 10, "lite")
+    assert (config.method, config.num_inference_steps, config.backbone) == ("cf", 10, "pi05")
     assert (config.coarse_input, config.coarse_inference, config.fine_step_size) == (
         "gaussian",
         "sample",
@@ -97,4 +97,4 @@ def test_optimizer_defaults_follow_the_backbone_and_explicit_values_win():
     assert pi05.get_scheduler_preset().num_decay_steps == 60_000
     assert CFVLAConfig(device="cpu", backbone="pi05", optimizer_lr=1e-5).optimizer_lr == 1e-5
     with pytest.raises(ValueError, match="optimizer_lr"):
-        CFVLAConfig(device="cpu", optimizer_lr=0.0)
+        CFVLAConfig(device="cpu", backbone="lite", optimizer_lr=0.0)

@@ -19,6 +19,7 @@ pytestmark = pytest.mark.slow
 BIN = Path(sys.executable).parent
 TINY = [
     "--policy.type=cfvla",
+    "--policy.backbone=lite",
     "--policy.device=cpu",
     "--policy.push_to_hub=false",
     "--policy.chunk_size=8",

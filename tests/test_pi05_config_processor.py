@@ -34,7 +34,10 @@ def tokenizer_dir(tmp_path_factory):
 
 
 def test_pi05_defaults_to_pi05_quantile_normalisation_and_an_explicit_mapping_wins():
-    assert CFVLAConfig(device="cpu").normalization_mapping["STATE"] is NormalizationMode.MEAN_STD
+    assert (
+        CFVLAConfig(device="cpu", backbone="lite").normalization_mapping["STATE"]
+        is NormalizationMode.MEAN_STD
+    )
     pi05 = CFVLAConfig(device="cpu", backbone="pi05")
     assert pi05.normalization_mapping == {
         "VISUAL": NormalizationMode.IDENTITY,

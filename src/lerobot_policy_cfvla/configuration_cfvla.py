@@ -95,7 +95,7 @@ class CFVLAConfig(PreTrainedConfig):
     task_when_missing: str | None = None
 
     # --- Network ----------------------------------------------------------------------------------
-    backbone: str = "lite"
+    backbone: str = "pi05"  # the paper's setup; "lite" for CPU-scale training from scratch
 
     # --- Method -----------------------------------------------------------------------------------
     method: str = "cf"

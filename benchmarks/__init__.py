@@ -1,0 +1,1 @@
+"""Benchmarks of the CF-VLA plugin (not part of the installed package; see benchmarks/README.md)."""

@@ -1,0 +1,1 @@
+"""Code shared by the benchmark tiers: interval statistics, result caching, aggregation, run metadata."""

@@ -1,0 +1,1 @@
+"""Synthetic tier: a conditional action distribution with known modes, trained with the real policy code."""
