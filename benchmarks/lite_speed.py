@@ -147,19 +147,24 @@ def main() -> None:
         "lite_params": params,
         "settings": {k: str(v) for k, v in vars(args).items()},
     }
-    print(f"lite backbone, {params / 1e6:.2f}M params, batch {args.batch_size} train / batch 1 sampling, CPU")
-    print(
-        "| row | NFE | train step (s) | steps/s | predict_action_chunk (ms) | ratio | action sampling (ms) | ratio |"
-    )
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    lines = [
+        f"lite backbone, {params / 1e6:.2f}M params, batch {args.batch_size} train / batch 1 sampling, CPU "
+        f"({meta['machine']}), commit {commit[:9]}",
+        f"Command: `{meta['command']}`",
+        "",
+        "| row | NFE | train step (s) | steps/s | predict_action_chunk (ms) | ratio | action sampling (ms) | ratio |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in results:
-        print(
+        lines.append(
             f"| {r['row']} | {r['nfe']} | {r['train_step_s']:.3f} | {1 / r['train_step_s']:.2f} | "
             f"{r['predict_chunk_ms']:.1f} | {r['predict_chunk_ratio_to_flow10']:.2f} | "
             f"{r['action_sampling_ms']:.1f} | {r['action_sampling_ratio_to_flow10']:.2f} |"
         )
+    print("\n".join(lines))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"meta": meta, "results": results}, indent=2))
+    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 
 
