@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
+from safetensors.torch import load_file
 
 from lerobot_policy_cfvla import CFVLAConfig
 from lerobot_policy_cfvla.methods import Prediction
@@ -263,3 +267,44 @@ def write_tiny_paligemma_tokenizer(path: Path, texts: list[str] | None = None, v
     )
     fast.save_pretrained(path)
     return path
+
+
+BIN = Path(sys.executable).parent  # lerobot-train, lerobot-eval, accelerate of this environment
+
+
+def run_cli(args: list[str], cwd: Path) -> str:
+    """Run a CLI offline (no hub, no wandb, headless MuJoCo); assert it succeeds; return stdout + stderr."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+    proc = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    output = proc.stdout + proc.stderr
+    assert proc.returncode == 0, f"{args[0]} failed:\n{output[-6000:]}"
+    return output
+
+
+def trained_steps(pretrained_dir: Path) -> int:
+    """The phase counter stored in a checkpoint's model.safetensors."""
+    return int(load_file(str(pretrained_dir / "model.safetensors"))["model.trained_steps"])
+
+
+def eval_pusht_episode(pretrained_dir: Path, eval_dir: Path, cwd: Path) -> dict:
+    """``lerobot-eval --policy.path=...`` for one PushT episode; returns eval_info.json's ``overall``."""
+    run_cli(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={pretrained_dir}",
+            "--policy.device=cpu",
+            "--env.type=pusht",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={eval_dir}",
+            "--seed=0",
+        ],
+        cwd,
+    )
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert [task["task_group"] for task in info["per_task"]] == ["pusht"]
+    overall = info["overall"]
+    assert overall["n_episodes"] == 1 and overall["pc_success"] in (0.0, 100.0)
+    assert all(Path(p).is_file() and Path(p).stat().st_size > 0 for p in overall["video_paths"])
+    return overall

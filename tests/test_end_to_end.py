@@ -3,20 +3,14 @@
 from __future__ import annotations
 
 import json
-import os
 import re
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 import torch
-from helpers import TASK, write_tiny_dataset
-from safetensors.torch import load_file
+from helpers import BIN, TASK, eval_pusht_episode, run_cli, trained_steps, write_tiny_dataset
 
 pytestmark = pytest.mark.slow
 
-BIN = Path(sys.executable).parent
 TINY = [
     "--policy.type=cfvla",
     "--policy.backbone=lite",
@@ -32,18 +26,6 @@ TINY = [
     "--policy.phase1_steps=3",
     f"--policy.task_when_missing={TASK}",
 ]
-
-
-def _run(args: list[str], cwd: Path) -> str:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
-    proc = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-    output = proc.stdout + proc.stderr
-    assert proc.returncode == 0, f"{args[0]} failed:\n{output[-6000:]}"
-    return output
-
-
-def _trained_steps(pretrained_dir: Path) -> int:
-    return int(load_file(str(pretrained_dir / "model.safetensors"))["model.trained_steps"])
 
 
 @pytest.fixture(scope="module")
@@ -64,9 +46,9 @@ def trained_run(tmp_path_factory):
         "--num_workers=0",
         "--seed=0",
     ]
-    first = _run(train, work)
+    first = run_cli(train, work)
     config_path = out_dir / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
-    resumed = _run(
+    resumed = run_cli(
         [
             str(BIN / "lerobot-train"),
             "--resume=true",
@@ -91,7 +73,7 @@ def test_train_writes_checkpoints_logs_phases_and_resumes_across_the_switch(trai
             "policy_postprocessor.json",
         ):
             assert (pretrained / name).is_file(), name
-        assert _trained_steps(pretrained) == expected_counter
+        assert trained_steps(pretrained) == expected_counter
         assert json.loads((pretrained / "config.json").read_text())["type"] == "cfvla"
     # Phase I for optimizer steps 0..2, Phase II from step 3 on (phase1_steps=3), split across the resume.
     assert "loss_endpoint" in first and "loss_proxy" in first and "loss_fine" not in first
@@ -121,35 +103,15 @@ def test_checkpoint_reloads_and_predicts(trained_run):
 def test_eval_runs_an_episode_in_pusht(trained_run):
     work, out_dir, _, _ = trained_run
     pretrained = out_dir / "checkpoints" / "000004" / "pretrained_model"
-    eval_dir = work / "eval"
-    _run(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={pretrained}",
-            "--policy.device=cpu",
-            "--env.type=pusht",
-            "--eval.n_episodes=1",
-            "--eval.batch_size=1",
-            "--eval.use_async_envs=false",
-            f"--output_dir={eval_dir}",
-            "--seed=0",
-        ],
-        work,
-    )
-    info = json.loads((eval_dir / "eval_info.json").read_text())
-    overall = info["overall"]
-    assert overall["n_episodes"] == 1
-    assert overall["pc_success"] in (0.0, 100.0)  # one episode: either it succeeded or not
+    overall = eval_pusht_episode(pretrained, work / "eval", work)
     assert overall["avg_max_reward"] > 0.0  # the policy moved the agent: PushT rewards block coverage
-    assert [task["task_group"] for task in info["per_task"]] == ["pusht"]
-    assert all(Path(p).is_file() and Path(p).stat().st_size > 0 for p in overall["video_paths"])
 
 
 def test_multi_process_training_with_accelerate(tmp_path):
     """`accelerate launch` (2 CPU processes, DDP over gloo) trains across the phase switch and checkpoints."""
     write_tiny_dataset(tmp_path / "dataset", episodes=2, frames=16)
     out_dir = tmp_path / "train"
-    log = _run(
+    log = run_cli(
         [
             str(BIN / "accelerate"),
             "launch",
@@ -172,4 +134,4 @@ def test_multi_process_training_with_accelerate(tmp_path):
         tmp_path,
     )
     assert "loss_proxy" in log and "loss_fine" in log
-    assert _trained_steps(out_dir / "checkpoints" / "000004" / "pretrained_model") == 4
+    assert trained_steps(out_dir / "checkpoints" / "000004" / "pretrained_model") == 4

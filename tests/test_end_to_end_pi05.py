@@ -9,23 +9,23 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 from helpers import (
+    BIN,
     TASK,
+    eval_pusht_episode,
+    run_cli,
     save_tiny_lerobot_pi05,
     tiny_pi05_fields,
+    trained_steps,
     write_tiny_dataset,
     write_tiny_paligemma_tokenizer,
 )
 from safetensors.torch import load_file
-from test_end_to_end import _run, _trained_steps
 
 pytestmark = pytest.mark.slow
-
-BIN = Path(sys.executable).parent
 
 
 def tiny_pi05_args(tokenizer_dir: Path) -> list[str]:
@@ -52,7 +52,7 @@ def pi05_run(tmp_path_factory):
     tokenizer = write_tiny_paligemma_tokenizer(work / "tokenizer")
     pi05 = save_tiny_lerobot_pi05(work / "pi05_checkpoint")
     out_dir = work / "train"
-    first = _run(
+    first = run_cli(
         [
             str(BIN / "lerobot-train"),
             *tiny_pi05_args(tokenizer),
@@ -72,7 +72,7 @@ def pi05_run(tmp_path_factory):
     pi05_state = load_file(str(pi05 / "model.safetensors"))
     shutil.rmtree(pi05)  # resume and eval must not need the pi0.5 checkpoint any more
     config_path = out_dir / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
-    resumed = _run(
+    resumed = run_cli(
         [
             str(BIN / "lerobot-train"),
             "--resume=true",
@@ -92,7 +92,7 @@ def test_train_from_a_pi05_checkpoint_checkpoints_and_resumes_across_the_phase_s
     assert "CF-only parameters initialised here (not in pi0.5): log_var_head.weight (zeros)" in first
     for step, counter in (("000002", 2), ("000004", 4)):
         pretrained = out_dir / "checkpoints" / step / "pretrained_model"
-        assert _trained_steps(pretrained) == counter
+        assert trained_steps(pretrained) == counter
         config = json.loads((pretrained / "config.json").read_text())
         assert (config["type"], config["backbone"], config["pi05_weights"]) == ("cfvla", "pi05", str(pi05))
         assert config["normalization_mapping"]["ACTION"] == "QUANTILES"
@@ -114,22 +114,4 @@ def test_train_from_a_pi05_checkpoint_checkpoints_and_resumes_across_the_phase_s
 
 def test_pi05_checkpoint_runs_in_lerobot_eval_on_pusht(pi05_run):
     work, out_dir, *_ = pi05_run
-    pretrained = out_dir / "checkpoints" / "000004" / "pretrained_model"
-    eval_dir = work / "eval"
-    _run(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={pretrained}",
-            "--policy.device=cpu",
-            "--env.type=pusht",
-            "--eval.n_episodes=1",
-            "--eval.batch_size=1",
-            "--eval.use_async_envs=false",
-            f"--output_dir={eval_dir}",
-            "--seed=0",
-        ],
-        work,
-    )
-    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
-    assert overall["n_episodes"] == 1 and overall["pc_success"] in (0.0, 100.0)
-    assert all(Path(p).is_file() for p in overall["video_paths"])
+    eval_pusht_episode(out_dir / "checkpoints" / "000004" / "pretrained_model", work / "eval", work)

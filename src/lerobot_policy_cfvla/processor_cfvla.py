@@ -39,6 +39,26 @@ REQUIRED_STATS = {
 }
 
 
+def fill_missing_tasks(task: Any, task_when_missing: str | None, task_key: str, step_name: str) -> list[str]:
+    """Return the batch's task strings as a list, empty ones replaced by ``task_when_missing`` (else an error)."""
+    tasks = [task] if isinstance(task, str) else list(task) if task is not None else [""]
+    filled = []
+    for t in tasks:
+        if not isinstance(t, str):
+            raise TypeError(f"The '{task_key}' entry must be a string or a list of strings, got {task!r}.")
+        if not t.strip():
+            if task_when_missing is None:
+                raise ValueError(
+                    "The observation has an empty task string, and CF-VLA conditions on language. The env "
+                    "gives no task description (PushT does not). Train with "
+                    "--policy.task_when_missing='<the instruction of your dataset>' or, for an existing "
+                    f"checkpoint, set 'task_when_missing' of the {step_name} step in policy_preprocessor.json."
+                )
+            t = task_when_missing
+        filled.append(t)
+    return filled
+
+
 @dataclass
 @ProcessorStepRegistry.register(name="cfvla_byte_task_tokenizer")
 class ByteTaskTokenizerStep(ObservationProcessorStep):
@@ -54,26 +74,9 @@ class ByteTaskTokenizerStep(ObservationProcessorStep):
 
     def _tasks(self) -> list[str]:
         data = self.transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
-        task = data.get(self.task_key)
-        tasks = [task] if isinstance(task, str) else list(task) if task is not None else [""]
-        if not all(isinstance(t, str) for t in tasks):
-            raise TypeError(
-                f"The '{self.task_key}' entry must be a string or a list of strings, got {task!r}."
-            )
-        filled = []
-        for t in tasks:
-            if not t.strip():
-                if self.task_when_missing is None:
-                    raise ValueError(
-                        "The observation has an empty task string, and CF-VLA conditions on language. The env "
-                        "gives no task description (PushT does not). Train with "
-                        "--policy.task_when_missing='<the instruction of your dataset>' or, for an existing "
-                        "checkpoint, set 'task_when_missing' of the cfvla_byte_task_tokenizer step in "
-                        "policy_preprocessor.json."
-                    )
-                t = self.task_when_missing
-            filled.append(t)
-        return filled
+        return fill_missing_tasks(
+            data.get(self.task_key), self.task_when_missing, self.task_key, "cfvla_byte_task_tokenizer"
+        )
 
     def tokenize(self, tasks: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """Byte ids (B, max_length) and attention mask (B, max_length); long tasks are truncated."""
@@ -120,24 +123,7 @@ class FillMissingTaskStep(ComplementaryDataProcessorStep):
 
     def complementary_data(self, complementary_data: dict[str, Any]) -> dict[str, Any]:
         task = complementary_data.get(self.task_key)
-        tasks = [task] if isinstance(task, str) else list(task) if task is not None else [""]
-        filled = []
-        for t in tasks:
-            if not isinstance(t, str):
-                raise TypeError(
-                    f"The '{self.task_key}' entry must be a string or a list of strings, got {task!r}."
-                )
-            if not t.strip():
-                if self.task_when_missing is None:
-                    raise ValueError(
-                        "The observation has an empty task string, and CF-VLA conditions on language. The env "
-                        "gives no task description (PushT does not). Train with "
-                        "--policy.task_when_missing='<the instruction of your dataset>' or, for an existing "
-                        "checkpoint, set 'task_when_missing' of the cfvla_fill_missing_task step in "
-                        "policy_preprocessor.json."
-                    )
-                t = self.task_when_missing
-            filled.append(t)
+        filled = fill_missing_tasks(task, self.task_when_missing, self.task_key, "cfvla_fill_missing_task")
         return {**complementary_data, self.task_key: filled}
 
     def get_config(self) -> dict[str, Any]:
