@@ -113,7 +113,7 @@ class CFMethod:
             total = fine_term + self.s.kl_weight * kl
             logs = {"loss_fine": fine_term.mean().item(), "loss_kl": kl.mean().item()}
         logs["phase"] = float(phase)
-        logs["coarse_std"] = torch.exp(0.5 * log_var).mean().item()
+        logs["coarse_std"] = masked_mean(torch.exp(0.5 * log_var.detach()), mask).mean().item()
         return LossOutput(per_sample=total, logs=logs)
 
     @torch.no_grad()
