@@ -281,6 +281,39 @@ def run_cli(args: list[str], cwd: Path) -> str:
     return output
 
 
+def train_args(
+    dataset_root: Path, out_dir: Path, steps: int, save_freq: int, batch_size: int, seed: int | None = 0
+) -> list[str]:
+    """lerobot-train's dataset, output and loop arguments for a tiny local dataset (after the policy's)."""
+    args = [
+        "--dataset.repo_id=local/cfvla_tiny",
+        f"--dataset.root={dataset_root}",
+        f"--output_dir={out_dir}",
+        f"--steps={steps}",
+        f"--save_freq={save_freq}",
+        "--log_freq=1",
+        f"--batch_size={batch_size}",
+        "--num_workers=0",
+    ]
+    return args if seed is None else [*args, f"--seed={seed}"]
+
+
+def resume_training(out_dir: Path, from_step: int, steps: int, cwd: Path) -> str:
+    """``lerobot-train --resume=true`` from the checkpoint of ``from_step`` up to ``steps``; returns the log."""
+    config_path = out_dir / "checkpoints" / f"{from_step:06d}" / "pretrained_model" / "train_config.json"
+    return run_cli(
+        [
+            str(BIN / "lerobot-train"),
+            "--resume=true",
+            f"--config_path={config_path}",
+            f"--steps={steps}",
+            f"--save_freq={from_step}",
+            "--log_freq=1",
+        ],
+        cwd,
+    )
+
+
 def trained_steps(pretrained_dir: Path) -> int:
     """The phase counter stored in a checkpoint's model.safetensors."""
     return int(load_file(str(pretrained_dir / "model.safetensors"))["model.trained_steps"])

@@ -7,7 +7,16 @@ import re
 
 import pytest
 import torch
-from helpers import BIN, TASK, eval_pusht_episode, run_cli, trained_steps, write_tiny_dataset
+from helpers import (
+    BIN,
+    TASK,
+    eval_pusht_episode,
+    resume_training,
+    run_cli,
+    train_args,
+    trained_steps,
+    write_tiny_dataset,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -33,32 +42,9 @@ def trained_run(tmp_path_factory):
     work = tmp_path_factory.mktemp("e2e")
     write_tiny_dataset(work / "dataset", episodes=3, frames=24)
     out_dir = work / "train"
-    train = [
-        str(BIN / "lerobot-train"),
-        *TINY,
-        "--dataset.repo_id=local/cfvla_tiny",
-        f"--dataset.root={work / 'dataset'}",
-        f"--output_dir={out_dir}",
-        "--steps=2",
-        "--save_freq=2",
-        "--log_freq=1",
-        "--batch_size=4",
-        "--num_workers=0",
-        "--seed=0",
-    ]
+    train = [str(BIN / "lerobot-train"), *TINY, *train_args(work / "dataset", out_dir, 2, 2, batch_size=4)]
     first = run_cli(train, work)
-    config_path = out_dir / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
-    resumed = run_cli(
-        [
-            str(BIN / "lerobot-train"),
-            "--resume=true",
-            f"--config_path={config_path}",
-            "--steps=4",
-            "--save_freq=2",
-            "--log_freq=1",
-        ],
-        work,
-    )
+    resumed = resume_training(out_dir, from_step=2, steps=4, cwd=work)
     return work, out_dir, first, resumed
 
 
@@ -122,14 +108,7 @@ def test_multi_process_training_with_accelerate(tmp_path):
             "--dynamo_backend=no",
             str(BIN / "lerobot-train"),
             *[arg.replace("phase1_steps=3", "phase1_steps=2") for arg in TINY],
-            "--dataset.repo_id=local/cfvla_tiny",
-            f"--dataset.root={tmp_path / 'dataset'}",
-            f"--output_dir={out_dir}",
-            "--steps=4",
-            "--save_freq=4",
-            "--log_freq=1",
-            "--batch_size=2",
-            "--num_workers=0",
+            *train_args(tmp_path / "dataset", out_dir, 4, 4, batch_size=2, seed=None),
         ],
         tmp_path,
     )

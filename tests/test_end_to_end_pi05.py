@@ -16,9 +16,11 @@ from helpers import (
     BIN,
     TASK,
     eval_pusht_episode,
+    resume_training,
     run_cli,
     save_tiny_lerobot_pi05,
     tiny_pi05_fields,
+    train_args,
     trained_steps,
     write_tiny_dataset,
     write_tiny_paligemma_tokenizer,
@@ -57,32 +59,13 @@ def pi05_run(tmp_path_factory):
             str(BIN / "lerobot-train"),
             *tiny_pi05_args(tokenizer),
             f"--policy.pretrained_path={pi05}",
-            "--dataset.repo_id=local/cfvla_tiny",
-            f"--dataset.root={work / 'dataset'}",
-            f"--output_dir={out_dir}",
-            "--steps=2",
-            "--save_freq=2",
-            "--log_freq=1",
-            "--batch_size=2",
-            "--num_workers=0",
-            "--seed=0",
+            *train_args(work / "dataset", out_dir, 2, 2, batch_size=2),
         ],
         work,
     )
     pi05_state = load_file(str(pi05 / "model.safetensors"))
     shutil.rmtree(pi05)  # resume and eval must not need the pi0.5 checkpoint any more
-    config_path = out_dir / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
-    resumed = run_cli(
-        [
-            str(BIN / "lerobot-train"),
-            "--resume=true",
-            f"--config_path={config_path}",
-            "--steps=4",
-            "--save_freq=2",
-            "--log_freq=1",
-        ],
-        work,
-    )
+    resumed = resume_training(out_dir, from_step=2, steps=4, cwd=work)
     return work, out_dir, first, resumed, pi05_state, pi05
 
 
