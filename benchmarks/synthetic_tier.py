@@ -26,7 +26,8 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from benchmarks.common.results import ResultCache, aggregate, markdown_table, run_metadata  # noqa: E402
-from benchmarks.synthetic.runner import METRICS, ROWS, ROWS_BY_ID, Settings, run_benchmark  # noqa: E402
+from benchmarks.common.rows import ROWS, ROWS_BY_ID  # noqa: E402
+from benchmarks.synthetic.runner import METRICS, Settings, run_benchmark  # noqa: E402
 from benchmarks.synthetic.task import SyntheticTask  # noqa: E402
 
 CORE_ROWS = ("cf", "cf_nfe1", "flow10", "flow2", "mip")

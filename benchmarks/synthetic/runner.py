@@ -14,7 +14,7 @@ import io
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -25,6 +25,7 @@ from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot_policy_cfvla import CFVLAConfig, CFVLAPolicy, make_cfvla_pre_post_processors
 
 from ..common.results import ResultCache, RunSpec
+from ..common.rows import Row
 from .metrics import mean_metrics, observation_metrics
 from .task import ACTION_DIM, STATE_DIM, SyntheticDataset, SyntheticTask, make_dataset
 
@@ -39,35 +40,6 @@ METRICS = (
     "nfe",
     "train_seconds",
 )
-
-
-@dataclass(frozen=True)
-class Row:
-    """A benchmark row: policy fields at training, and fields overridden at evaluation on that checkpoint."""
-
-    id: str
-    label: str
-    train: dict[str, Any]
-    infer: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def train_id(self) -> str:
-        """Rows with equal training fields share one trained checkpoint."""
-        return ",".join(f"{k}={v}" for k, v in sorted(self.train.items()))
-
-
-ROWS: tuple[Row, ...] = (
-    Row("cf", "cf (full, NFE 2)", {"method": "cf"}),
-    Row("flow10", "flow NFE 10", {"method": "flow"}, {"num_inference_steps": 10}),
-    Row("flow2", "flow NFE 2 (same ckpt)", {"method": "flow"}, {"num_inference_steps": 2}),
-    Row("mip", "mip (NFE 2)", {"method": "mip"}),
-    Row("cf_no_phase1", "cf w/o Phase I", {"method": "cf", "phase1_steps": 0}),
-    Row("cf_no_phase2", "cf w/o Phase II", {"method": "cf", "force_phase": 1}),
-    Row("cf_no_variance", "cf w/o variance modelling", {"method": "cf", "variance_modeling": False}),
-    Row("cf_nfe1", "cf w/o refinement (NFE 1)", {"method": "cf"}, {"refinement": False}),
-    Row("cf_release", "cf release recipe", {"method": "cf", "recipe": "release"}),
-)
-ROWS_BY_ID = {row.id: row for row in ROWS}
 
 
 @dataclass(frozen=True)

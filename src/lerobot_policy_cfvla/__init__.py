@@ -1,6 +1,7 @@
 """CF-VLA for LeRobot: coarse-to-fine two-step action generation (``--policy.type=cfvla``).
 
-Importing the package registers the ``cfvla`` config type and the custom processor steps, which is what
+Importing the package registers the ``cfvla`` config type, the custom processor steps and the
+``metaworld_fast`` env type (``envs.py``), which is what
 LeRobot's plugin discovery (any installed ``lerobot_policy_*`` distribution) relies on.
 """
 
@@ -10,6 +11,7 @@ from ._compat import check_lerobot_api
 
 check_lerobot_api()
 
+from . import envs  # noqa: E402,F401 (registers --env.type=metaworld_fast)
 from .configuration_cfvla import CFVLAConfig  # noqa: E402 (after the LeRobot check)
 from .modeling_cfvla import CFVLAPolicy  # noqa: E402
 from .processor_cfvla import (  # noqa: E402

@@ -3,7 +3,8 @@ import json
 import pytest
 
 from benchmarks.common.results import ResultCache
-from benchmarks.synthetic.runner import ROWS, ROWS_BY_ID, Settings, run_benchmark, train_policy
+from benchmarks.common.rows import ROWS, ROWS_BY_ID
+from benchmarks.synthetic.runner import Settings, run_benchmark, train_policy
 from benchmarks.synthetic.task import SyntheticTask
 
 TINY = Settings(

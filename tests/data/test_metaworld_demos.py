@@ -182,3 +182,53 @@ def test_resized_recording_matches_the_policy_resize_of_eval_frames(tmp_path, ev
     torch.testing.assert_close(ds[0]["observation.image"], expected, rtol=0, atol=0.5 / 255 + 1e-6)
     with pytest.raises(ValueError, match="image_size"):
         record_metaworld_demos([TASK], 1, tmp_path / "tiny", image_size=2, progress=False)
+
+
+def test_fast_render_recording_matches_metaworld_fast_eval(tmp_path):
+    from lerobot_policy_cfvla.envs import RenderSettings
+
+    render = RenderSettings(
+        image_size=64, shadows=False, multisampling=False, reflections=False, max_episode_steps=30
+    )
+    root = tmp_path / "fast"
+    ds = record_metaworld_demos(
+        [TASK], 1, root, repo_id=REPO_ID, seed=SEED, progress=False, render=render, only_successful=False
+    )
+    assert tuple(ds.meta.features["observation.image"]["shape"]) == (64, 64, 3)
+    assert ds.meta.total_frames <= 30  # the episode cap applies to recording as to evaluation
+    frame = ds[0]["observation.image"]
+    assert tuple(frame.shape) == (3, 64, 64)
+
+    from lerobot_policy_cfvla.envs import MetaworldFastEnv
+
+    env = MetaworldFastEnv(task=TASK, image_size=64, max_episode_steps=30).make_single_env(TASK)
+    try:
+        obs, _ = env.reset(seed=SEED)
+    finally:
+        env.close()
+    recorded = (frame.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    assert np.abs(recorded.astype(int) - obs["pixels"].astype(int)).max() <= 1  # identical rendering
+
+
+def test_cli_fast_render_flag(tmp_path, capsys):
+    root = tmp_path / "cli_fast"
+    main(
+        [
+            "--tasks",
+            TASK,
+            "--episodes-per-task",
+            "1",
+            "--root",
+            str(root),
+            "--fast-render",
+            "--image-size",
+            "48",
+            "--no-progress",
+            "--keep-failed",
+            "--max-steps",
+            "5",
+        ]
+    )
+    ds = LeRobotDataset("local/metaworld_demos", root=root)
+    assert tuple(ds.meta.features["observation.image"]["shape"]) == (48, 48, 3)
+    assert ds.meta.total_frames == 5

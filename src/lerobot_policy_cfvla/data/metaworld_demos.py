@@ -31,13 +31,14 @@ import os
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..envs import FAST_RENDER, STOCK_RENDER, RenderSettings, configured_env_class
 from ..images import resize_uint8_hwc
 
 logger = logging.getLogger(__name__)
@@ -119,8 +120,9 @@ def _metaworld_module() -> Any:
 
 @cache
 def _recording_env_class() -> type:
-    """Subclass of LeRobot's MetaworldEnv that keeps the raw 39-dim observation for the expert."""
-    base = _metaworld_module().MetaworldEnv
+    """LeRobot's MetaworldEnv with ``RenderSettings`` that also keeps the raw 39-dim observation for the expert."""
+    _metaworld_module()  # clear ImportError without the MetaWorld extra
+    base = configured_env_class()
 
     class RawObsMetaworldEnv(base):
         """LeRobot's MetaworldEnv, unchanged, plus ``last_raw_obs`` (the inner env's last observation)."""
@@ -211,15 +213,19 @@ def dataset_features(use_videos: bool = False, image_size: int | None = None) ->
     }
 
 
-def make_recording_env(task: str) -> Any:
-    """Build LeRobot's MetaWorld env for ``task`` exactly as lerobot-eval does, exposing ``last_raw_obs``."""
+def make_recording_env(task: str, render: RenderSettings = STOCK_RENDER) -> Any:
+    """Build LeRobot's MetaWorld env for ``task`` as lerobot-eval does, exposing ``last_raw_obs``.
+
+    ``render`` = ``STOCK_RENDER`` is ``--env.type=metaworld``'s env; other settings are the env that
+    ``--env.type=metaworld_fast`` with the same fields builds.
+    """
     from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 
     resolved = resolve_tasks([task])
     if len(resolved) != 1:
         raise ValueError(f"make_recording_env takes one task, {task!r} names {len(resolved)}")
     cfg = MetaworldEnvConfig(task=resolved[0])
-    return _recording_env_class()(task=resolved[0], **cfg.gym_kwargs)
+    return _recording_env_class()(task=resolved[0], render_settings=render, **cfg.gym_kwargs)
 
 
 def _reset(env: Any, seed: int) -> dict[str, Any]:
@@ -269,7 +275,7 @@ def _rollout_into_buffer(
         dataset.add_frame(
             {
                 OBS_IMAGE_KEY: obs["pixels"]
-                if image_size is None
+                if image_size is None or obs["pixels"].shape[:2] == (image_size, image_size)
                 else resize_uint8_hwc(obs["pixels"], image_size),
                 OBS_STATE_KEY: np.asarray(obs["agent_pos"], dtype=np.float32),
                 ACTION_KEY: action,
@@ -321,6 +327,7 @@ def _record(
     use_videos: bool,
     progress: bool,
     image_size: int | None = None,
+    render: RenderSettings = STOCK_RENDER,
 ) -> RecordingSummary:
     """Record the demos (see ``record_metaworld_demos``) and return what was recorded."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -330,6 +337,8 @@ def _record(
     root = Path(root).expanduser().resolve()
     _validate_args(episodes_per_task, root, repo_id, action_noise_std, max_steps, image_size)
     task_names = resolve_tasks(tasks)
+    if image_size is None:
+        image_size = render.image_size
     max_attempts = 10 * episodes_per_task + MAX_ATTEMPTS_WITHOUT_SUCCESS
 
     if root.exists():  # empty directory: LeRobotDataset.create insists on creating it itself
@@ -347,7 +356,7 @@ def _record(
     bar = tqdm(total=len(task_names) * episodes_per_task, unit="ep", disable=not progress, desc="demos")
     try:
         for task in task_names:
-            env = make_recording_env(task)
+            env = make_recording_env(task, render)
             stats = TaskSummary(task=task, task_description=env.task_description)
             summary.tasks.append(stats)
             limit = min(max_steps or env._max_episode_steps, env._max_episode_steps)
@@ -413,6 +422,7 @@ def record_metaworld_demos(
     use_videos: bool = False,
     progress: bool = True,
     image_size: int | None = None,
+    render: RenderSettings = STOCK_RENDER,
 ) -> Any:
     """Record scripted-expert MetaWorld demos through LeRobot's MetaWorld env into a new LeRobotDataset.
 
@@ -437,7 +447,11 @@ def record_metaworld_demos(
         image_size: Store frames resized to image_size x image_size with ``images.resize_square`` (the lite
             backbone's own resize, so full-size eval frames are resized identically). ``None`` keeps the env's
             480x480. LeRobot 0.6.1 decodes every frame of an action chunk's rows when reading image datasets,
-            so smaller stored frames make training several times faster.
+            so smaller stored frames make training several times faster. ``None`` with ``render.image_size``
+            set stores the rendered size.
+        render: How the env renders (``envs.RenderSettings``). ``STOCK_RENDER`` is ``--env.type=metaworld``;
+            ``envs.FAST_RENDER`` (or any other settings) is ``--env.type=metaworld_fast`` with the same fields:
+            evaluate with exactly those settings so training and evaluation frames match.
 
     Returns:
         The finalized dataset, reloaded read-only from ``root`` as ``LeRobotDataset(repo_id, root=root)``.
@@ -462,6 +476,7 @@ def record_metaworld_demos(
         use_videos,
         progress,
         image_size,
+        render,
     )
     logger.info("%s", summary.format())
     return LeRobotDataset(repo_id, root=summary.root)
@@ -532,6 +547,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="Store frames resized to SIZE x SIZE with the lite backbone's resize (default: the env's 480x480). "
         "Use the policy's --policy.lite_image_size for the fastest training.",
     )
+    parser.add_argument(
+        "--fast-render",
+        action="store_true",
+        help="Render like --env.type=metaworld_fast with its defaults: at --image-size (default 96) directly, "
+        "without shadows, multisampling or reflections (~10x faster on a CPU). Evaluate with "
+        "lerobot-eval --env.type=metaworld_fast --env.image_size=<same size> so frames match.",
+    )
     parser.add_argument("--no-progress", action="store_true", help="Disable the tqdm progress bar.")
     return parser
 
@@ -553,6 +575,9 @@ def main(argv: Sequence[str] | None = None) -> RecordingSummary:
         use_videos=args.use_videos,
         progress=not args.no_progress,
         image_size=args.image_size,
+        render=replace(FAST_RENDER, image_size=args.image_size or FAST_RENDER.image_size)
+        if args.fast_render
+        else STOCK_RENDER,
     )
     print(summary.format())
     return summary

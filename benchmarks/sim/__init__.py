@@ -1,0 +1,1 @@
+"""MetaWorld simulator tier of the benchmark (see ``benchmarks/sim_tier.py``)."""

@@ -1,0 +1,64 @@
+"""What the simulator tier runs: tasks, data, training budget and evaluation, per profile."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+from lerobot_policy_cfvla.envs import FAST_RENDER, RenderSettings
+
+
+@dataclass(frozen=True)
+class SimProfile:
+    """Every setting (besides the row and the seed) that a simulator-tier result depends on."""
+
+    tasks: tuple[str, ...]
+    seeds: tuple[int, ...]
+    demos_per_task: int
+    steps: int
+    eval_episodes: int  # per task and training seed
+    batch_size: int = 32
+    chunk_size: int = 20
+    n_action_steps: int = 10
+    eval_batch_size: int = 10  # envs stepped together (one batched policy call per step)
+    eval_start_seed: int = 1000  # lerobot-eval's default --seed; demos use seeds from demo_seed upwards
+    demo_seed: int = 0
+    demo_noise_std: float = 0.1  # Gaussian noise on the expert's actions (the executed action is recorded)
+    image_size: int = FAST_RENDER.image_size or 96
+    max_episode_steps: int = 200  # the longest expert demo of these tasks is ~100 steps
+    num_workers: int = 1
+    latency_repeats: int = 30
+
+    def __post_init__(self) -> None:
+        """Reject settings that cannot run."""
+        if not self.tasks or not self.seeds:
+            raise ValueError("a profile needs at least one task and one seed")
+        for name in ("demos_per_task", "steps", "eval_episodes", "batch_size", "eval_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(f"n_action_steps must lie in [1, chunk_size], got {self.n_action_steps}")
+
+    @property
+    def render(self) -> RenderSettings:
+        """The rendering used for the demos and for evaluation (identical by construction)."""
+        return replace(FAST_RENDER, image_size=self.image_size, max_episode_steps=self.max_episode_steps)
+
+    @property
+    def phase1_steps(self) -> int:
+        """cf's Phase I warm-up: the first third of the steps (the paper's K relative to its budget)."""
+        return self.steps // 3
+
+    def as_dict(self) -> dict:
+        """JSON-serialisable settings (the render settings included)."""
+        return asdict(self) | {"render": self.render.as_dict()}
+
+
+# One easy, one medium and one hard MetaWorld task (LeRobot's difficulty groups); the expert solves all three.
+TASKS = ("drawer-open-v3", "sweep-into-v3", "push-v3")
+
+PROFILES: dict[str, SimProfile] = {
+    # About 15 minutes on 2 CPU cores: a smoke run of the whole pipeline, not a result.
+    "quick": SimProfile(tasks=TASKS[:2], seeds=(0,), demos_per_task=10, steps=100, eval_episodes=5),
+    # About 2.5 hours on 2 CPU cores: 27 trainings, 33 evaluations of 3 x 15 episodes.
+    "full": SimProfile(tasks=TASKS, seeds=(0, 1, 2), demos_per_task=25, steps=500, eval_episodes=15),
+}

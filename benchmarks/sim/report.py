@@ -1,0 +1,181 @@
+"""Aggregate simulator-tier evaluations into success rates with 95% intervals, a markdown table and plots.
+
+Per row and task, episodes are pooled over training seeds: ``k / n`` with a Wilson 95% interval. The overall
+rate pools every task's episodes the same way. The Wilson interval treats episodes as independent, so it
+does not include the variation between training seeds; that is reported separately as the mean of the
+per-seed overall rates with a Student-t 95% interval (``seed_mean``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from ..common.stats import mean_interval, wilson_interval
+from .rows import REFERENCE_ROW, SimRow
+
+
+def success_interval(outcomes: Sequence[bool]) -> dict[str, float | int]:
+    """``{"successes", "episodes", "rate", "low", "high"}`` with the Wilson 95% interval."""
+    outcomes = [bool(o) for o in outcomes]
+    interval = wilson_interval(sum(outcomes), len(outcomes))
+    return {
+        "successes": sum(outcomes),
+        "episodes": len(outcomes),
+        "rate": interval.mean,
+        "low": interval.low,
+        "high": interval.high,
+    }
+
+
+def aggregate_sim(
+    evaluations: Sequence[dict],
+    rows: Sequence[SimRow],
+    tasks: Sequence[str],
+    latency: dict[str, dict[str, Any]] | None = None,
+) -> list[dict[str, Any]]:
+    """One entry per row that has evaluations, in ``rows`` order (see the module docstring for the maths)."""
+    latency = latency or {}
+    reference = latency.get(REFERENCE_ROW, {})
+    entries = []
+    for row in rows:
+        records = sorted((r for r in evaluations if r["row"] == row.id), key=lambda r: r["seed"])
+        if not records:
+            continue
+        per_task = {t: [o for r in records for o in r["result"]["tasks"][t]] for t in tasks}
+        per_seed = [[o for t in tasks for o in r["result"]["tasks"][t]] for r in records]
+        entry: dict[str, Any] = {
+            "row": row.id,
+            "label": row.label,
+            "policy_type": row.policy_type,
+            "seeds": [r["seed"] for r in records],
+            "tasks": {t: success_interval(outcomes) for t, outcomes in per_task.items()},
+            "overall": success_interval([o for outcomes in per_seed for o in outcomes]),
+            "seed_mean": mean_interval([sum(s) / len(s) for s in per_seed]).as_dict(),
+            "eval_seconds": sum(r["result"]["eval_seconds"] for r in records),
+        }
+        timing = latency.get(row.id)
+        if timing:
+            entry.update(timing)
+            for key in ("sampling_ms", "chunk_ms"):
+                value, ref = timing.get(key), reference.get(key)
+                entry[f"{key}_ratio"] = value / ref if value is not None and ref else None
+        entries.append(entry)
+    return entries
+
+
+def _pct(cell: dict[str, float | int]) -> str:
+    return f"{100 * cell['rate']:.0f} [{100 * cell['low']:.0f}, {100 * cell['high']:.0f}]"
+
+
+def _num(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def _seed_spread(entry: dict[str, Any]) -> str:
+    mean = entry["seed_mean"]
+    if entry["seed_mean"]["n"] < 2:
+        return f"{100 * mean['mean']:.0f}"
+    return f"{100 * mean['mean']:.0f} [{100 * max(mean['low'], 0):.0f}, {100 * min(mean['high'], 1):.0f}]"
+
+
+def markdown_table(entries: Sequence[dict[str, Any]], tasks: Sequence[str]) -> str:
+    """Success % per task and overall (Wilson 95%), seed spread, NFE and latencies with ratios to flow NFE 10."""
+    header = [
+        "row",
+        "seeds",
+        "NFE",
+        *[f"{t} %" for t in tasks],
+        "all tasks %",
+        "per-seed mean % [t 95%]",
+        "action sampling ms",
+        "ratio",
+        "whole chunk ms",
+        "ratio",
+    ]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for e in entries:
+        cells = [
+            e["label"],
+            str(len(e["seeds"])),
+            _num(e.get("nfe"), 0),
+            *[_pct(e["tasks"][t]) for t in tasks],
+            _pct(e["overall"]),
+            _seed_spread(e),
+            _num(e.get("sampling_ms"), 1),
+            _num(e.get("sampling_ms_ratio"), 2),
+            _num(e.get("chunk_ms"), 1),
+            _num(e.get("chunk_ms_ratio"), 2),
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_success_vs_latency(entries: Sequence[dict[str, Any]], path: str | Path) -> Path | None:
+    """Success (Wilson 95%) against action-sampling ms (cfvla rows) and whole-chunk ms (every row)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    timed = [e for e in entries if e.get("chunk_ms") is not None]
+    if not timed:
+        return None
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
+    for ax, key, title in (
+        (axes[0], "sampling_ms", "action sampling (cfvla rows)"),
+        (axes[1], "chunk_ms", "whole action chunk (every row)"),
+    ):
+        for e in timed:
+            if e.get(key) is None:
+                continue
+            o = e["overall"]
+            rate = 100 * o["rate"]
+            err = [[rate - 100 * o["low"]], [100 * o["high"] - rate]]
+            marker = "s" if e["policy_type"] != "cfvla" else "o"
+            ax.errorbar(e[key], rate, yerr=err, fmt=marker, capsize=3)
+            ax.annotate(e["label"], (e[key], rate), textcoords="offset points", xytext=(5, 4), fontsize=7)
+        ax.set_xscale("log")
+        ax.set_xlabel(f"{title}, ms (batch 1, CPU)")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success %, all tasks (Wilson 95%)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_success_per_task(entries: Sequence[dict[str, Any]], tasks: Sequence[str], path: str | Path) -> Path:
+    """Grouped bars: success % per task and row with Wilson 95% error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(max(8, 1.1 * len(entries) * len(tasks) / 2), 4.8))
+    width = 0.8 / max(len(entries), 1)
+    x = np.arange(len(tasks))
+    for i, e in enumerate(entries):
+        rates = np.array([100 * e["tasks"][t]["rate"] for t in tasks])
+        low = rates - np.array([100 * e["tasks"][t]["low"] for t in tasks])
+        high = np.array([100 * e["tasks"][t]["high"] for t in tasks]) - rates
+        ax.bar(
+            x + (i - (len(entries) - 1) / 2) * width,
+            rates,
+            width,
+            yerr=[low, high],
+            capsize=2,
+            label=e["label"],
+        )
+    ax.set_xticks(x, tasks)
+    ax.set_ylabel("success % (Wilson 95%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)

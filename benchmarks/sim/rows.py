@@ -1,0 +1,91 @@
+"""Simulator-tier rows: the plugin's rows of the paper's tables plus LeRobot's ACT and diffusion as peers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from ..common.rows import ROWS, Row
+from .profile import SimProfile
+
+
+@dataclass(frozen=True)
+class SimRow(Row):
+    """A ``Row`` of any LeRobot policy type (``cfvla`` for the plugin's rows)."""
+
+    policy_type: str = "cfvla"
+
+    @property
+    def train_id(self) -> str:
+        """Rows with the same policy type and training fields share one trained checkpoint."""
+        return f"{self.policy_type}:{super().train_id}"
+
+    @property
+    def is_peer(self) -> bool:
+        """A LeRobot policy other than cfvla."""
+        return self.policy_type != "cfvla"
+
+
+SIM_ROWS: tuple[SimRow, ...] = (
+    *(SimRow(r.id, r.label, r.train, r.infer) for r in ROWS),
+    SimRow("act", "LeRobot ACT", {}, policy_type="act"),
+    SimRow("diffusion", "LeRobot diffusion (DDIM, 10 steps)", {}, policy_type="diffusion"),
+)
+SIM_ROWS_BY_ID = {row.id: row for row in SIM_ROWS}
+REFERENCE_ROW = "flow10"
+
+
+def policy_fields(row: SimRow, profile: SimProfile) -> dict[str, Any]:
+    """``--policy.<field>`` values of ``row``'s training: shared budget fields, then the row's own."""
+    common = {"device": "cpu", "push_to_hub": False}
+    if row.policy_type == "cfvla":
+        base = {
+            "backbone": "lite",
+            "chunk_size": profile.chunk_size,
+            "n_action_steps": profile.n_action_steps,
+            "lite_image_size": profile.image_size,
+            "phase1_steps": profile.phase1_steps,
+        }
+    elif row.policy_type == "act":
+        # 12M-parameter ACT (the calibration of notes/environment.md): from-scratch ResNet-18 (offline), the
+        # backbone trained at the transformer's lr (ACT's 1e-5 backbone default is meant for ImageNet weights).
+        base = {
+            "chunk_size": profile.chunk_size,
+            "n_action_steps": profile.n_action_steps,
+            "pretrained_backbone_weights": None,
+            "dim_model": 128,
+            "dim_feedforward": 512,
+            "optimizer_lr": 1e-4,
+            "optimizer_lr_backbone": 1e-4,
+        }
+    elif row.policy_type == "diffusion":
+        # A small U-Net (down_dims 64/128/256) with group norm (from scratch), DDIM with 10 sampling steps.
+        base = {
+            "horizon": 16,
+            "n_action_steps": 8,
+            "pretrained_backbone_weights": None,
+            "use_group_norm": True,
+            "down_dims": [64, 128, 256],
+            "noise_scheduler_type": "DDIM",
+            "num_inference_steps": 10,
+            "scheduler_warmup_steps": max(profile.steps // 10, 1),
+        }
+    else:
+        raise ValueError(f"unknown policy type {row.policy_type!r} in row {row.id!r}")
+    return common | base | row.train
+
+
+def cli_value(value: Any) -> str:
+    """A value as draccus parses it on LeRobot's command line."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(cli_value(v) for v in value) + "]"
+    return str(value)
+
+
+def cli_fields(fields: dict[str, Any], prefix: str = "--policy.") -> list[str]:
+    """``--policy.<k>=<v>`` arguments for ``fields``."""
+    return [f"{prefix}{k}={cli_value(v)}" for k, v in fields.items()]

@@ -1,0 +1,114 @@
+"""Run the simulator tier: record the demos, then per training seed train each checkpoint and evaluate its rows.
+
+Every finished training and evaluation is cached (``common.results.ResultCache``) under ``<out>/runs``, keyed
+by everything it depends on; checkpoints live under ``<work>/checkpoints``. An interrupted run resumes at the
+first unfinished item; seeds run one after another, so a partial run holds whole seeds.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from ..common.results import ResultCache, RunSpec
+from .dataset import dataset_settings, ensure_dataset
+from .evaluate import evaluate
+from .profile import SimProfile
+from .rows import SimRow, policy_fields
+from .train import run_training
+
+BENCH_VERSION = 1  # bump when a code change changes what a run gives (invalidates the cache)
+
+TrainFn = Callable[[SimRow, SimProfile, Path, Path, int], dict]
+EvalFn = Callable[[str, dict, SimProfile], dict]
+
+
+TRAIN_SETTINGS = ("steps", "batch_size", "num_workers")
+EVAL_SETTINGS = ("eval_episodes", "eval_batch_size", "eval_start_seed", "max_episode_steps", "image_size")
+
+
+def train_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
+    """Cache identity of one training (shared by the rows with the same ``train_id``): data and budget."""
+    config = {
+        "bench_version": BENCH_VERSION,
+        "dataset": dataset_settings(profile),
+        "training": {k: getattr(profile, k) for k in TRAIN_SETTINGS},
+        "policy_type": row.policy_type,
+        "fields": policy_fields(row, profile),
+    }
+    return RunSpec(group="train", row=row.train_id, seed=seed, config=config)
+
+
+def eval_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
+    """Cache identity of one evaluation: its training, the evaluation settings and the overrides."""
+    settings = {k: getattr(profile, k) for k in EVAL_SETTINGS} | {"tasks": list(profile.tasks)}
+    config = train_spec(row, seed, profile).config | {"evaluation": settings, "infer": row.infer}
+    return RunSpec(group="eval", row=row.id, seed=seed, config=config)
+
+
+def checkpoint_root(work_dir: Path, spec: RunSpec) -> Path:
+    """Where a training's ``lerobot-train`` output goes."""
+    return Path(work_dir) / "checkpoints" / f"{spec.key}-seed{spec.seed}"
+
+
+def run_sim_benchmark(
+    profile: SimProfile,
+    rows: Sequence[SimRow],
+    cache: ResultCache,
+    work_dir: Path,
+    train_fn: TrainFn = run_training,
+    eval_fn: EvalFn = evaluate,
+    log: Callable[[str], None] = print,
+    provenance: dict[str, Any] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run what is missing; return ``{"dataset", "trainings", "evaluations"}`` (cached records, ordered)."""
+    provenance = provenance or {}
+    dataset_root, dataset_summary = ensure_dataset(profile, work_dir, progress=progress)
+    log(f"dataset {dataset_root}: {dataset_summary['episodes']} episodes, {dataset_summary['frames']} frames")
+    groups: dict[str, list[SimRow]] = {}
+    for row in rows:
+        groups.setdefault(row.train_id, []).append(row)
+    jobs = [(seed, group) for seed in profile.seeds for group in groups.values()]
+    todo = [(s, g) for s, g in jobs if any(cache.get(eval_spec(r, s, profile)) is None for r in g)]
+    log(f"{len(jobs)} trainings, {len(jobs) - len(todo)} with every evaluation cached, {len(todo)} to run")
+    start = time.perf_counter()
+    for done, (seed, group) in enumerate(todo, start=1):
+        tspec = train_spec(group[0], seed, profile)
+        trained = cache.get(tspec)
+        if trained is None or not Path(trained["result"]["checkpoint"], "config.json").is_file():
+            log(f"training {group[0].train_id} seed {seed} ({profile.steps} steps)")
+            result = train_fn(group[0], profile, dataset_root, checkpoint_root(work_dir, tspec), seed)
+            trained = cache.put(tspec, result, **provenance)
+        for row in group:
+            espec = eval_spec(row, seed, profile)
+            if cache.get(espec) is not None:
+                continue
+            result = eval_fn(trained["result"]["checkpoint"], row.infer, profile)
+            result["checkpoint"] = trained["result"]["checkpoint"]
+            cache.put(espec, result, **provenance)
+            rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
+            log(f"  {row.id:15s} seed {seed}: {rates} ({result['eval_seconds']:.0f} s)")
+        elapsed = time.perf_counter() - start
+        eta = elapsed / done * (len(todo) - done)
+        log(f"[{done}/{len(todo)}] elapsed {elapsed / 60:.1f} min, ETA {eta / 60:.1f} min")
+    trainings = [cache.get(train_spec(g[0], s, profile)) for s, g in jobs]
+    evaluations = [cache.get(eval_spec(r, s, profile)) for s in profile.seeds for r in rows]
+    return {
+        "dataset": {"root": str(dataset_root), **dataset_summary},
+        "trainings": [t for t in trainings if t is not None],
+        "evaluations": [e for e in evaluations if e is not None],
+    }
+
+
+def latency_checkpoints(evaluations: Sequence[dict], rows: Sequence[SimRow]) -> dict[str, tuple[str, dict]]:
+    """``{row: (checkpoint, overrides)}`` from each row's lowest-seed evaluation whose checkpoint still exists."""
+    out: dict[str, tuple[str, dict]] = {}
+    by_id = {row.id: row for row in rows}
+    for record in sorted(evaluations, key=lambda r: r["seed"]):
+        checkpoint = record["result"]["checkpoint"]
+        if record["row"] not in out and Path(checkpoint, "config.json").is_file():
+            out[record["row"]] = (checkpoint, by_id[record["row"]].infer)
+    return {row.id: out[row.id] for row in rows if row.id in out}

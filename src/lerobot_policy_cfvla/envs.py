@@ -1,0 +1,180 @@
+"""``--env.type=metaworld_fast``: LeRobot's MetaWorld env with cheaper CPU rendering and an episode cap.
+
+LeRobot's MetaWorld wrapper renders every observation at 480x480 with shadows, multisampling and reflections,
+~170 ms per step on a CPU without a GPU renderer (llvmpipe), which makes CPU evaluation of many checkpoints
+impractical. This env type is the same wrapper (``lerobot.envs.metaworld.MetaworldEnv``, same tasks, seeds,
+task strings, observation keys and success signal) with these knobs, applied to each env's MuJoCo model before
+its first render:
+
+- ``image_size``: render the ``corner2`` camera directly at ``image_size`` x ``image_size`` (default 96).
+- ``shadows`` / ``multisampling`` / ``reflections``: MuJoCo's shadow map, off-screen multisampling and
+  material reflectance (default all off: ~15 ms per step at 96x96 instead of ~170 ms; the scene still shows
+  every object, only shadows and mirror effects go).
+- ``max_episode_steps``: the rollout's step limit (LeRobot's wrapper fixes 500).
+
+Importing the plugin registers the type, so ``lerobot-eval --env.type=metaworld_fast --env.task=...`` works
+wherever the plugin is installed. Record demonstrations with the same settings
+(``python -m lerobot_policy_cfvla.data.metaworld_demos --fast-render``) so training frames and evaluation
+frames are rendered identically.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+
+METAWORLD_FAST = "metaworld_fast"
+MAX_EPISODE_STEPS = 500  # MetaWorld's own max_path_length, which LeRobot's wrapper uses
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How a MetaWorld env renders and how long its episodes may run (see the module docstring)."""
+
+    image_size: int | None = None  # None: the wrapper's 480x480
+    shadows: bool = True
+    multisampling: bool = True
+    reflections: bool = True
+    max_episode_steps: int = MAX_EPISODE_STEPS
+
+    def __post_init__(self) -> None:
+        """Reject sizes and step limits that cannot work."""
+        if self.image_size is not None and not 8 <= self.image_size <= 640:
+            raise ValueError(f"image_size must be between 8 and 640 pixels (or None), got {self.image_size}")
+        if not 1 <= self.max_episode_steps <= MAX_EPISODE_STEPS:
+            raise ValueError(
+                f"max_episode_steps must be between 1 and {MAX_EPISODE_STEPS} (MetaWorld's own limit), "
+                f"got {self.max_episode_steps}"
+            )
+
+    def as_dict(self) -> dict[str, Any]:
+        """Return the settings as a JSON-serialisable dict."""
+        return {
+            "image_size": self.image_size,
+            "shadows": self.shadows,
+            "multisampling": self.multisampling,
+            "reflections": self.reflections,
+            "max_episode_steps": self.max_episode_steps,
+        }
+
+
+STOCK_RENDER = RenderSettings()
+FAST_RENDER = RenderSettings(image_size=96, shadows=False, multisampling=False, reflections=False)
+
+
+def apply_render_settings(inner_env: Any, settings: RenderSettings) -> None:
+    """Apply ``settings`` to a MetaWorld env (the wrapper's inner ``_env``); call before its first render."""
+    model = inner_env.model
+    if not settings.shadows:
+        model.vis.quality.shadowsize = 0
+    if not settings.multisampling:
+        model.vis.quality.offsamples = 0
+    if not settings.reflections:
+        model.mat_reflectance[:] = 0.0
+    if settings.image_size is not None:
+        renderer = inner_env.mujoco_renderer
+        if getattr(renderer, "_viewers", None):
+            raise RuntimeError("apply_render_settings must run before the env's first render")
+        renderer.width = renderer.height = settings.image_size
+        inner_env.width = inner_env.height = settings.image_size
+
+
+_ENV_CLASSES: dict[type, type] = {}
+
+
+def configured_env_class(base: type | None = None) -> type:
+    """Subclass of LeRobot's ``MetaworldEnv`` (or of ``base``, itself one) that applies ``RenderSettings``."""
+    from lerobot.envs.metaworld import MetaworldEnv
+
+    base = base or MetaworldEnv
+    if base not in _ENV_CLASSES:
+
+        class ConfiguredMetaworldEnv(base):
+            """LeRobot's MetaWorld wrapper whose inner env gets ``render_settings`` before its first render."""
+
+            def __init__(self, *args: Any, render_settings: RenderSettings = STOCK_RENDER, **kwargs: Any):
+                size = render_settings.image_size
+                if size is not None:
+                    kwargs.setdefault("observation_width", size)
+                    kwargs.setdefault("observation_height", size)
+                super().__init__(*args, **kwargs)
+                self.render_settings = render_settings
+                self._max_episode_steps = render_settings.max_episode_steps
+
+            def _ensure_env(self) -> None:
+                fresh = self._env is None
+                super()._ensure_env()
+                if fresh:
+                    apply_render_settings(self._env, self.render_settings)
+
+        ConfiguredMetaworldEnv.__name__ = f"Configured{base.__name__}"
+        _ENV_CLASSES[base] = ConfiguredMetaworldEnv
+    return _ENV_CLASSES[base]
+
+
+@EnvConfig.register_subclass(METAWORLD_FAST)
+@dataclass
+class MetaworldFastEnv(MetaworldEnvConfig):
+    """LeRobot's ``metaworld`` env config plus the rendering and episode-length knobs of ``RenderSettings``."""
+
+    image_size: int = 96
+    shadows: bool = False
+    multisampling: bool = False
+    reflections: bool = False
+    max_episode_steps: int = MAX_EPISODE_STEPS
+
+    def __post_init__(self) -> None:
+        """Validate the knobs and declare the rendered image size as the pixel feature's shape."""
+        super().__post_init__()
+        settings = self.render_settings  # validates
+        shape = (settings.image_size, settings.image_size, 3)
+        for key in ("top", "pixels/top"):
+            if key in self.features:
+                self.features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
+
+    @classmethod
+    def from_render_settings(cls, task: str, settings: RenderSettings) -> MetaworldFastEnv:
+        """Build the env config for ``task`` (as ``--env.task`` takes it) that renders with ``settings``."""
+        if settings.image_size is None:
+            raise ValueError("metaworld_fast needs an image_size; STOCK_RENDER is --env.type=metaworld")
+        return cls(task=task, **settings.as_dict())
+
+    @property
+    def render_settings(self) -> RenderSettings:
+        """The knobs as ``RenderSettings``."""
+        return RenderSettings(
+            image_size=self.image_size,
+            shadows=self.shadows,
+            multisampling=self.multisampling,
+            reflections=self.reflections,
+            max_episode_steps=self.max_episode_steps,
+        )
+
+    def make_single_env(self, task: str, base: type | None = None) -> Any:
+        """One configured wrapper env for ``task`` (``base``: a ``MetaworldEnv`` subclass to configure)."""
+        return configured_env_class(base)(task=task, render_settings=self.render_settings, **self.gym_kwargs)
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
+        """``{task: {0: vector env of n_envs configured envs}}`` for each task in ``task`` (comma-separated)."""
+        import gymnasium as gym
+        from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
+
+        if not self.task:
+            raise ValueError(
+                "metaworld_fast needs --env.task (a task name, a comma-separated list or a group)"
+            )
+        if n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        vec_cls = gym.vector.AsyncVectorEnv if use_async_envs and n_envs > 1 else gym.vector.SyncVectorEnv
+        out: dict[str, dict[int, Any]] = {}
+        for group in (t.strip() for t in self.task.split(",") if t.strip()):
+            tasks = DIFFICULTY_TO_TASKS.get(group, [group])
+            out[group] = {
+                tid: vec_cls([lambda name=name: self.make_single_env(name) for _ in range(n_envs)])
+                for tid, name in enumerate(tasks)
+            }
+        return out

@@ -1,0 +1,137 @@
+"""The simulator tier end to end at toy size: real recording, lerobot-train, LeRobot's eval loop, latency, report.
+
+Also checks that a rerun is served from the cache, that changing an evaluation setting re-evaluates without
+retraining, and that the ``lerobot-eval`` command the report quotes runs the same env in a subprocess.
+"""
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+
+from benchmarks.common.results import ResultCache, run_metadata
+from benchmarks.sim.evaluate import eval_command, evaluate
+from benchmarks.sim.latency import measure_latency
+from benchmarks.sim.profile import SimProfile
+from benchmarks.sim.rows import SIM_ROWS_BY_ID
+from benchmarks.sim.runner import latency_checkpoints, run_sim_benchmark
+from benchmarks.sim.train import run_training
+
+pytest.importorskip("metaworld")
+pytest.importorskip("diffusers")
+
+TASK = "drawer-open-v3"
+PROFILE = SimProfile(
+    tasks=(TASK,),
+    seeds=(0,),
+    demos_per_task=1,
+    steps=2,
+    eval_episodes=2,
+    batch_size=4,
+    eval_batch_size=2,
+    max_episode_steps=150,  # the expert needs ~90 steps on drawer-open, and demos obey the cap too
+    image_size=48,
+    num_workers=0,
+    latency_repeats=2,
+)
+ROWS = [SIM_ROWS_BY_ID[r] for r in ("cf", "cf_nfe1", "diffusion")]
+
+
+class Counting:
+    def __init__(self, fn):
+        self.fn, self.calls = fn, 0
+
+    def __call__(self, *args):
+        self.calls += 1
+        return self.fn(*args)
+
+
+def counted_run(profile, rows, cache, root):
+    """``run_sim_benchmark`` with the real training and evaluation, counting their calls."""
+    train, evaluation = Counting(run_training), Counting(evaluate)
+    outcome = run_sim_benchmark(
+        profile,
+        rows,
+        cache,
+        root / "work",
+        train_fn=train,
+        eval_fn=evaluation,
+        log=lambda _: None,
+        progress=False,
+    )
+    return outcome, train.calls, evaluation.calls
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sim")
+    cache = ResultCache(root / "out" / "runs")
+    outcome, trainings, evaluations = counted_run(PROFILE, ROWS, cache, root)
+    return root, cache, outcome, trainings, evaluations
+
+
+def test_rows_sharing_a_checkpoint_train_once(run):
+    _, _, outcome, trainings, evaluations = run
+    assert trainings == 2 and evaluations == 3
+    assert outcome["dataset"]["episodes"] == 1
+    by_row = {e["row"]: e for e in outcome["evaluations"]}
+    assert list(by_row) == ["cf", "cf_nfe1", "diffusion"]
+    assert by_row["cf"]["result"]["checkpoint"] == by_row["cf_nfe1"]["result"]["checkpoint"]
+    for record in outcome["evaluations"]:
+        outcomes = record["result"]["tasks"][TASK]
+        assert len(outcomes) == PROFILE.eval_episodes and all(isinstance(o, bool) for o in outcomes)
+    for record in outcome["trainings"]:
+        assert record["result"]["train_seconds"] > 0
+        assert [int(step) for step, _ in record["result"]["logged_losses"]] == [1, 2]
+
+
+def test_rerun_is_cached_and_eval_settings_do_not_retrain(run):
+    root, cache, outcome, _, _ = run
+    again, trainings, evaluations = counted_run(PROFILE, ROWS, cache, root)
+    assert (trainings, evaluations) == (0, 0)
+    assert again["evaluations"] == outcome["evaluations"]
+    third, trainings, evaluations = counted_run(replace(PROFILE, eval_episodes=1), ROWS[:1], cache, root)
+    assert (trainings, evaluations) == (0, 1)
+    assert len(third["evaluations"][0]["result"]["tasks"][TASK]) == 1
+
+
+def test_latency_and_report(run):
+    root, _, outcome, _, _ = run
+    latency = measure_latency(latency_checkpoints(outcome["evaluations"], ROWS), PROFILE)
+    assert {row: latency[row]["nfe"] for row in latency} == {"cf": 2, "cf_nfe1": 1, "diffusion": 10}
+    assert latency["cf"]["sampling_ms"] > 0 and latency["diffusion"]["sampling_ms"] is None
+    assert all(latency[row]["chunk_ms"] > 0 for row in latency)
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    from sim_tier import write_report
+
+    out = root / "report"
+    out.mkdir()
+    entries = write_report(out, "toy", PROFILE, ROWS, outcome, latency, run_metadata(), 1.0)
+    assert [e["row"] for e in entries] == ["cf", "cf_nfe1", "diffusion"]
+    results = json.loads((out / "sim_results.json").read_text())
+    assert results["seeds_complete"] == [0]
+    assert results["aggregate"][0]["overall"]["episodes"] == PROFILE.eval_episodes
+    table = (out / "sim_table.md").read_text()
+    assert "LeRobot diffusion" in table and "--env.type=metaworld_fast" in table
+    assert (out / "sim_success_vs_latency.png").is_file() and (out / "sim_success_per_task.png").is_file()
+
+
+def test_quoted_lerobot_eval_command_runs(run, tmp_path):
+    _, _, outcome, _, _ = run
+    checkpoint = outcome["evaluations"][0]["result"]["checkpoint"]
+    command = eval_command(checkpoint, {}, replace(PROFILE, eval_episodes=1), str(tmp_path / "eval"))
+    args = shlex.split(command)
+    args[0] = str(Path(sys.executable).with_name("lerobot-eval"))
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+    assert info["per_task"][0]["task_group"] == TASK
