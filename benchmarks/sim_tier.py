@@ -24,6 +24,9 @@ from pathlib import Path
 
 import torch
 
+if "--no-progress" in sys.argv:  # tqdm reads this when LeRobot's eval module is imported, below
+    os.environ["TQDM_DISABLE"] = "1"
+
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
@@ -185,8 +188,6 @@ def write_report(
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    if args.no_progress:
-        os.environ["TQDM_DISABLE"] = "1"  # also LeRobot's rollout bars
     torch.set_num_threads(args.threads)
     profile, rows = select(args)
     out = args.out or Path(f"benchmarks/results/sim_{args.profile}")

@@ -57,8 +57,10 @@ class SimProfile:
 TASKS = ("drawer-open-v3", "sweep-into-v3", "push-v3")
 
 PROFILES: dict[str, SimProfile] = {
-    # About 15 minutes on 2 CPU cores: a smoke run of the whole pipeline, not a result.
-    "quick": SimProfile(tasks=TASKS[:2], seeds=(0,), demos_per_task=10, steps=100, eval_episodes=5),
-    # About 2.5 hours on 2 CPU cores: 27 trainings, 33 evaluations of 3 x 15 episodes.
-    "full": SimProfile(tasks=TASKS, seeds=(0, 1, 2), demos_per_task=25, steps=500, eval_episodes=15),
+    # About 15 minutes on 2 CPU cores (9 trainings, each ~40 s of lerobot-train start-up plus ~0.5-0.8 s per
+    # step): a smoke run of the whole pipeline on the easy task, not a result.
+    "quick": SimProfile(tasks=TASKS[:1], seeds=(0,), demos_per_task=10, steps=50, eval_episodes=5),
+    # About 2.5 hours on 2 CPU cores (~50 min per training seed): 27 trainings of 300 steps and 33
+    # evaluations of 3 tasks x 10 episodes, i.e. 90 episodes per row (30 per task) over the 3 seeds.
+    "full": SimProfile(tasks=TASKS, seeds=(0, 1, 2), demos_per_task=25, steps=300, eval_episodes=10),
 }

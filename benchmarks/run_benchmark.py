@@ -1,0 +1,49 @@
+"""The whole CF-VLA benchmark in one resumable command: the synthetic tier, then the MetaWorld tier.
+
+    python benchmarks/run_benchmark.py --profile quick   # both tiers' quick profiles
+    python benchmarks/run_benchmark.py --profile full    # both tiers' full profiles (~2.75 h on 2 CPU cores)
+
+Each tier caches every finished run under its results folder (``benchmarks/results/synthetic_<profile>``
+and ``benchmarks/results/sim_<profile>``), so rerunning the command after an interruption continues where it
+stopped. Extra arguments after ``--`` go to the MetaWorld tier (``benchmarks/sim_tier.py --help``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--profile", choices=("quick", "full"), default="quick")
+    parser.add_argument("--skip-synthetic", action="store_true", help="run only the MetaWorld tier")
+    parser.add_argument("sim_args", nargs=argparse.REMAINDER, help="-- then arguments for sim_tier.py")
+    args = parser.parse_args(argv)
+    sim_args = [a for a in args.sim_args if a != "--"]
+    synthetic_out = HERE / "results" / ("synthetic" if args.profile == "quick" else "synthetic_full")
+    steps = []
+    if not args.skip_synthetic:
+        steps.append(
+            [str(HERE / "synthetic_tier.py"), "--profile", args.profile, "--out", str(synthetic_out)]
+        )
+    steps.append([str(HERE / "sim_tier.py"), "--profile", args.profile, "--no-progress", *sim_args])
+    for command in steps:
+        start = time.perf_counter()
+        print("+ python " + " ".join(command), flush=True)
+        code = subprocess.run([sys.executable, *command], check=False).returncode
+        print(f"({(time.perf_counter() - start) / 60:.1f} min)", flush=True)
+        if code:
+            return code
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
