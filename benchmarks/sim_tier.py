@@ -70,6 +70,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--threads", type=int, default=2, help="torch threads for evaluation and latency")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="train and evaluate nothing: report the cached runs (re-measuring latency)",
+    )
     return parser.parse_args(argv)
 
 
@@ -104,12 +109,16 @@ def write_report(
     seconds: float,
 ) -> list[dict]:
     """Write sim_results.json, sim_table.md and the PNGs; return the aggregated entries."""
-    entries = aggregate_sim(outcome["evaluations"], rows, profile.tasks, latency)
     complete = [
         s
         for s in profile.seeds
         if all(any(e["row"] == r.id and e["seed"] == s for e in outcome["evaluations"]) for r in rows)
     ]
+    # Rows are compared on the same training seeds: the seeds every row has finished (all, if none has).
+    compared = (
+        [e for e in outcome["evaluations"] if e["seed"] in complete] if complete else outcome["evaluations"]
+    )
+    entries = aggregate_sim(compared, rows, profile.tasks, latency)
     example = outcome["evaluations"][0]["result"]["checkpoint"] if outcome["evaluations"] else "<checkpoint>"
     results = {
         "tier": "metaworld",
@@ -118,6 +127,7 @@ def write_report(
         "meta": meta,
         "wall_seconds": seconds,
         "seeds_complete": complete,
+        "aggregate_over": "seeds_complete" if complete else "all finished runs",
         "dataset": outcome["dataset"],
         "rows": {
             r.id: {
@@ -147,7 +157,9 @@ def write_report(
         f"trainings behind these results took {train_minutes:.1f} min and the {len(outcome['evaluations'])} "
         f"evaluations {eval_minutes:.1f} min (cached runs are not redone).",
         f"Command: `{meta['command']}`",
-        f"Training seeds with every row finished: {complete} of {list(profile.seeds)}.",
+        f"Training seeds with every row finished: {complete} of {list(profile.seeds)}; the table uses "
+        f"{'those seeds' if complete else 'every finished run'} ({len(outcome['evaluations']) - len(compared)} "
+        "finished evaluations of other seeds are in sim_results.json).",
         "",
         f"Tasks {list(profile.tasks)}; {outcome['dataset']['episodes']} expert demos "
         f"({profile.demos_per_task} per task, action noise std {profile.demo_noise_std}, "
@@ -204,6 +216,7 @@ def main(argv: list[str] | None = None) -> None:
         provenance={"git_commit": meta["git_commit"], "git_dirty": meta["git_dirty"]},
         progress=not args.no_progress,
         log=partial(print, flush=True),
+        run_missing=not args.report_only,
     )
     print("measuring latency side by side")
     latency = measure_latency(latency_checkpoints(outcome["evaluations"], rows), profile)

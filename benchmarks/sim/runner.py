@@ -63,8 +63,12 @@ def run_sim_benchmark(
     log: Callable[[str], None] = print,
     provenance: dict[str, Any] | None = None,
     progress: bool = True,
+    run_missing: bool = True,
 ) -> dict[str, Any]:
-    """Run what is missing; return ``{"dataset", "trainings", "evaluations"}`` (cached records, ordered)."""
+    """Run what is missing; return ``{"dataset", "trainings", "evaluations"}`` (cached records, ordered).
+
+    ``run_missing=False`` only collects what is cached (a report of a partial run; nothing is trained).
+    """
     provenance = provenance or {}
     dataset_root, dataset_summary = ensure_dataset(profile, work_dir, progress=progress)
     log(f"dataset {dataset_root}: {dataset_summary['episodes']} episodes, {dataset_summary['frames']} frames")
@@ -74,6 +78,8 @@ def run_sim_benchmark(
     jobs = [(seed, group) for seed in profile.seeds for group in groups.values()]
     todo = [(s, g) for s, g in jobs if any(cache.get(eval_spec(r, s, profile)) is None for r in g)]
     log(f"{len(jobs)} trainings, {len(jobs) - len(todo)} with every evaluation cached, {len(todo)} to run")
+    if not run_missing:
+        todo = []
     start = time.perf_counter()
     for done, (seed, group) in enumerate(todo, start=1):
         tspec = train_spec(group[0], seed, profile)

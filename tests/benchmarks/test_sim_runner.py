@@ -53,7 +53,7 @@ class Counting:
         return self.fn(*args)
 
 
-def counted_run(profile, rows, cache, root):
+def counted_run(profile, rows, cache, root, run_missing=True):
     """``run_sim_benchmark`` with the real training and evaluation, counting their calls."""
     train, evaluation = Counting(run_training), Counting(evaluate)
     outcome = run_sim_benchmark(
@@ -65,6 +65,7 @@ def counted_run(profile, rows, cache, root):
         eval_fn=evaluation,
         log=lambda _: None,
         progress=False,
+        run_missing=run_missing,
     )
     return outcome, train.calls, evaluation.calls
 
@@ -99,6 +100,11 @@ def test_rerun_is_cached_and_eval_settings_do_not_retrain(run):
     assert again["evaluations"] == outcome["evaluations"]
     third, trainings, evaluations = counted_run(replace(PROFILE, eval_episodes=1), ROWS[:1], cache, root)
     assert (trainings, evaluations) == (0, 1)
+    partial, trainings, evaluations = counted_run(
+        replace(PROFILE, seeds=(0, 1)), ROWS, cache, root, run_missing=False
+    )
+    assert (trainings, evaluations) == (0, 0)  # a report of what is cached: seed 1 is not run
+    assert partial["evaluations"] == outcome["evaluations"]
     assert len(third["evaluations"][0]["result"]["tasks"][TASK]) == 1
 
 
