@@ -122,24 +122,31 @@ def plot_success_vs_latency(entries: Sequence[dict[str, Any]], path: str | Path)
     timed = [e for e in entries if e.get("chunk_ms") is not None]
     if not timed:
         return None
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8), sharey=True)
+    from matplotlib.ticker import ScalarFormatter
+
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5), sharey=True)
+    colors = plt.get_cmap("tab20")(range(len(timed)))
     for ax, key, title in (
         (axes[0], "sampling_ms", "action sampling (cfvla rows)"),
         (axes[1], "chunk_ms", "whole action chunk (every row)"),
     ):
-        for e in timed:
+        for color, e in zip(colors, timed, strict=True):
             if e.get(key) is None:
                 continue
             o = e["overall"]
             rate = 100 * o["rate"]
             err = [[rate - 100 * o["low"]], [100 * o["high"] - rate]]
             marker = "s" if e["policy_type"] != "cfvla" else "o"
-            ax.errorbar(e[key], rate, yerr=err, fmt=marker, capsize=3)
-            ax.annotate(e["label"], (e[key], rate), textcoords="offset points", xytext=(5, 4), fontsize=7)
+            label = e["label"] if ax is axes[1] else None
+            ax.errorbar(e[key], rate, yerr=err, fmt=marker, capsize=3, color=color, label=label, alpha=0.85)
         ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(ScalarFormatter())
+        ax.tick_params(axis="x", which="minor", labelsize=7)
         ax.set_xlabel(f"{title}, ms (batch 1, CPU)")
         ax.set_title(title)
         ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     axes[0].set_ylabel("success %, all tasks (Wilson 95%)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
