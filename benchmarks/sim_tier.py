@@ -176,6 +176,17 @@ def write_report(
         "(encoding plus sampling) for every policy; ratios to flow NFE 10.",
         "",
         markdown_table(entries, profile.tasks),
+        *(
+            [
+                "Every finished run, including seeds not every row has finished (rows may differ in seeds):",
+                "",
+                markdown_table(
+                    aggregate_sim(outcome["evaluations"], rows, profile.tasks, latency), profile.tasks
+                ),
+            ]
+            if len(compared) < len(outcome["evaluations"])
+            else []
+        ),
         "Rows (`--policy.*` at training; evaluation-time overrides):",
         "",
         *[

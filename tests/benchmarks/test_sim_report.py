@@ -104,3 +104,26 @@ def test_plots_are_written(tmp_path):
     assert plot_success_vs_latency(entries, tmp_path / "a.png").stat().st_size > 1000
     assert plot_success_per_task(entries, TASKS, tmp_path / "b.png").stat().st_size > 1000
     assert plot_success_vs_latency(aggregate_sim(EVALUATIONS, ROWS, TASKS), tmp_path / "c.png") is None
+
+
+def test_report_compares_rows_on_the_seeds_every_row_finished(tmp_path):
+    import json
+    import sys
+    from pathlib import Path
+
+    from benchmarks.common.results import run_metadata
+    from benchmarks.sim.profile import SimProfile
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+    from sim_tier import write_report
+
+    profile = SimProfile(tasks=TASKS, seeds=(0, 1), demos_per_task=1, steps=1, eval_episodes=4)
+    outcome = {"dataset": {"episodes": 2, "frames": 9}, "trainings": [], "evaluations": EVALUATIONS}
+    rows = [SIM_ROWS_BY_ID[r] for r in ("cf", "flow10", "act")]
+    entries = write_report(tmp_path, "toy", profile, rows, outcome, LATENCY, run_metadata(), 1.0)
+    assert all(e["seeds"] == [0] for e in entries)  # act has only seed 0, so seed 1 is left out of the table
+    assert entries[0]["overall"]["successes"] == 4  # cf seed 0 alone: 3 + 1
+    results = json.loads((tmp_path / "sim_results.json").read_text())
+    assert results["seeds_complete"] == [0] and len(results["evaluations"]) == len(EVALUATIONS)
+    table = (tmp_path / "sim_table.md").read_text()
+    assert "Every finished run" in table  # the second table shows seed 1 of cf and flow10 too
