@@ -22,6 +22,8 @@ import torch
 from lerobot.envs.factory import make_env, make_env_pre_post_processors
 from lerobot.envs.utils import close_envs, preprocess_observation
 
+from lerobot_policy_cfvla import CFVLAPolicy
+
 from .evaluate import env_config, load_policy
 from .profile import SimProfile
 
@@ -70,8 +72,7 @@ def measure_latency(
         policy, pre, _ = load_policy(checkpoint, overrides, env_cfg)
         env_pre, _ = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
         batch = pre(env_pre(dict(raw)))
-        is_cfvla = hasattr(policy, "method") and hasattr(policy, "model")
-        loaded[row] = (policy, batch, is_cfvla)
+        loaded[row] = (policy, batch, isinstance(policy, CFVLAPolicy))
     chunk = {row: [] for row in loaded}
     sampling = {row: [] for row in loaded}
     for repeat in range(repeats + 1):  # the first pass warms up
@@ -95,7 +96,7 @@ def measure_latency(
 
 def network_evaluations(policy: Any) -> int:
     """Network evaluations per action chunk (see the module docstring)."""
-    if hasattr(policy, "method") and hasattr(policy, "phase"):
+    if isinstance(policy, CFVLAPolicy):
         return int(policy.method.num_evaluations(policy.phase))
     steps = getattr(policy.config, "num_inference_steps", None)
     if steps is not None:

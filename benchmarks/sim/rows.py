@@ -20,11 +20,6 @@ class SimRow(Row):
         """Rows with the same policy type and training fields share one trained checkpoint."""
         return f"{self.policy_type}:{super().train_id}"
 
-    @property
-    def is_peer(self) -> bool:
-        """A LeRobot policy other than cfvla."""
-        return self.policy_type != "cfvla"
-
 
 SIM_ROWS: tuple[SimRow, ...] = (
     *(SimRow(r.id, r.label, r.train, r.infer) for r in ROWS),

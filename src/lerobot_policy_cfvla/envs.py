@@ -20,7 +20,8 @@ frames are rendered identically.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
+from functools import cache
 from typing import Any
 
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -53,13 +54,7 @@ class RenderSettings:
 
     def as_dict(self) -> dict[str, Any]:
         """Return the settings as a JSON-serialisable dict."""
-        return {
-            "image_size": self.image_size,
-            "shadows": self.shadows,
-            "multisampling": self.multisampling,
-            "reflections": self.reflections,
-            "max_episode_steps": self.max_episode_steps,
-        }
+        return asdict(self)
 
 
 STOCK_RENDER = RenderSettings()
@@ -83,37 +78,30 @@ def apply_render_settings(inner_env: Any, settings: RenderSettings) -> None:
         inner_env.width = inner_env.height = settings.image_size
 
 
-_ENV_CLASSES: dict[type, type] = {}
-
-
-def configured_env_class(base: type | None = None) -> type:
-    """Subclass of LeRobot's ``MetaworldEnv`` (or of ``base``, itself one) that applies ``RenderSettings``."""
+@cache
+def configured_env_class() -> type:
+    """Subclass of LeRobot's ``MetaworldEnv`` that applies ``RenderSettings`` before the first render."""
     from lerobot.envs.metaworld import MetaworldEnv
 
-    base = base or MetaworldEnv
-    if base not in _ENV_CLASSES:
+    class ConfiguredMetaworldEnv(MetaworldEnv):
+        """LeRobot's MetaWorld wrapper whose inner env gets ``render_settings`` before its first render."""
 
-        class ConfiguredMetaworldEnv(base):
-            """LeRobot's MetaWorld wrapper whose inner env gets ``render_settings`` before its first render."""
+        def __init__(self, *args: Any, render_settings: RenderSettings = STOCK_RENDER, **kwargs: Any):
+            size = render_settings.image_size
+            if size is not None:
+                kwargs.setdefault("observation_width", size)
+                kwargs.setdefault("observation_height", size)
+            super().__init__(*args, **kwargs)
+            self.render_settings = render_settings
+            self._max_episode_steps = render_settings.max_episode_steps
 
-            def __init__(self, *args: Any, render_settings: RenderSettings = STOCK_RENDER, **kwargs: Any):
-                size = render_settings.image_size
-                if size is not None:
-                    kwargs.setdefault("observation_width", size)
-                    kwargs.setdefault("observation_height", size)
-                super().__init__(*args, **kwargs)
-                self.render_settings = render_settings
-                self._max_episode_steps = render_settings.max_episode_steps
+        def _ensure_env(self) -> None:
+            fresh = self._env is None
+            super()._ensure_env()
+            if fresh:
+                apply_render_settings(self._env, self.render_settings)
 
-            def _ensure_env(self) -> None:
-                fresh = self._env is None
-                super()._ensure_env()
-                if fresh:
-                    apply_render_settings(self._env, self.render_settings)
-
-        ConfiguredMetaworldEnv.__name__ = f"Configured{base.__name__}"
-        _ENV_CLASSES[base] = ConfiguredMetaworldEnv
-    return _ENV_CLASSES[base]
+    return ConfiguredMetaworldEnv
 
 
 @EnvConfig.register_subclass(METAWORLD_FAST)
@@ -146,17 +134,11 @@ class MetaworldFastEnv(MetaworldEnvConfig):
     @property
     def render_settings(self) -> RenderSettings:
         """The knobs as ``RenderSettings``."""
-        return RenderSettings(
-            image_size=self.image_size,
-            shadows=self.shadows,
-            multisampling=self.multisampling,
-            reflections=self.reflections,
-            max_episode_steps=self.max_episode_steps,
-        )
+        return RenderSettings(**{f.name: getattr(self, f.name) for f in fields(RenderSettings)})
 
-    def make_single_env(self, task: str, base: type | None = None) -> Any:
-        """One configured wrapper env for ``task`` (``base``: a ``MetaworldEnv`` subclass to configure)."""
-        return configured_env_class(base)(task=task, render_settings=self.render_settings, **self.gym_kwargs)
+    def make_single_env(self, task: str) -> Any:
+        """One configured wrapper env for ``task``."""
+        return configured_env_class()(task=task, render_settings=self.render_settings, **self.gym_kwargs)
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
         """``{task: {0: vector env of n_envs configured envs}}`` for each task in ``task`` (comma-separated)."""
