@@ -1,8 +1,9 @@
 """Evaluation through LeRobot's own eval loop (``lerobot_eval.eval_policy_all``), as ``lerobot-eval`` runs it.
 
-The steps are ``lerobot-eval``'s (``eval_main``): ``make_env``, ``make_policy`` from the checkpoint with
-``--policy.<field>`` overrides, the saved processors with the device override, the env's processors, then
-``eval_policy_all`` with fixed seeds under ``torch.no_grad``. It runs in this process rather than as a
+The steps are ``lerobot-eval``'s (``eval_main``): ``set_seed(--seed)``, ``make_env``, ``make_policy`` from the
+checkpoint with ``--policy.<field>`` overrides, the saved processors with the device override, the env's
+processors, then ``eval_policy_all`` with fixed env seeds under ``torch.no_grad``. The policy's sampling noise
+is seeded too, so the quoted command gives the same episodes. It runs in this process rather than as a
 subprocess so that no videos are rendered (``lerobot-eval`` always renders up to 10) and no interpreter start
 is paid per evaluation; the env is ``--env.type=metaworld_fast`` with the profile's render settings, the same
 ones the demos were recorded with. The equivalent command is returned alongside for reference.
@@ -22,6 +23,7 @@ from lerobot.envs.factory import make_env, make_env_pre_post_processors
 from lerobot.envs.utils import close_envs
 from lerobot.policies import make_policy, make_pre_post_processors
 from lerobot.scripts.lerobot_eval import eval_policy_all
+from lerobot.utils.random_utils import set_seed
 
 from lerobot_policy_cfvla.envs import MetaworldFastEnv
 
@@ -74,11 +76,15 @@ def eval_command(checkpoint: str | Path, overrides: dict[str, Any], profile: Sim
 
 
 def evaluate(checkpoint: str | Path, overrides: dict[str, Any], profile: SimProfile) -> dict[str, Any]:
-    """Success of every task's episodes: ``{"tasks": {task: [bool, ...]}, "eval_seconds": s}``."""
+    """Every task's episodes: ``{"tasks": {task: [success, ...]}, "sum_rewards": {task: [...]}, "eval_seconds"}``.
+
+    Seeded, envs made, then the policy, in ``eval_main``'s order, so the random state each sees is the same.
+    """
     env_cfg = env_config(profile)
+    set_seed(profile.eval_start_seed)
+    envs = make_env(env_cfg, n_envs=min(profile.eval_batch_size, profile.eval_episodes))
     policy, pre, post = load_policy(checkpoint, overrides, env_cfg)
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
-    envs = make_env(env_cfg, n_envs=min(profile.eval_batch_size, profile.eval_episodes))
     start = time.perf_counter()
     try:
         with torch.no_grad():
@@ -98,10 +104,12 @@ def evaluate(checkpoint: str | Path, overrides: dict[str, Any], profile: SimProf
             )
     finally:
         close_envs(envs)
-    tasks = {
-        entry["task_group"]: [bool(s) for s in entry["metrics"]["successes"]] for entry in info["per_task"]
-    }
-    missing = [t for t in profile.tasks if t not in tasks]
+    metrics = {entry["task_group"]: entry["metrics"] for entry in info["per_task"]}
+    missing = [t for t in profile.tasks if t not in metrics]
     if missing:
         raise RuntimeError(f"eval_policy_all returned no episodes for tasks {missing}")
-    return {"tasks": {t: tasks[t] for t in profile.tasks}, "eval_seconds": time.perf_counter() - start}
+    return {
+        "tasks": {t: [bool(s) for s in metrics[t]["successes"]] for t in profile.tasks},
+        "sum_rewards": {t: [float(r) for r in metrics[t]["sum_rewards"]] for t in profile.tasks},
+        "eval_seconds": time.perf_counter() - start,
+    }

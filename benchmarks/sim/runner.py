@@ -20,6 +20,8 @@ from .rows import SimRow, policy_fields
 from .train import run_training
 
 BENCH_VERSION = 1  # bump when a code change changes what a run gives (invalidates the cache)
+EVAL_VERSION = 2  # bump when a code change changes what an evaluation gives (re-evaluates, keeps trainings)
+# 2: the policy's sampling noise is seeded as lerobot-eval seeds it (set_seed(--seed) before make_env)
 
 TrainFn = Callable[[SimRow, SimProfile, Path, Path, int], dict]
 EvalFn = Callable[[str, dict, SimProfile], dict]
@@ -45,6 +47,7 @@ def eval_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
     """Cache identity of one evaluation: its training, the evaluation settings and the overrides."""
     settings = {k: getattr(profile, k) for k in EVAL_SETTINGS} | {"tasks": list(profile.tasks)}
     config = train_spec(row, seed, profile).config | {"evaluation": settings, "infer": row.infer}
+    config["eval_version"] = EVAL_VERSION
     return RunSpec(group="eval", row=row.id, seed=seed, config=config)
 
 

@@ -1,7 +1,7 @@
 """The simulator tier end to end at toy size: real recording, lerobot-train, LeRobot's eval loop, latency, report.
 
 Also checks that a rerun is served from the cache, that changing an evaluation setting re-evaluates without
-retraining, and that the ``lerobot-eval`` command the report quotes runs the same env in a subprocess.
+retraining, and that the ``lerobot-eval`` command the report quotes gives the same episodes in a subprocess.
 """
 
 import json
@@ -130,14 +130,19 @@ def test_latency_and_report(run):
     assert (out / "sim_success_vs_latency.png").is_file() and (out / "sim_success_per_task.png").is_file()
 
 
-def test_quoted_lerobot_eval_command_runs(run, tmp_path):
+def test_quoted_lerobot_eval_command_gives_the_same_episodes(run, tmp_path):
+    """The command the report quotes reproduces the in-process evaluation episode for episode (seeded noise)."""
     _, _, outcome, _, _ = run
-    checkpoint = outcome["evaluations"][0]["result"]["checkpoint"]
-    command = eval_command(checkpoint, {}, replace(PROFILE, eval_episodes=1), str(tmp_path / "eval"))
+    record = outcome["evaluations"][0]
+    checkpoint = record["result"]["checkpoint"]
+    command = eval_command(checkpoint, SIM_ROWS_BY_ID[record["row"]].infer, PROFILE, str(tmp_path / "eval"))
     args = shlex.split(command)
     args[0] = str(Path(sys.executable).with_name("lerobot-eval"))
     proc = subprocess.run(args, capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
-    assert info["overall"]["n_episodes"] == 1
-    assert info["per_task"][0]["task_group"] == TASK
+    assert info["overall"]["n_episodes"] == PROFILE.eval_episodes
+    (task,) = info["per_task"]
+    assert task["task_group"] == TASK
+    assert task["metrics"]["successes"] == record["result"]["tasks"][TASK]
+    assert task["metrics"]["sum_rewards"] == pytest.approx(record["result"]["sum_rewards"][TASK], rel=1e-4)
