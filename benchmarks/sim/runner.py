@@ -19,7 +19,7 @@ from .profile import SimProfile
 from .rows import SimRow, policy_fields
 from .train import run_training
 
-BENCH_VERSION = 1  # bump when a code change changes what a run gives (invalidates the cache)
+BENCH_VERSION = 1  # bump when a code change changes what a training gives (retrains and re-evaluates all)
 EVAL_VERSION = 2  # bump when a code change changes what an evaluation gives (re-evaluates, keeps trainings)
 # 2: the policy's sampling noise is seeded as lerobot-eval seeds it (set_seed(--seed) before make_env)
 

@@ -146,3 +146,15 @@ def test_quoted_lerobot_eval_command_gives_the_same_episodes(run, tmp_path):
     assert task["task_group"] == TASK
     assert task["metrics"]["successes"] == record["result"]["tasks"][TASK]
     assert task["metrics"]["sum_rewards"] == pytest.approx(record["result"]["sum_rewards"][TASK], rel=1e-4)
+
+
+def test_eval_version_reevaluates_without_retraining(monkeypatch):
+    import benchmarks.sim.runner as runner
+
+    row = SIM_ROWS_BY_ID["cf"]
+    train_key, eval_key = runner.train_spec(row, 0, PROFILE).key, runner.eval_spec(row, 0, PROFILE).key
+    monkeypatch.setattr(runner, "EVAL_VERSION", runner.EVAL_VERSION + 1)
+    assert runner.train_spec(row, 0, PROFILE).key == train_key
+    assert runner.eval_spec(row, 0, PROFILE).key != eval_key
+    monkeypatch.setattr(runner, "BENCH_VERSION", runner.BENCH_VERSION + 1)
+    assert runner.train_spec(row, 0, PROFILE).key != train_key
