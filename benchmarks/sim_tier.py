@@ -148,6 +148,14 @@ def write_report(
     (out / "sim_results.json").write_text(json.dumps(results, indent=1))
     train_minutes = sum(t["result"]["train_seconds"] for t in outcome["trainings"]) / 60
     eval_minutes = sum(e["result"]["eval_seconds"] for e in outcome["evaluations"]) / 60
+    every_run_table = []
+    if len(compared) < len(outcome["evaluations"]):
+        every_run = aggregate_sim(outcome["evaluations"], rows, profile.tasks, latency)
+        every_run_table = [
+            "Every finished run, including seeds not every row has finished (rows may differ in seeds):",
+            "",
+            markdown_table(every_run, profile.tasks),
+        ]
     lines = [
         f"# MetaWorld tier ({name} profile)",
         "",
@@ -176,17 +184,7 @@ def write_report(
         "(encoding plus sampling) for every policy; ratios to flow NFE 10.",
         "",
         markdown_table(entries, profile.tasks),
-        *(
-            [
-                "Every finished run, including seeds not every row has finished (rows may differ in seeds):",
-                "",
-                markdown_table(
-                    aggregate_sim(outcome["evaluations"], rows, profile.tasks, latency), profile.tasks
-                ),
-            ]
-            if len(compared) < len(outcome["evaluations"])
-            else []
-        ),
+        *every_run_table,
         "Rows (`--policy.*` at training; evaluation-time overrides):",
         "",
         *[

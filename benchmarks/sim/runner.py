@@ -46,8 +46,11 @@ def train_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
 def eval_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
     """Cache identity of one evaluation: its training, the evaluation settings and the overrides."""
     settings = {k: getattr(profile, k) for k in EVAL_SETTINGS} | {"tasks": list(profile.tasks)}
-    config = train_spec(row, seed, profile).config | {"evaluation": settings, "infer": row.infer}
-    config["eval_version"] = EVAL_VERSION
+    config = train_spec(row, seed, profile).config | {
+        "eval_version": EVAL_VERSION,
+        "evaluation": settings,
+        "infer": row.infer,
+    }
     return RunSpec(group="eval", row=row.id, seed=seed, config=config)
 
 
