@@ -27,6 +27,14 @@ class SimProfile:
     max_episode_steps: int = 200  # the longest expert demo of these tasks is ~100 steps
     num_workers: int = 1
     latency_repeats: int = 30
+    # How the work runs, not what it gives (so not in the cache keys; tests check both claims):
+    # lerobot-train's DataLoader workers are forked instead of LeRobot's default "spawn", which re-imports
+    # LeRobot in each worker (~17 s per training here). The dataset holds images, not videos, so no
+    # fork-unsafe decoder is involved, and the trained weights are bit-identical.
+    dataloader_start_method: str = "fork"
+    # The evaluation envs step in worker processes (gymnasium's AsyncVectorEnv, lerobot-eval's default) instead
+    # of one after another in this process: the same episodes, ~30% less evaluation time on 2 cores.
+    eval_async_envs: bool = True
 
     def __post_init__(self) -> None:
         """Reject settings that cannot run."""
@@ -35,6 +43,10 @@ class SimProfile:
         for name in ("demos_per_task", "steps", "eval_episodes", "batch_size", "eval_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.dataloader_start_method not in ("fork", "spawn", "forkserver"):
+            raise ValueError(
+                f"dataloader_start_method must be fork, spawn or forkserver, got {self.dataloader_start_method!r}"
+            )
         if not 1 <= self.n_action_steps <= self.chunk_size:
             raise ValueError(f"n_action_steps must lie in [1, chunk_size], got {self.n_action_steps}")
 

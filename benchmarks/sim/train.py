@@ -38,6 +38,7 @@ def train_command(
         f"--log_freq={max(profile.steps // 10, 1)}",
         f"--batch_size={profile.batch_size}",
         f"--num_workers={profile.num_workers}",
+        f"--dataloader_multiprocessing_context={profile.dataloader_start_method}",
         f"--seed={seed}",
         "--wandb.enable=false",
     ]

@@ -12,6 +12,12 @@ its first render:
   every object, only shadows and mirror effects go).
 - ``max_episode_steps``: the rollout's step limit (LeRobot's wrapper fixes 500).
 
+With ``use_async_envs`` (``lerobot-eval``'s default) the envs step in worker processes started by a forkserver
+that has imported this module and LeRobot's MetaWorld wrapper, as LeRobot starts its own MetaWorld workers
+(``forkserver``). A plain ``fork`` would copy the parent's OpenGL state: once the parent has rendered (say,
+recorded demos or evaluated synchronously), Mesa's llvmpipe threads are gone in the child and its first render
+hangs. The preload keeps worker start-up to a fork instead of a fresh import of LeRobot per worker.
+
 Importing the plugin registers the type, so ``lerobot-eval --env.type=metaworld_fast --env.task=...`` works
 wherever the plugin is installed. Record demonstrations with the same settings
 (``python -m lerobot_policy_cfvla.data.metaworld_demos --fast-render``) so training frames and evaluation
@@ -20,8 +26,9 @@ frames are rendered identically.
 
 from __future__ import annotations
 
+import multiprocessing
 from dataclasses import asdict, dataclass, fields
-from functools import cache
+from functools import cache, partial
 from typing import Any
 
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -58,6 +65,19 @@ class RenderSettings:
 
 
 STOCK_RENDER = RenderSettings()
+ASYNC_START_METHOD = "forkserver"  # see the module docstring: fork hangs once the parent has rendered
+WORKER_MODULES = (__name__, "lerobot.envs.metaworld")
+
+
+def preload_worker_modules() -> None:
+    """Have the forkserver import what an env worker needs, so each worker starts as a fork of it.
+
+    Takes effect only if the forkserver has not started yet in this process (then workers import on their own,
+    slower but the same envs). The modules render nothing on import, so the server holds no OpenGL state.
+    """
+    multiprocessing.set_forkserver_preload(list(WORKER_MODULES))
+
+
 FAST_RENDER = RenderSettings(image_size=96, shadows=False, multisampling=False, reflections=False)
 
 
@@ -151,7 +171,10 @@ class MetaworldFastEnv(MetaworldEnvConfig):
             )
         if n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-        vec_cls = gym.vector.AsyncVectorEnv if use_async_envs and n_envs > 1 else gym.vector.SyncVectorEnv
+        vec_cls: Any = gym.vector.SyncVectorEnv
+        if use_async_envs and n_envs > 1:
+            vec_cls = partial(gym.vector.AsyncVectorEnv, context=ASYNC_START_METHOD)
+            preload_worker_modules()
         out: dict[str, dict[int, Any]] = {}
         for group in (t.strip() for t in self.task.split(",") if t.strip()):
             tasks = DIFFICULTY_TO_TASKS.get(group, [group])

@@ -15,6 +15,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
+import torch
 
 from benchmarks.common.results import ResultCache, run_metadata
 from benchmarks.sim.evaluate import eval_command, evaluate
@@ -22,7 +23,7 @@ from benchmarks.sim.latency import measure_latency
 from benchmarks.sim.profile import SimProfile
 from benchmarks.sim.rows import SIM_ROWS_BY_ID
 from benchmarks.sim.runner import latency_checkpoints, run_sim_benchmark
-from benchmarks.sim.train import run_training
+from benchmarks.sim.train import checkpoint_dir, run_training
 
 pytest.importorskip("metaworld")
 pytest.importorskip("diffusers")
@@ -38,7 +39,7 @@ PROFILE = SimProfile(
     eval_batch_size=2,
     max_episode_steps=150,  # the expert needs ~90 steps on drawer-open, and demos obey the cap too
     image_size=48,
-    num_workers=0,
+    num_workers=1,  # forked DataLoader worker (the profile default); one test trains with "spawn" to compare
     latency_repeats=2,
 )
 ROWS = [SIM_ROWS_BY_ID[r] for r in ("cf", "cf_nfe1", "diffusion")]
@@ -158,3 +159,43 @@ def test_eval_version_reevaluates_without_retraining(monkeypatch):
     assert runner.eval_spec(row, 0, PROFILE).key != eval_key
     monkeypatch.setattr(runner, "BENCH_VERSION", runner.BENCH_VERSION + 1)
     assert runner.train_spec(row, 0, PROFILE).key != train_key
+
+
+def test_async_envs_give_the_same_episodes_as_sync(run):
+    """Stepping the eval envs in worker processes (the profile default) changes the time, not the episodes.
+
+    The fixture's evaluations ran async after this process had rendered (it recorded the demos), the case in
+    which forked env workers hang; they start from a forkserver instead (``lerobot_policy_cfvla.envs``).
+    """
+    _, _, outcome, _, _ = run
+    record = outcome["evaluations"][0]
+    assert PROFILE.eval_async_envs
+    sync = evaluate(
+        record["result"]["checkpoint"],
+        SIM_ROWS_BY_ID[record["row"]].infer,
+        replace(PROFILE, eval_async_envs=False),
+    )
+    assert sync["tasks"] == record["result"]["tasks"]
+    for task, rewards in record["result"]["sum_rewards"].items():
+        assert sync["sum_rewards"][task] == pytest.approx(rewards, rel=1e-6)
+
+
+def test_forked_dataloader_workers_train_the_same_weights_as_spawned(run, tmp_path):
+    """The DataLoader start method (fork in the profile, LeRobot's default spawn) leaves the weights bit-identical."""
+    from safetensors.torch import load_file
+
+    _, _, outcome, _, _ = run
+    forked = next(t for t in outcome["trainings"] if t["row"] == SIM_ROWS_BY_ID["cf"].train_id)
+    assert "--dataloader_multiprocessing_context=fork" in forked["result"]["command"]
+    spawned = run_training(
+        SIM_ROWS_BY_ID["cf"],
+        replace(PROFILE, dataloader_start_method="spawn"),
+        Path(outcome["dataset"]["root"]),
+        tmp_path / "spawn",
+        0,
+    )
+    a = load_file(Path(forked["result"]["checkpoint"], "model.safetensors"))
+    b = load_file(checkpoint_dir(tmp_path / "spawn") / "model.safetensors")
+    assert a.keys() == b.keys() and len(a) > 0
+    assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])][:5]
+    assert [list(x) for x in spawned["logged_losses"]] == forked["result"]["logged_losses"]
