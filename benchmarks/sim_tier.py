@@ -1,7 +1,7 @@
 """MetaWorld simulator tier of the CF-VLA benchmark: success and latency of every row on LeRobot's MetaWorld.
 
     python benchmarks/sim_tier.py --profile quick   # ~15 min on 2 CPU cores: a smoke run, not a result
-    python benchmarks/sim_tier.py --profile full    # ~2.5 h on 2 CPU cores
+    python benchmarks/sim_tier.py --profile full    # ~2.2 h on 2 CPU cores
 
 Records scripted-expert demos of the profile's tasks (the plugin's recorder, ``--env.type=metaworld_fast``
 rendering), trains every row with ``lerobot-train`` (cfvla lite rows of the paper's tables, LeRobot's ACT and

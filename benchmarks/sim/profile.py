@@ -33,7 +33,7 @@ class SimProfile:
     # fork-unsafe decoder is involved, and the trained weights are bit-identical.
     dataloader_start_method: str = "fork"
     # The evaluation envs step in worker processes (gymnasium's AsyncVectorEnv, lerobot-eval's default) instead
-    # of one after another in this process: the same episodes, ~30% less evaluation time on 2 cores.
+    # of one after another in this process: the same episodes, ~35% less evaluation time on 2 cores.
     eval_async_envs: bool = True
 
     def __post_init__(self) -> None:
@@ -72,7 +72,8 @@ PROFILES: dict[str, SimProfile] = {
     # About 15 minutes on 2 CPU cores (9 trainings, each ~40 s of lerobot-train start-up plus ~0.5-0.8 s per
     # step): a smoke run of the whole pipeline on the easy task, not a result.
     "quick": SimProfile(tasks=TASKS[:1], seeds=(0,), demos_per_task=10, steps=50, eval_episodes=5),
-    # About 2.5 hours on 2 CPU cores (~50 min per training seed): 27 trainings of 300 steps and 33
-    # evaluations of 3 tasks x 10 episodes, i.e. 90 episodes per row (30 per task) over the 3 seeds.
+    # About 2.2 hours on 2 CPU cores (measured: ~44 min per training seed, ~1 min of demos): 27 trainings of
+    # 300 steps and 33 evaluations of 3 tasks x 10 episodes, i.e. 90 episodes per row (30 per task) over the
+    # 3 seeds.
     "full": SimProfile(tasks=TASKS, seeds=(0, 1, 2), demos_per_task=25, steps=300, eval_episodes=10),
 }

@@ -65,6 +65,8 @@ class RenderSettings:
 
 
 STOCK_RENDER = RenderSettings()
+FAST_RENDER = RenderSettings(image_size=96, shadows=False, multisampling=False, reflections=False)
+
 ASYNC_START_METHOD = "forkserver"  # see the module docstring: fork hangs once the parent has rendered
 WORKER_MODULES = (__name__, "lerobot.envs.metaworld")
 
@@ -76,9 +78,6 @@ def preload_worker_modules() -> None:
     slower but the same envs). The modules render nothing on import, so the server holds no OpenGL state.
     """
     multiprocessing.set_forkserver_preload(list(WORKER_MODULES))
-
-
-FAST_RENDER = RenderSettings(image_size=96, shadows=False, multisampling=False, reflections=False)
 
 
 def apply_render_settings(inner_env: Any, settings: RenderSettings) -> None:
