@@ -68,7 +68,7 @@ def eval_command(checkpoint: str | Path, overrides: dict[str, Any], profile: Sim
         f"--env.image_size={env.image_size}",
         f"--env.max_episode_steps={env.max_episode_steps}",
         f"--eval.n_episodes={profile.eval_episodes}",
-        f"--eval.batch_size={min(profile.eval_batch_size, profile.eval_episodes)}",
+        f"--eval.batch_size={profile.eval_n_envs}",
         f"--eval.use_async_envs={str(profile.eval_async_envs).lower()}",
         f"--seed={profile.eval_start_seed}",
         f"--output_dir={out_dir}",
@@ -83,8 +83,7 @@ def evaluate(checkpoint: str | Path, overrides: dict[str, Any], profile: SimProf
     """
     env_cfg = env_config(profile)
     set_seed(profile.eval_start_seed)
-    n_envs = min(profile.eval_batch_size, profile.eval_episodes)
-    envs = make_env(env_cfg, n_envs=n_envs, use_async_envs=profile.eval_async_envs)
+    envs = make_env(env_cfg, n_envs=profile.eval_n_envs, use_async_envs=profile.eval_async_envs)
     policy, pre, post = load_policy(checkpoint, overrides, env_cfg)
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
     start = time.perf_counter()

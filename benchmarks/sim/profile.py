@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing
 from dataclasses import asdict, dataclass, replace
 
 from lerobot_policy_cfvla.envs import FAST_RENDER, RenderSettings
@@ -43,12 +44,18 @@ class SimProfile:
         for name in ("demos_per_task", "steps", "eval_episodes", "batch_size", "eval_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.dataloader_start_method not in ("fork", "spawn", "forkserver"):
+        methods = multiprocessing.get_all_start_methods()  # what lerobot-train accepts on this platform
+        if self.dataloader_start_method not in methods:
             raise ValueError(
-                f"dataloader_start_method must be fork, spawn or forkserver, got {self.dataloader_start_method!r}"
+                f"dataloader_start_method must be one of {methods}, got {self.dataloader_start_method!r}"
             )
         if not 1 <= self.n_action_steps <= self.chunk_size:
             raise ValueError(f"n_action_steps must lie in [1, chunk_size], got {self.n_action_steps}")
+
+    @property
+    def eval_n_envs(self) -> int:
+        """Envs per task stepped together: ``eval_batch_size``, at most ``eval_episodes`` (as lerobot-eval clamps)."""
+        return min(self.eval_batch_size, self.eval_episodes)
 
     @property
     def render(self) -> RenderSettings:

@@ -77,3 +77,18 @@ def test_profile_validation():
         SimProfile(tasks=(), seeds=(0,), demos_per_task=1, steps=1, eval_episodes=1)
     with pytest.raises(ValueError, match="steps"):
         SimProfile(tasks=("push-v3",), seeds=(0,), demos_per_task=1, steps=0, eval_episodes=1)
+    with pytest.raises(ValueError, match="dataloader_start_method must be one of"):
+        SimProfile(
+            tasks=("push-v3",),
+            seeds=(0,),
+            demos_per_task=1,
+            steps=1,
+            eval_episodes=1,
+            dataloader_start_method="thread",
+        )
+
+
+def test_eval_envs_are_clamped_to_the_episodes():
+    base = dict(tasks=("push-v3",), seeds=(0,), demos_per_task=1, steps=1, eval_batch_size=10)
+    assert SimProfile(**base, eval_episodes=4).eval_n_envs == 4
+    assert SimProfile(**base, eval_episodes=25).eval_n_envs == 10
