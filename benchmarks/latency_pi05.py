@@ -190,7 +190,7 @@ def run(args: argparse.Namespace) -> dict:
 
     def sampling(key: tuple[str, int]) -> None:
         use(key)
-        methods[key].sample(partial(backbone.predict, context), noise, 2)
+        methods[key].sample(backbone.expert(context), noise, policy.trained_steps)
 
     def whole_chunk(key: tuple[str, int]) -> None:
         use(key)

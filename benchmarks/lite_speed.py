@@ -15,7 +15,6 @@ import platform
 import statistics
 import subprocess
 import time
-from functools import partial
 from pathlib import Path
 
 import torch
@@ -80,7 +79,7 @@ def time_sampling(policy, batch) -> tuple[float, float]:
     context = policy.model.backbone.encode(batch)
     encoded = time.perf_counter()
     noise = torch.randn(1, policy.config.chunk_size, policy.action_dim)
-    policy.method.sample(partial(policy.model.backbone.predict, context), noise, policy.phase)
+    policy.method.sample(policy.model.backbone.expert(context), noise, policy.trained_steps)
     end = time.perf_counter()
     return end - start, end - encoded
 
@@ -125,7 +124,7 @@ def main() -> None:
     for name, (policy, _) in built.items():
         row = {
             "row": name,
-            "nfe": policy.method.num_evaluations(policy.phase),
+            "nfe": policy.method.num_evaluations(policy.trained_steps),
             "train_step_s": statistics.median(train_s[name]),
             "predict_chunk_ms": 1e3 * statistics.median(chunk_s[name]),
             "action_sampling_ms": 1e3 * statistics.median(expert_s[name]),

@@ -3,11 +3,12 @@ import torch
 from helpers import CHUNK, raw_batch, tiny_config
 
 from lerobot_policy_cfvla import CFVLAPolicy
+from lerobot_policy_cfvla.methods import make_method
 
 
 def _count_calls(policy):
     """Wrap the backbone's encode/predict to count calls and record the times asked for."""
-    counts = {"encode": 0, "predict": []}
+    counts = {"encode": 0, "predict": [], "step": []}
     backbone = policy.model.backbone
     encode, predict = backbone.encode, backbone.predict
 
@@ -15,9 +16,10 @@ def _count_calls(policy):
         counts["encode"] += 1
         return encode(batch)
 
-    def counting_predict(context, x, t):
+    def counting_predict(context, x, t, *d):
         counts["predict"].append(round(float(t[0]), 4))
-        return predict(context, x, t)
+        counts["step"].append(round(float(d[0][0]), 4) if d else None)
+        return predict(context, x, t, *d)
 
     backbone.encode, backbone.predict = counting_encode, counting_predict
     return counts
@@ -32,6 +34,9 @@ def _count_calls(policy):
         ({"method": "flow", "num_inference_steps": 10}, [round(1 - i / 10, 4) for i in range(10)]),
         ({"method": "flow", "num_inference_steps": 2}, [1.0, 0.5]),
         ({"method": "mip"}, [1.0, 0.1]),
+        ({"method": "shortcut"}, [1.0, 0.5]),
+        ({"method": "shortcut", "num_inference_steps": 1}, [1.0]),
+        ({"method": "shortcut", "num_inference_steps": 4}, [1.0, 0.75, 0.5, 0.25]),
     ],
 )
 def test_expert_evaluations_per_chunk_and_one_encoding(make_policy, overrides, expected_times):
@@ -42,7 +47,13 @@ def test_expert_evaluations_per_chunk_and_one_encoding(make_policy, overrides, e
     assert chunk.shape == (3, CHUNK, 2)
     assert counts["encode"] == 1
     assert counts["predict"] == expected_times
-    assert policy.method.num_evaluations(policy.phase) == len(expected_times)
+    assert policy.method.num_evaluations(policy.trained_steps) == len(expected_times)
+    steps = (
+        [round(1 / len(expected_times), 4)] * len(expected_times)
+        if overrides["method"] == "shortcut"
+        else None
+    )
+    assert counts["step"] == (steps or [None] * len(expected_times))
 
 
 def test_training_encodes_once_and_runs_phase_specific_passes(make_policy):
@@ -72,10 +83,13 @@ def test_phase_switches_after_k_optimizer_steps_and_force_phase(make_policy):
         phases.append(logs["phase"])
     assert phases == [1.0, 1.0, 1.0, 2.0, 2.0]
     assert policy.trained_steps == 5
+    # The method reads its settings from the config it was built with (as a reload with overrides does).
     policy.config.force_phase = 1
+    policy.method = make_method(policy.config)
     assert policy.forward(batch)[1]["phase"] == 1.0
     policy.config.force_phase = None
     policy.config.phase1_steps = 0  # "w/o Phase I": joint objective from step 0
+    policy.method = make_method(policy.config)
     assert policy.phase == 2
 
 
@@ -187,3 +201,106 @@ def test_reduction_none_gives_per_sample_losses(make_policy):
     policy, pre, _ = make_policy()
     losses, _ = policy.forward(pre(raw_batch(5)), reduction="none")
     assert losses.shape == (5,)
+
+
+def test_shortcut_trains_with_one_encoding_and_round_trips(make_policy, tmp_path):
+    policy, pre, _ = make_policy(method="shortcut", shortcut_map_fraction=0.5)
+    counts = _count_calls(policy)
+    batch = pre(raw_batch(4))
+    loss, logs = policy.forward(batch)
+    loss.backward()
+    # self-distillation: 8 no-grad teacher steps at d_min = 1/128 on the map rows, then one gradient pass
+    assert (
+        counts["encode"] == 1 and counts["step"][:8] == [round(1 / 128, 4)] * 8 and len(counts["step"]) == 9
+    )
+    assert {"loss_flow", "loss_map"} <= set(logs) and policy.phase is None
+    assert all(p.grad is not None for n, p in policy.named_parameters() if "step_mlp.2" in n)
+    policy.update()
+    policy.save_pretrained(tmp_path)
+    loaded = CFVLAPolicy.from_pretrained(tmp_path)
+    policy.eval()
+    eval_batch = pre(raw_batch(2, with_actions=False))
+    noise = torch.randn(2, CHUNK, 2)
+    expected = policy.predict_action_chunk(eval_batch, noise=noise)
+    torch.testing.assert_close(loaded.predict_action_chunk(eval_batch, noise=noise), expected, rtol=0, atol=0)
+
+
+def test_shortcut_steps_can_change_at_evaluation_on_one_checkpoint(make_policy, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, _, _ = make_policy(method="shortcut")
+    policy.save_pretrained(tmp_path)
+    for k in (1, 4):
+        config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=[f"--num_inference_steps={k}"])
+        assert CFVLAPolicy.from_pretrained(tmp_path, config=config).method.num_evaluations() == k
+    with pytest.raises(Exception) as error:  # draccus wraps the config's ValueError
+        PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--num_inference_steps=3"])
+    assert "--policy.num_inference_steps=2" in str(error.value.__cause__)
+
+
+def test_flow_checkpoint_initialises_a_shortcut_policy_that_must_train_first(make_policy, tmp_path, caplog):
+    import logging
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    flow, pre, _ = make_policy(method="flow")
+    for _ in range(5):
+        flow.update()
+    flow.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(
+        tmp_path, cli_overrides=["--method=shortcut", "--num_inference_steps=2"]
+    )
+    with caplog.at_level(logging.INFO, logger="lerobot_policy_cfvla"):
+        student = CFVLAPolicy.from_pretrained(tmp_path, config=config)
+    assert "method=flow checkpoint" in caplog.text and "step_mlp.2.weight (zeros)" in caplog.text
+    assert student.trained_steps == 0
+    for name, tensor in flow.state_dict().items():
+        if name != "model.trained_steps":
+            assert torch.equal(tensor, student.state_dict()[name]), name
+    batch = pre(raw_batch(2, with_actions=False))
+    with pytest.raises(RuntimeError, match="has not been trained"):
+        student.predict_action_chunk(batch)
+    student.update()
+    # zero-initialised step embedding: before any real update the student is the flow model at NFE 2
+    noise = torch.randn(2, CHUNK, 2)
+    flow.eval()
+    flow.method = make_method(
+        PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--num_inference_steps=2"])
+    )
+    torch.testing.assert_close(
+        student.predict_action_chunk(batch, noise=noise), flow.predict_action_chunk(batch, noise=noise)
+    )
+    # a CF checkpoint's log-variance head is dropped and logged; other mismatches stay errors
+    cf, _, _ = make_policy(method="cf")
+    cf.save_pretrained(tmp_path / "cf")
+    config = PreTrainedConfig.from_pretrained(
+        tmp_path / "cf", cli_overrides=["--method=shortcut", "--num_inference_steps=2"]
+    )
+    with caplog.at_level(logging.INFO, logger="lerobot_policy_cfvla"):
+        CFVLAPolicy.from_pretrained(tmp_path / "cf", config=config)
+    assert "dropped model.backbone.log_var_head" in caplog.text
+    config.lite_dim = 64
+    with pytest.raises(RuntimeError):
+        CFVLAPolicy.from_pretrained(tmp_path / "cf", config=config)
+
+
+def test_shortcut_distils_from_a_flow_checkpoint_teacher_kept_out_of_the_state_dict(make_policy, tmp_path):
+    flow, pre, _ = make_policy(method="flow")
+    flow.save_pretrained(tmp_path / "teacher")
+    student, _, _ = make_policy(method="shortcut", shortcut_teacher_path=str(tmp_path / "teacher"))
+    keys = set(student.state_dict())
+    loss, _ = student.forward(pre(raw_batch(4)))
+    loss.backward()
+    assert student._teacher is not None and set(student.state_dict()) == keys
+    assert not any(p.requires_grad for p in student._teacher.parameters())
+    torch.testing.assert_close(
+        student._teacher.model.backbone.velocity_head.weight, flow.model.backbone.velocity_head.weight
+    )
+    cf, _, _ = make_policy(method="cf")
+    cf.save_pretrained(tmp_path / "cf")
+    wrong, _, _ = make_policy(method="shortcut", shortcut_teacher_path=str(tmp_path / "cf"))
+    with pytest.raises(ValueError, match="method=flow"):
+        wrong.forward(pre(raw_batch(4)))
+    other, _, _ = make_policy(method="shortcut", shortcut_teacher_path=str(tmp_path / "none"))
+    with pytest.raises(FileNotFoundError, match="shortcut_teacher_path"):
+        other.forward(pre(raw_batch(4)))

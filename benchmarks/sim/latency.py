@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import statistics
 import time
-from functools import partial
 from typing import Any
 
 import torch
@@ -56,7 +55,7 @@ def _sampling_seconds(policy: Any, batch: dict[str, Any]) -> float:
     context = backbone.encode(batch)
     noise = torch.randn(1, policy.config.chunk_size, policy.action_dim)
     start = time.perf_counter()
-    policy.method.sample(partial(backbone.predict, context), noise, policy.phase)
+    policy.method.sample(backbone.expert(context), noise, policy.trained_steps)
     return time.perf_counter() - start
 
 
@@ -97,7 +96,7 @@ def measure_latency(
 def network_evaluations(policy: Any) -> int:
     """Network evaluations per action chunk (see the module docstring)."""
     if isinstance(policy, CFVLAPolicy):
-        return int(policy.method.num_evaluations(policy.phase))
+        return int(policy.method.num_evaluations(policy.trained_steps))
     steps = getattr(policy.config, "num_inference_steps", None)
     if steps is not None:
         return int(steps)

@@ -13,7 +13,13 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-METHODS = ("cf", "flow", "mip")
+from .methods import METHODS as METHOD_REGISTRY
+from .methods import CFSettings, FlowSettings, MIPSettings, ShortcutSettings
+from .methods.shortcut import SHORTCUT_TARGETS
+
+METHODS = tuple(METHOD_REGISTRY)
+# The method defaults are written once, in each method's settings dataclass; the config fields take them.
+CF, FLOW, MIP, SHORTCUT = CFSettings(), FlowSettings(), MIPSettings(), ShortcutSettings()
 BACKBONES = ("lite", "pi05")
 COARSE_INPUTS = ("gaussian", "zeros")
 COARSE_INFERENCE = ("sample", "mean")
@@ -99,36 +105,43 @@ class CFVLAConfig(PreTrainedConfig):
 
     # --- Method -----------------------------------------------------------------------------------
     method: str = "cf"
-    num_inference_steps: int = 10
+    num_inference_steps: int | None = None  # flow: 10, shortcut: 2 when unset
     recipe: str = "paper"
 
     # CF coarse stage (t = 1)
     coarse_input: str | None = None
     coarse_inference: str | None = None
-    noise_variance: float = 1.0 / 81.0
-    kl_weight: float = 0.1
-    variance_modeling: bool = True
-    detach_coarse_sample: bool = False
-    log_var_min: float = -5.0
-    log_var_max: float = 20.0
+    noise_variance: float = CF.noise_variance
+    kl_weight: float = CF.kl_weight
+    variance_modeling: bool = CF.variance_modeling
+    detach_coarse_sample: bool = CF.detach_coarse_sample
+    log_var_min: float = CF.log_var_min
+    log_var_max: float = CF.log_var_max
 
     # CF fine stage (t = t_f)
-    fine_time: float = 0.1
+    fine_time: float = CF.fine_time
     fine_step_size: float | str | None = None
-    refinement: bool = True
+    refinement: bool = CF.refinement
 
     # CF stepwise training
-    phase1_steps: int = 5000
-    force_phase: int | None = None
-    proxy_weight: float = 1.0
-    phase1_log_var_weight: float = 0.01
+    phase1_steps: int = CF.phase1_steps
+    force_phase: int | None = CF.force_phase
+    proxy_weight: float = CF.proxy_weight
+    phase1_log_var_weight: float = CF.phase1_log_var_weight
 
-    # flow baseline
-    flow_time_beta_alpha: float = 1.5
-    flow_time_beta_beta: float = 1.0
+    # flow baseline (the time sampling is also shortcut's flow-matching part)
+    flow_time_beta_alpha: float = FLOW.flow_time_beta_alpha
+    flow_time_beta_beta: float = FLOW.flow_time_beta_beta
 
     # MIP baseline
-    mip_fine_time: float = 0.1
+    mip_fine_time: float = MIP.mip_fine_time
+
+    # shortcut (flow map, NFE = num_inference_steps)
+    shortcut_targets: str = SHORTCUT.shortcut_targets
+    shortcut_map_fraction: float = SHORTCUT.shortcut_map_fraction
+    shortcut_grid: int = SHORTCUT.shortcut_grid
+    shortcut_teacher_path: str | None = SHORTCUT.shortcut_teacher_path
+    shortcut_teacher_steps: int = SHORTCUT.shortcut_teacher_steps
 
     # --- lite backbone ----------------------------------------------------------------------------
     lite_dim: int = 192
@@ -193,6 +206,10 @@ class CFVLAConfig(PreTrainedConfig):
             if getattr(self, name) is None:
                 setattr(self, name, value)
         _choice("method", self.method, METHODS)
+        if self.num_inference_steps is None:
+            self.num_inference_steps = (
+                SHORTCUT.num_inference_steps if self.method == "shortcut" else FLOW.num_inference_steps
+            )
         _choice("recipe", self.recipe, RECIPES)
         recipe = RELEASE_RECIPE if self.recipe == "release" else PAPER_RECIPE
         # Fields left unset take the recipe's value; fields set explicitly win over the recipe.
@@ -241,6 +258,7 @@ class CFVLAConfig(PreTrainedConfig):
             )
         if self.num_inference_steps < 1:
             raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}.")
+        self._validate_shortcut()
         if self.phase1_steps < 0:
             raise ValueError(f"phase1_steps must be >= 0 (0 skips the warm-up), got {self.phase1_steps}.")
         if self.force_phase not in (None, 1, 2):
@@ -275,6 +293,35 @@ class CFVLAConfig(PreTrainedConfig):
         if self.task_when_missing is not None and not self.task_when_missing.strip():
             raise ValueError("task_when_missing must be a non-empty instruction or null.")
         self._validate_pi05()
+
+    def _validate_shortcut(self) -> None:
+        _choice("shortcut_targets", self.shortcut_targets, SHORTCUT_TARGETS)
+        grid = self.shortcut_grid
+        if grid < 2 or grid & (grid - 1):
+            raise ValueError(
+                f"shortcut_grid must be a power of two >= 2 (the smallest step is 1/shortcut_grid), got {grid}."
+            )
+        if not 0.0 <= self.shortcut_map_fraction < 1.0:
+            raise ValueError(
+                f"shortcut_map_fraction must lie in [0, 1) (the rest of each batch trains flow matching), got "
+                f"{self.shortcut_map_fraction}."
+            )
+        if self.shortcut_teacher_steps < 1:
+            raise ValueError(f"shortcut_teacher_steps must be >= 1, got {self.shortcut_teacher_steps}.")
+        if self.shortcut_teacher_path is not None and not str(self.shortcut_teacher_path).strip():
+            raise ValueError("shortcut_teacher_path must be a checkpoint (directory or hub id) or null.")
+        if self.method != "shortcut":
+            return
+        k = self.num_inference_steps
+        if k & (k - 1) or k > grid:
+            raise ValueError(
+                f"method=shortcut samples with K = 1, 2, 4, ... Euler steps of size 1/K up to shortcut_grid={grid}, "
+                f"got num_inference_steps={k}: pass --policy.num_inference_steps=2 (or 1, 4, ...)."
+            )
+        if self.shortcut_teacher_path is not None and self.shortcut_targets != "distill":
+            raise ValueError(
+                "shortcut_teacher_path is only read with shortcut_targets=distill; set one or unset the other."
+            )
 
     def _validate_pi05(self) -> None:
         _choice("pi05_dtype", self.pi05_dtype, PI05_DTYPES)
@@ -323,9 +370,11 @@ class CFVLAConfig(PreTrainedConfig):
 
     # --- Derived ----------------------------------------------------------------------------------
     @property
-    def uses_log_variance(self) -> bool:
-        """Whether the expert needs a log-variance head (CF with variance modelling)."""
-        return self.method == "cf" and self.variance_modeling
+    def expert_spec(self):
+        """What the configured method needs from the action expert (``methods.ExpertSpec``)."""
+        from .methods import make_method
+
+        return make_method(self).spec
 
     def validate_features(self) -> None:
         """Check the dataset/env features against what the policy supports; called by the policy."""

@@ -5,7 +5,8 @@ from __future__ import annotations
 import logging
 import os
 from collections import deque
-from functools import partial
+from contextlib import contextmanager
+from contextvars import ContextVar
 from typing import Any
 
 import torch
@@ -16,18 +17,32 @@ from safetensors.torch import load_model
 from torch import Tensor, nn
 
 from .backbones import Backbone, adopt_initialisation_checkpoint, loading_checkpoint, make_backbone
+from .backbones.pi05_checkpoint import checkpoint_config
 from .configuration_cfvla import CFVLAConfig
-from .methods import Method, make_method
+from .methods import ExpertSpec, Method, make_method
+from .teacher import load_teacher, rows_of
 
 logger = logging.getLogger(__name__)
 
+# Set while a CF-VLA checkpoint of another method initialises a fresh policy (the method it was trained with).
+_ADOPTING_METHOD: ContextVar[str | None] = ContextVar("cfvla_adopting_method", default=None)
+
+
+@contextmanager
+def _adopting(method: str):
+    token = _ADOPTING_METHOD.set(method)
+    try:
+        yield
+    finally:
+        _ADOPTING_METHOD.reset(token)
+
 
 class CFVLAModel(nn.Module):
-    """Everything saved in ``model.safetensors``: the backbone and the optimizer-step (phase) counter."""
+    """Everything saved in ``model.safetensors``: the backbone and the optimizer-step counter."""
 
-    def __init__(self, config: CFVLAConfig, action_dim: int) -> None:
+    def __init__(self, config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> None:
         super().__init__()
-        self.backbone: Backbone = make_backbone(config, action_dim)
+        self.backbone: Backbone = make_backbone(config, action_dim, spec)
         self.register_buffer("trained_steps", torch.zeros((), dtype=torch.int64))
 
 
@@ -49,31 +64,33 @@ class CFVLAPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config: CFVLAConfig = config
         self.action_dim = config.output_features[ACTION].shape[0]
-        self.model = CFVLAModel(config, self.action_dim)
         self.method: Method = make_method(config)
+        self.model = CFVLAModel(config, self.action_dim, self.method.spec)
         self._queue: deque[Tensor] = deque(maxlen=config.n_action_steps)
+        # Not submodules: the teacher is never saved with the policy, and is read only when training starts.
+        self.__dict__["_teacher"] = None
+        self.__dict__["_untrained_adoption"] = None  # "<method> checkpoint <path>" until the first update()
 
-    # --- Phases -----------------------------------------------------------------------------------
+    # --- Training progress ------------------------------------------------------------------------
     @property
     def trained_steps(self) -> int:
         """Optimizer steps taken so far (advanced by ``update()``, saved in checkpoints)."""
         return int(self.model.trained_steps.item())
 
     @property
-    def phase(self) -> int:
-        """1 (warm-up) before ``phase1_steps`` optimizer steps, 2 (joint) after; ``force_phase`` overrides."""
-        if self.config.force_phase is not None:
-            return self.config.force_phase
-        return 1 if self.trained_steps < self.config.phase1_steps else 2
+    def phase(self) -> int | None:
+        """CF's phase at the current step (1 warm-up, 2 joint; ``force_phase`` overrides); None for other methods."""
+        phase = getattr(self.method, "phase", None)
+        return None if phase is None else phase(self.trained_steps)
 
     def update(self) -> None:
-        """Advance the phase counter (lerobot-train calls this after every optimizer step)."""
-        before = self.phase
+        """Advance the step counter (lerobot-train calls this after every optimizer step)."""
+        before = self.method.stage(self.trained_steps)
         self.model.trained_steps += 1
-        if self.config.method == "cf" and self.phase != before:
-            logger.info(
-                f"CF-VLA: Phase I warm-up done after {self.trained_steps} steps; Phase II (joint) starts."
-            )
+        self.__dict__["_untrained_adoption"] = None
+        after = self.method.stage(self.trained_steps)
+        if after != before:
+            logger.info(f"CF-VLA: {before} done after {self.trained_steps} steps; {after} starts.")
 
     # --- Training ---------------------------------------------------------------------------------
     def get_optim_params(self) -> dict:
@@ -93,12 +110,29 @@ class CFVLAPolicy(PreTrainedPolicy):
         extra = self.model.backbone.chunk_dim - self.action_dim
         actions, mask = F.pad(actions, (0, extra)), F.pad(mask, (0, extra))
         noise = torch.randn_like(actions)
-        context = self.model.backbone.encode(batch)
-        out = self.method.loss(
-            partial(self.model.backbone.predict, context), actions, noise, mask, self.phase
-        )
+        backbone = self.model.backbone
+        expert = backbone.expert(backbone.encode(batch))
+        teacher = self._teacher_factory(batch, actions.shape[0]) if self.method.needs_teacher else None
+        out = self.method.loss(expert, actions, noise, mask, self.trained_steps, teacher)
         loss = out.per_sample if reduction == "none" else out.per_sample.mean()
         return loss, out.logs
+
+    def _teacher_factory(self, batch: dict[str, Tensor], size: int):
+        """Return a function of batch rows -> the frozen teacher's expert on them (the teacher is read once)."""
+        if self._teacher is None:
+            self.__dict__["_teacher"] = load_teacher(self.config, self.model.trained_steps.device)
+        teacher = self._teacher.model.backbone
+        if teacher.chunk_dim != self.model.backbone.chunk_dim:
+            raise ValueError(
+                f"The teacher's chunks are {teacher.chunk_dim}-dimensional, the policy's "
+                f"{self.model.backbone.chunk_dim}: train the teacher on the same dataset."
+            )
+
+        def on_rows(index: Tensor):
+            with torch.no_grad():
+                return teacher.expert(teacher.encode(rows_of(batch, index, size)))
+
+        return on_rows
 
     # --- Inference --------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -108,6 +142,14 @@ class CFVLAPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Encode the observation once, then run the method's sampler: (B, chunk_size, action_dim)."""
+        if self._untrained_adoption is not None:
+            raise RuntimeError(
+                f"This method={self.config.method} policy was initialised from the {self._untrained_adoption} "
+                "and has not been trained yet, so it would sample with the other method's weights and freshly "
+                f"initialised {self.config.method} parameters. Train it first (lerobot-train --policy.path=... "
+                f"--policy.method={self.config.method}), or evaluate the checkpoint with the method it was "
+                "trained with (leave --policy.method unset)."
+            )
         context = self.model.backbone.encode(batch)
         noise = kwargs.get("noise")  # (B, H, A) or (B, H, chunk_dim); missing dims are zero
         dim = self.model.backbone.chunk_dim
@@ -116,7 +158,7 @@ class CFVLAPolicy(PreTrainedPolicy):
             shape = (batch_size, self.config.chunk_size, dim)
             noise = torch.randn(shape, device=self.model.trained_steps.device, dtype=torch.float32)
         noise = F.pad(noise, (0, dim - noise.shape[-1]))
-        chunk = self.method.sample(partial(self.model.backbone.predict, context), noise, self.phase)
+        chunk = self.method.sample(self.model.backbone.expert(context), noise, self.trained_steps)
         return chunk[..., : self.action_dim]
 
     @torch.no_grad()
@@ -145,8 +187,27 @@ class CFVLAPolicy(PreTrainedPolicy):
             policy = cls(**kwargs)
             policy.to(config.device)
             return policy.eval()
+        saved = checkpoint_config(pretrained_name_or_path) if config is not None else None
+        saved_method = (saved or {}).get("method")
+        if saved and saved.get("type") == "cfvla" and saved_method and saved_method != config.method:
+            return cls._adopt(pretrained_name_or_path, saved_method, **kwargs)
         with loading_checkpoint():
             return super().from_pretrained(pretrained_name_or_path, **kwargs)
+
+    @classmethod
+    def _adopt(cls, path: str | os.PathLike, saved_method: str, **kwargs: Any) -> CFVLAPolicy:
+        """Build a fresh ``config.method`` policy whose weights come from a checkpoint of another method.
+
+        Every weight the two share is loaded; the parameters only the new method's expert has (e.g. the step-size
+        embedding of ``method=shortcut``, zero-initialised) start fresh and are logged, those only the old one
+        had (e.g. CF's log-variance head) are dropped and logged; the step counter restarts at 0. This is how a
+        ``method=flow`` checkpoint is fine-tuned into a shortcut policy.
+        """
+        with loading_checkpoint(), _adopting(saved_method):
+            policy = super().from_pretrained(path, **kwargs)
+        policy.model.trained_steps.zero_()
+        policy.__dict__["_untrained_adoption"] = f"method={saved_method} checkpoint {path}"
+        return policy
 
     @classmethod
     def _load_as_safetensor(cls, model: CFVLAPolicy, model_file: str, map_location: str, strict: bool):
@@ -158,9 +219,28 @@ class CFVLAPolicy(PreTrainedPolicy):
             )
         device = "cpu" if map_location in (None, "mps") else map_location
         missing, unexpected = load_model(model, model_file, strict=False, device=device)
+        saved_method = _ADOPTING_METHOD.get()
+        if saved_method is not None:
+            missing, unexpected = model._check_adoption(missing, unexpected, saved_method, model_file)
         if missing or unexpected:
             raise RuntimeError(
                 f"{model_file} does not match this CF-VLA config: missing keys {sorted(missing)[:8]}, unexpected "
                 f"keys {sorted(unexpected)[:8]}. Was it saved with other backbone sizes or another method?"
             )
         return model
+
+    def _check_adoption(
+        self, missing: list[str], unexpected: list[str], saved_method: str, model_file: str
+    ) -> tuple[list[str], list[str]]:
+        """Allow exactly the method-specific parameters to differ; log them. Returns the keys left unexplained."""
+        prefix = "model.backbone."
+        fresh = {prefix + name: how for name, how in self.model.backbone.spec_parameters().items()}
+        method_specific = self.model.backbone.method_specific_prefixes()
+        new = [key for key in missing if key in fresh]
+        dropped = [key for key in unexpected if key.removeprefix(prefix).startswith(method_specific)]
+        logger.info(
+            f"method={self.config.method} policy initialised from the method={saved_method} checkpoint {model_file}: "
+            f"new parameters {', '.join(f'{k} ({fresh[k]})' for k in new) or 'none'}; dropped "
+            f"{', '.join(dropped) or 'none'}; step counter reset to 0."
+        )
+        return [k for k in missing if k not in new], [k for k in unexpected if k not in dropped]

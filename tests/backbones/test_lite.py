@@ -11,7 +11,7 @@ from lerobot_policy_cfvla.backbones.lite import LiteBackbone, time_embedding
 
 
 def _encoded(config, batch_size=2):
-    backbone = make_backbone(config, action_dim=2)
+    backbone = make_backbone(config, action_dim=2, spec=config.expert_spec)
     pre, _ = make_cfvla_pre_post_processors(config, tiny_stats())
     return backbone, backbone.encode(pre(raw_batch(batch_size, with_actions=False)))
 
@@ -38,7 +38,7 @@ def test_prediction_depends_on_time_and_input():
 
 def test_task_padding_does_not_leak_into_context():
     config = tiny_config()
-    backbone = make_backbone(config, action_dim=2).eval()
+    backbone = make_backbone(config, action_dim=2, spec=config.expert_spec).eval()
     pre, _ = make_cfvla_pre_post_processors(config, tiny_stats())
     batch = pre(raw_batch(1, with_actions=False))
     ctx_a = backbone.encode(batch)
@@ -59,7 +59,7 @@ def test_resnet_encoder_builds_offline_and_resizes_non_square_images():
         "observation.state": PolicyFeature(FeatureType.STATE, (2,)),
     }
     config = tiny_config(input_features=inputs, lite_vision_encoder="resnet18", lite_image_size=64)
-    backbone = make_backbone(config, action_dim=2)
+    backbone = make_backbone(config, action_dim=2, spec=config.expert_spec)
     batch = {
         "observation.images.top": torch.rand(2, 3, 48, 64),
         "observation.images.wrist": torch.rand(2, 3, 48, 64),
@@ -80,3 +80,50 @@ def test_time_embedding_distinguishes_times():
 def test_unknown_backbone_rejected():
     with pytest.raises(ValueError, match="Unknown backbone"):
         tiny_config(backbone="gpt")
+
+
+def test_step_size_input_only_when_the_spec_asks_and_a_no_op_at_initialisation():
+    assert make_backbone(tiny_config(), 2, tiny_config().expert_spec).step_mlp is None
+    config = tiny_config(method="shortcut")
+    backbone, context = _encoded(config)
+    assert backbone.step_mlp is not None and backbone.log_var_head is None
+    x, t = torch.randn(2, CHUNK, 2), torch.full((2,), 0.5)
+    no_step = backbone.predict(context, x, t).velocity
+    for d in (1 / 128, 0.5, 1.0):
+        torch.testing.assert_close(backbone.predict(context, x, t, torch.full((2,), d)).velocity, no_step)
+    with pytest.raises(ValueError, match="step size"):
+        plain, ctx = _encoded(tiny_config(method="flow"))
+        plain.predict(ctx, x, t, torch.full((2,), 0.5))
+
+
+def test_step_size_reaches_the_output_once_trained():
+    config = tiny_config(method="shortcut")
+    with torch.no_grad():
+        backbone, context = _encoded(config)
+    optimizer = torch.optim.SGD(backbone.step_mlp.parameters(), lr=0.1)
+    x, t = torch.randn(2, CHUNK, 2), torch.full((2,), 0.5)
+    for _ in range(3):  # push the d = 1 output away from zero; only the step MLP is trained
+        out = backbone.predict(context, x, t, torch.ones(2)).velocity
+        (out - 1.0).pow(2).mean().backward()
+        optimizer.step()
+        optimizer.zero_grad()
+    with torch.no_grad():
+        big = backbone.predict(context, x, t, torch.ones(2)).velocity
+        small = backbone.predict(context, x, t, torch.full((2,), 1 / 128)).velocity
+    assert (big - small).abs().max() > 1e-3
+
+
+def test_selecting_rows_of_the_context_equals_encoding_them_alone():
+    config = tiny_config(method="shortcut")
+    backbone = make_backbone(config, action_dim=2, spec=config.expert_spec).eval()
+    pre, _ = make_cfvla_pre_post_processors(config, tiny_stats())
+    raw = raw_batch(3, with_actions=False)
+    context = backbone.encode(pre(dict(raw)))
+    index = torch.tensor([2, 0])
+    alone = backbone.encode(
+        pre({k: (v[index] if torch.is_tensor(v) else [v[i] for i in index]) for k, v in raw.items()})
+    )
+    x, t = torch.randn(2, CHUNK, 2), torch.full((2,), 0.3)
+    torch.testing.assert_close(
+        backbone.expert(context).rows(index)(x, t).velocity, backbone.expert(alone)(x, t).velocity
+    )

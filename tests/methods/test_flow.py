@@ -14,7 +14,7 @@ def test_euler_with_oracle_follows_the_straight_path_to_the_target():
         visited.append((float(t[0]), x.clone()))
         return oracle(x, t)
 
-    out = FlowMethod(FlowSettings(num_inference_steps=10)).sample(recording, noise, phase=2)
+    out = FlowMethod(FlowSettings(num_inference_steps=10)).sample(recording, noise, step=0)
     torch.testing.assert_close(out, a, rtol=0, atol=1e-5)
     assert len(visited) == 10
     for t, x in visited:  # x_t = t eps + (1 - t) a at every step
@@ -25,14 +25,14 @@ def test_euler_with_oracle_follows_the_straight_path_to_the_target():
 def test_flow_nfe_follows_num_inference_steps():
     for n in (1, 2, 10):
         oracle = OracleExpert(torch.zeros(1, 4, 2))
-        FlowMethod(FlowSettings(num_inference_steps=n)).sample(oracle, torch.randn(1, 4, 2), phase=2)
+        FlowMethod(FlowSettings(num_inference_steps=n)).sample(oracle, torch.randn(1, 4, 2), step=0)
         assert len(oracle.calls) == n
 
 
 def test_flow_loss_zero_at_oracle_and_times_follow_beta():
     a = torch.randn(4, 8, 2)
     method = FlowMethod(FlowSettings())
-    out = method.loss(OracleExpert(a), a, torch.randn_like(a), torch.ones_like(a), phase=2)
+    out = method.loss(OracleExpert(a), a, torch.randn_like(a), torch.ones_like(a), step=0)
     torch.testing.assert_close(out.per_sample, torch.zeros(4), rtol=0, atol=1e-4)
     torch.manual_seed(0)
     t = method.sample_time(100_000, torch.device("cpu"))

@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
 from typing import TYPE_CHECKING
 
-from .base import Backbone
+from .base import Backbone, BoundExpert
 
 if TYPE_CHECKING:
     from ..configuration_cfvla import CFVLAConfig
+    from ..methods.base import ExpertSpec
 
-__all__ = ["Backbone", "adopt_initialisation_checkpoint", "loading_checkpoint", "make_backbone"]
+__all__ = [
+    "Backbone",
+    "BoundExpert",
+    "adopt_initialisation_checkpoint",
+    "loading_checkpoint",
+    "make_backbone",
+]
 
 # The LeRobot pi05 internals the pi05 backbone composes (checked when one is built, with the fix in the message).
 PI05_LEROBOT_API = (
@@ -25,6 +31,7 @@ PI05_LEROBOT_API = (
     ("lerobot.policies.pi_gemma", "PaliGemmaForConditionalGenerationWithPiGemma"),
     ("lerobot.policies.pi_gemma", "PiGemmaForCausalLM"),
     ("lerobot.policies.common.vla_utils", "clone_past_key_values"),
+    ("lerobot.policies.common.vla_utils", "create_sinusoidal_pos_embedding"),
     ("lerobot.policies.common.vla_utils", "resize_with_pad_torch"),
 )
 
@@ -43,26 +50,32 @@ def loading_checkpoint() -> Iterator[None]:
         _LOADING_CHECKPOINT.reset(token)
 
 
-def make_backbone(config: CFVLAConfig, action_dim: int) -> Backbone:
-    """Build the backbone named by ``config.backbone`` for chunks of ``action_dim``-dimensional actions."""
-    log_var_init = math.log(config.noise_variance) if config.uses_log_variance else None
-    if config.backbone == "lite":
-        from .lite import LiteBackbone
+def _lite(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Backbone:
+    from .lite import LiteBackbone
 
-        return LiteBackbone(config, action_dim=action_dim, log_var_init=log_var_init)
-    if config.backbone == "pi05":
-        from .._compat import check_lerobot_api
+    return LiteBackbone(config, action_dim=action_dim, spec=spec)
 
-        check_lerobot_api(PI05_LEROBOT_API)
-        from .pi05 import Pi05Backbone
 
-        return Pi05Backbone(
-            config,
-            action_dim=action_dim,
-            log_var_init=log_var_init,
-            load_initial_weights=not _LOADING_CHECKPOINT.get(),
-        )
-    raise ValueError(f"Unknown backbone {config.backbone!r}.")
+def _pi05(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Backbone:
+    from .._compat import check_lerobot_api
+
+    check_lerobot_api(PI05_LEROBOT_API)
+    from .pi05 import Pi05Backbone
+
+    return Pi05Backbone(
+        config, action_dim=action_dim, spec=spec, load_initial_weights=not _LOADING_CHECKPOINT.get()
+    )
+
+
+# backbone name -> builder (imports its module lazily: pi05 pulls in transformers)
+BACKBONES = {"lite": _lite, "pi05": _pi05}
+
+
+def make_backbone(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Backbone:
+    """Build the backbone named by ``config.backbone`` for ``action_dim``-dim actions, with what ``spec`` asks."""
+    if config.backbone not in BACKBONES:
+        raise ValueError(f"Unknown backbone {config.backbone!r}; choose one of {sorted(BACKBONES)}.")
+    return BACKBONES[config.backbone](config, action_dim, spec)
 
 
 def adopt_initialisation_checkpoint(config: CFVLAConfig, path: str | os.PathLike) -> bool:

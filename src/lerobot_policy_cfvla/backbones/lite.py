@@ -3,7 +3,9 @@
 Observation encoder (run once per chunk): per-camera CNN (or torchvision ResNet-18) patch tokens, one robot
 state token, byte-level task tokens, mixed by a transformer encoder -> context tokens (B, N, D).
 Action expert (run once per NFE): a transformer over the H action tokens, time-conditioned by adaptive
-layer norm, cross-attending to the cached context; a velocity head and an optional log-variance head.
+layer norm, cross-attending to the cached context; a velocity head, plus what the method's ``ExpertSpec``
+asks for: a log-variance head, and a step-size input (d embedded like t, through a zero-initialised MLP, and
+added to the adaptive-layer-norm conditioning, so that it changes nothing until it is trained).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from torch import Tensor, nn
 
 from ..configuration_cfvla import CFVLAConfig
 from ..images import resize_square
-from ..methods.base import Prediction
+from ..methods.base import ExpertSpec, Prediction
 from .base import Backbone
 
 BYTE_VOCAB_SIZE = 257  # 0 = padding, 1..256 = UTF-8 bytes + 1
@@ -130,9 +132,10 @@ class ExpertBlock(nn.Module):
 class LiteBackbone(Backbone):
     """Compact vision-language-state encoder + time-conditioned action-expert transformer."""
 
-    def __init__(self, config: CFVLAConfig, action_dim: int, log_var_init: float | None) -> None:
+    def __init__(self, config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> None:
         super().__init__()
         dim = config.lite_dim
+        self.spec = spec
         self.action_dim = action_dim
         self.chunk_size = config.chunk_size
         self.image_size = config.lite_image_size
@@ -177,11 +180,31 @@ class LiteBackbone(Backbone):
         self.out_norm = nn.LayerNorm(dim)
         self.velocity_head = nn.Linear(dim, action_dim)
         self.log_var_head: nn.Linear | None = None
-        if log_var_init is not None:
-            # Start the coarse posterior at the target variance sigma_noise^2.
+        if spec.log_var_init is not None:
+            # Start the predicted log-variance at the spec's value everywhere.
             self.log_var_head = nn.Linear(dim, action_dim)
             nn.init.zeros_(self.log_var_head.weight)
-            nn.init.constant_(self.log_var_head.bias, log_var_init)
+            nn.init.constant_(self.log_var_head.bias, spec.log_var_init)
+        self.step_mlp: nn.Sequential | None = None
+        if spec.step_size_input:
+            self.step_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+            nn.init.zeros_(self.step_mlp[2].weight)
+            nn.init.zeros_(self.step_mlp[2].bias)
+
+    @classmethod
+    def method_specific_prefixes(cls) -> tuple[str, ...]:
+        return ("log_var_head.", "step_mlp.")
+
+    def spec_parameters(self) -> dict[str, str]:
+        names: dict[str, str] = {}
+        if self.log_var_head is not None:
+            names |= {"log_var_head.weight": "zeros", "log_var_head.bias": f"{self.spec.log_var_init:.4f}"}
+        if self.step_mlp is not None:
+            names |= {
+                f"step_mlp.{k}": "zeros" if k.startswith("2.") else "default"
+                for k in self.step_mlp.state_dict()
+            }
+        return names
 
     @torch.no_grad()
     def _num_patches(self) -> int:
@@ -223,9 +246,16 @@ class LiteBackbone(Backbone):
         tokens = self.encoder_norm(self.encoder(tokens, src_key_padding_mask=padding))
         return LiteContext(tokens=tokens, padding=padding)
 
-    def predict(self, context: LiteContext, x: Tensor, t: Tensor) -> Prediction:
-        """Run the action expert at (context, x (B, H, A), t (B,))."""
-        cond = self.time_mlp(time_embedding(t, self.action_pos.shape[-1]).to(x.dtype))  # (B, D)
+    def select(self, context: LiteContext, index: Tensor) -> LiteContext:
+        return LiteContext(tokens=context.tokens[index], padding=context.padding[index])
+
+    def predict(self, context: LiteContext, x: Tensor, t: Tensor, d: Tensor | None = None) -> Prediction:
+        """Run the action expert at (context, x (B, H, A), t (B,)[, step size d (B,)])."""
+        self._check_step_input(d)
+        dim = self.action_pos.shape[-1]
+        cond = self.time_mlp(time_embedding(t, dim).to(x.dtype))  # (B, D)
+        if d is not None:
+            cond = cond + self.step_mlp(time_embedding(d, dim).to(x.dtype))
         h = self.action_in(x) + self.action_pos[: x.shape[1]] + cond[:, None]
         for block in self.blocks:
             h = block(h, cond, context)

@@ -2,8 +2,10 @@
 
 encode(batch): images (SigLIP) + prompt tokens (state already written into the prompt by the processor) ->
     one prefix pass of the VLM -> its KV cache and pad mask (the context).
-predict(context, x, t): one action-expert pass on a copy of that cache (as pi0.5's ``denoise_step``), then
-    pi0.5's ``action_out_proj`` (velocity) and the CF-only ``log_var_head`` on the same hidden states.
+predict(context, x, t[, d]): one action-expert pass on a copy of that cache (as pi0.5's ``denoise_step``),
+    then pi0.5's ``action_out_proj`` (velocity) and, when the method's ``ExpertSpec`` asks for them, a
+    ``log_var_head`` on the same hidden states and a step-size embedding of d added to pi0.5's AdaRMS time
+    conditioning (zero-initialised, so a pi0.5 checkpoint's expert is unchanged at any d until it is trained).
 
 Chunks live in ``max_action_dim`` (32) dims as in pi0.5 (``chunk_dim``): the policy draws noise in all of them,
 pads targets with zeros and keeps the padded dims out of the losses, so ``method=flow`` is pi0.5's training
@@ -25,6 +27,7 @@ from typing import Any
 import torch
 from lerobot.policies.common.vla_utils import (
     clone_past_key_values,
+    create_sinusoidal_pos_embedding,
     make_att_2d_masks,
     pad_vector,
     prepare_attention_masks_4d,
@@ -35,7 +38,7 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from torch import Tensor, nn
 
 from ..configuration_cfvla import CFVLAConfig
-from ..methods.base import Prediction
+from ..methods.base import ExpertSpec, Prediction
 from .base import Backbone
 from .pi05_checkpoint import load_pi05_weights
 from .pi05_network import Pi05Sizes, SizedPI05
@@ -131,10 +134,11 @@ class Pi05Backbone(Backbone):
         self,
         config: CFVLAConfig,
         action_dim: int,
-        log_var_init: float | None,
+        spec: ExpertSpec,
         load_initial_weights: bool = True,
     ) -> None:
         super().__init__()
+        self.spec = spec
         if action_dim > config.max_action_dim:
             raise ValueError(f"action_dim {action_dim} exceeds max_action_dim {config.max_action_dim}.")
         self.action_dim = action_dim
@@ -146,19 +150,24 @@ class Pi05Backbone(Backbone):
         if config.pi05_gradient_checkpointing:
             self.pi05.gradient_checkpointing_enable()
 
-        fresh: dict[str, str] = {}
+        width = config.pi05_expert_width
+        self.min_period, self.max_period = config.pi05_min_period, config.pi05_max_period
         self.log_var_head: nn.Linear | None = None
-        if log_var_init is not None:
-            # CF-only: log-variance from the expert's hidden states; starts at log sigma_noise^2 everywhere.
-            self.log_var_head = nn.Linear(config.pi05_expert_width, self.padded_dim)
+        if spec.log_var_init is not None:
+            # Log-variance from the expert's hidden states; starts at the spec's value everywhere.
+            self.log_var_head = nn.Linear(width, self.padded_dim)
             nn.init.zeros_(self.log_var_head.weight)
-            nn.init.constant_(self.log_var_head.bias, log_var_init)
-            fresh = {
-                "log_var_head.weight": "zeros",
-                "log_var_head.bias": f"log sigma_noise^2 = {log_var_init:.4f}",
-            }
+            nn.init.constant_(self.log_var_head.bias, spec.log_var_init)
+        self.step_mlp_in: nn.Linear | None = None
+        self.step_mlp_out: nn.Linear | None = None
+        if spec.step_size_input:
+            # Step size d: sinusoidal embedding -> MLP (last layer zero) added to the AdaRMS conditioning.
+            self.step_mlp_in = nn.Linear(width, width)
+            self.step_mlp_out = nn.Linear(width, width)
+            nn.init.zeros_(self.step_mlp_out.weight)
+            nn.init.zeros_(self.step_mlp_out.bias)
         if config.pi05_weights and load_initial_weights:
-            load_pi05_weights(self.pi05, config.pi05_weights, fresh)
+            load_pi05_weights(self.pi05, config.pi05_weights, self.spec_parameters())
 
         self._compiled_expert_pass = None
         if config.pi05_compile_sampler:
@@ -167,6 +176,32 @@ class Pi05Backbone(Backbone):
             self._compiled_expert_pass = torch.compile(
                 self._cached_expert_pass, mode=config.pi05_compile_mode, dynamic=False
             )
+
+    @classmethod
+    def method_specific_prefixes(cls) -> tuple[str, ...]:
+        return ("log_var_head.", "step_mlp_in.", "step_mlp_out.")
+
+    def spec_parameters(self) -> dict[str, str]:
+        names: dict[str, str] = {}
+        if self.log_var_head is not None:
+            names |= {
+                "log_var_head.weight": "zeros",
+                "log_var_head.bias": f"log-variance {self.spec.log_var_init:.4f}",
+            }
+        if self.step_mlp_in is not None:
+            names |= {
+                "step_mlp_in.weight": "default",
+                "step_mlp_in.bias": "default",
+                "step_mlp_out.weight": "zeros",
+                "step_mlp_out.bias": "zeros",
+            }
+        return names
+
+    def step_conditioning(self, d: Tensor) -> Tensor:
+        """Embed step sizes as the term added to pi0.5's AdaRMS conditioning: (B,) -> (B, expert_width)."""
+        width = self.step_mlp_in.in_features
+        emb = create_sinusoidal_pos_embedding(d, width, self.min_period, self.max_period, device=d.device)
+        return self.step_mlp_out(torch.nn.functional.silu(self.step_mlp_in(emb.to(d.dtype))))
 
     # --- encode -----------------------------------------------------------------------------------
     @property
@@ -200,14 +235,26 @@ class Pi05Backbone(Backbone):
         return Pi05Context(prefix_pad_masks=pad_masks, past_key_values=past_key_values)
 
     # --- predict ----------------------------------------------------------------------------------
+    def _suffix(self, x: Tensor, t: Tensor, step_cond: Tensor | None):
+        """pi0.5's suffix embedding; the step-size term (if any) is added to its AdaRMS conditioning."""
+        suffix_embs, suffix_pad, suffix_att, adarms_cond = self.pi05.embed_suffix(x, t)
+        if step_cond is not None:
+            adarms_cond = adarms_cond + step_cond.to(adarms_cond.dtype)
+        return suffix_embs, suffix_pad, suffix_att, adarms_cond
+
     def _cached_expert_pass(
-        self, prefix_pad_masks: Tensor, past_key_values: Any, x: Tensor, t: Tensor
+        self,
+        prefix_pad_masks: Tensor,
+        past_key_values: Any,
+        x: Tensor,
+        t: Tensor,
+        step_cond: Tensor | None = None,
     ) -> Tensor:
         """pi0.5's denoise step up to the expert's hidden states: (B, H, expert_width) float32.
 
         The suffix attends to the prefix through a copy of the cache, so the context is never modified.
         """
-        suffix_embs, suffix_pad, suffix_att, adarms_cond = self.pi05.embed_suffix(x, t)
+        suffix_embs, suffix_pad, suffix_att, adarms_cond = self._suffix(x, t, step_cond)
         batch_size, suffix_len = suffix_pad.shape
         prefix_2d = prefix_pad_masks[:, None, :].expand(batch_size, suffix_len, prefix_pad_masks.shape[1])
         att_2d = torch.cat([prefix_2d, make_att_2d_masks(suffix_pad, suffix_att)], dim=2)
@@ -222,9 +269,11 @@ class Pi05Backbone(Backbone):
         )
         return suffix_out[:, -self.chunk_size :].to(torch.float32)
 
-    def _joint_expert_pass(self, context: Pi05Context, x: Tensor, t: Tensor) -> Tensor:
+    def _joint_expert_pass(
+        self, context: Pi05Context, x: Tensor, t: Tensor, step_cond: Tensor | None = None
+    ) -> Tensor:
         """pi0.5's training forward (prefix + suffix in one checkpointed pass) up to the expert's hidden states."""
-        suffix_embs, suffix_pad, suffix_att, adarms_cond = self.pi05.embed_suffix(x, t)
+        suffix_embs, suffix_pad, suffix_att, adarms_cond = self._suffix(x, t, step_cond)
         if self.pi05.uses_bfloat16:
             suffix_embs = suffix_embs.to(torch.bfloat16)
         pad_masks = torch.cat([context.prefix_pad_masks, suffix_pad], dim=1)
@@ -255,20 +304,35 @@ class Pi05Backbone(Backbone):
         """pi0.5 integrates in ``max_action_dim`` dims (noise in the padded ones too)."""
         return self.padded_dim
 
-    def predict(self, context: Pi05Context, x: Tensor, t: Tensor) -> Prediction:
-        """Velocity and log-variance at (context, x (B, H, W), t (B,)), from one action-expert pass.
+    def select(self, context: Pi05Context, index: Tensor) -> Pi05Context:
+        """Return the rows ``index`` of the context: pad masks and a sliced copy of the KV cache (or embeddings)."""
+        past_key_values = None
+        if context.past_key_values is not None:
+            past_key_values = clone_past_key_values(context.past_key_values)
+            past_key_values.batch_select_indices(index)
+        return Pi05Context(
+            prefix_pad_masks=context.prefix_pad_masks[index],
+            past_key_values=past_key_values,
+            prefix_embs=None if context.prefix_embs is None else context.prefix_embs[index],
+            prefix_att_masks=None if context.prefix_att_masks is None else context.prefix_att_masks[index],
+        )
+
+    def predict(self, context: Pi05Context, x: Tensor, t: Tensor, d: Tensor | None = None) -> Prediction:
+        """Velocity and log-variance at (context, x (B, H, W), t (B,)[, d (B,)]), from one action-expert pass.
 
         ``x`` narrower than ``max_action_dim`` is zero-padded, and the outputs are cut back to its width W.
         """
+        self._check_step_input(d)
         width = x.shape[-1]
         x = pad_vector(x, self.padded_dim)  # (B, H, max_action_dim)
+        step_cond = None if d is None else self.step_conditioning(d)
         if context.past_key_values is None:
-            hidden = self._joint_expert_pass(context, x, t)
+            hidden = self._joint_expert_pass(context, x, t, step_cond)
         else:
             expert_pass = self._cached_expert_pass
             if self._compiled_expert_pass is not None and not torch.is_grad_enabled():
                 expert_pass = self._compiled_expert_pass
-            hidden = expert_pass(context.prefix_pad_masks, context.past_key_values, x, t)
+            hidden = expert_pass(context.prefix_pad_masks, context.past_key_values, x, t, step_cond)
         velocity = self.pi05.action_out_proj(hidden)[..., :width]
         log_var = None
         if self.log_var_head is not None:

@@ -46,13 +46,19 @@ def _fetch(source: str | os.PathLike, filename: str) -> Path:
         ) from e
 
 
-def checkpoint_type(source: str | os.PathLike) -> str | None:
-    """Return the policy ``type`` in a checkpoint's config.json, or None when it has no readable config."""
+def checkpoint_config(source: str | os.PathLike) -> dict | None:
+    """Read a checkpoint's config.json (a directory or hub repo); None when it has no readable config."""
     try:
         config = json.loads(_fetch(source, CONFIG_FILE).read_text())
     except (FileNotFoundError, OSError, json.JSONDecodeError):
         return None
-    return config.get("type") if isinstance(config, dict) else None
+    return config if isinstance(config, dict) else None
+
+
+def checkpoint_type(source: str | os.PathLike) -> str | None:
+    """Return the policy ``type`` in a checkpoint's config.json, or None when it has no readable config."""
+    config = checkpoint_config(source)
+    return None if config is None else config.get("type")
 
 
 def read_pi05_state_dict(source: str | os.PathLike, pi05: nn.Module) -> dict[str, Tensor]:
@@ -76,7 +82,7 @@ def read_pi05_state_dict(source: str | os.PathLike, pi05: nn.Module) -> dict[str
 def load_pi05_weights(pi05: nn.Module, source: str | os.PathLike, fresh: dict[str, str]) -> None:
     """Load every tensor of the pi0.5 checkpoint ``source`` into ``pi05`` (a ``SizedPI05``), strictly.
 
-    ``fresh`` names the CF-only parameters that the checkpoint cannot provide and how they were initialised;
+    ``fresh`` names the method-specific parameters that the checkpoint cannot provide and how they were initialised;
     they are logged so that a run's log says which weights did not come from pi0.5.
     """
     state = read_pi05_state_dict(source, pi05)
@@ -97,6 +103,6 @@ def load_pi05_weights(pi05: nn.Module, source: str | os.PathLike, fresh: dict[st
     pi05.load_state_dict(state, strict=True)
     logger.info(
         f"pi05 backbone initialised from the pi0.5 checkpoint {source}: all {len(state)} tensors loaded. "
-        f"CF-only parameters initialised here (not in pi0.5): "
+        f"Parameters the method adds, initialised here (not in pi0.5): "
         + (", ".join(f"{name} ({how})" for name, how in fresh.items()) or "none")
     )

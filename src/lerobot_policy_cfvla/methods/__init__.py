@@ -1,20 +1,35 @@
-"""Backbone-agnostic objectives and samplers (CF, flow matching, MIP)."""
+"""Backbone-agnostic objectives and samplers (CF, flow matching, MIP, shortcut).
+
+Each method is a class with a ``settings_class`` dataclass whose field names are the config fields it reads
+(its defaults are the config's defaults: they are written once, there). Adding a method is a new module plus
+one line in ``METHODS``.
+"""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from dataclasses import fields
+from typing import Any
 
-from .base import LossOutput, Method, Prediction, Predictor
+from .base import Expert, ExpertSpec, LossOutput, Method, Prediction, Predictor, SubsetExpert
 from .cf import CFMethod, CFSettings
 from .flow import FlowMethod, FlowSettings
 from .mip import MIPMethod, MIPSettings
+from .shortcut import ShortcutMethod, ShortcutSettings
 
-if TYPE_CHECKING:
-    from ..configuration_cfvla import CFVLAConfig
+# method name -> (method class, settings dataclass)
+METHODS: dict[str, tuple[type, type]] = {
+    "cf": (CFMethod, CFSettings),
+    "flow": (FlowMethod, FlowSettings),
+    "mip": (MIPMethod, MIPSettings),
+    "shortcut": (ShortcutMethod, ShortcutSettings),
+}
 
 __all__ = [
+    "METHODS",
     "CFMethod",
     "CFSettings",
+    "Expert",
+    "ExpertSpec",
     "FlowMethod",
     "FlowSettings",
     "LossOutput",
@@ -23,38 +38,22 @@ __all__ = [
     "Method",
     "Prediction",
     "Predictor",
+    "ShortcutMethod",
+    "ShortcutSettings",
+    "SubsetExpert",
     "make_method",
+    "settings_from",
 ]
 
 
-def make_method(config: CFVLAConfig) -> Method:
+def settings_from(settings_class: type, config: Any) -> Any:
+    """Fill a settings dataclass from the config attributes of the same names."""
+    return settings_class(**{f.name: getattr(config, f.name) for f in fields(settings_class)})
+
+
+def make_method(config: Any) -> Method:
     """Build the method named by ``config.method`` from the config's fields."""
-    if config.method == "cf":
-        return CFMethod(
-            CFSettings(
-                fine_time=config.fine_time,
-                fine_step_size=float(config.fine_step_size),
-                noise_variance=config.noise_variance,
-                kl_weight=config.kl_weight,
-                proxy_weight=config.proxy_weight,
-                phase1_log_var_weight=config.phase1_log_var_weight,
-                coarse_input=config.coarse_input,
-                coarse_inference=config.coarse_inference,
-                variance_modeling=config.variance_modeling,
-                detach_coarse_sample=config.detach_coarse_sample,
-                refinement=config.refinement,
-                log_var_min=config.log_var_min,
-                log_var_max=config.log_var_max,
-            )
-        )
-    if config.method == "flow":
-        return FlowMethod(
-            FlowSettings(
-                num_inference_steps=config.num_inference_steps,
-                time_beta_alpha=config.flow_time_beta_alpha,
-                time_beta_beta=config.flow_time_beta_beta,
-            )
-        )
-    if config.method == "mip":
-        return MIPMethod(MIPSettings(fine_time=config.mip_fine_time))
-    raise ValueError(f"Unknown method {config.method!r}; choose cf, flow or mip.")
+    if config.method not in METHODS:
+        raise ValueError(f"Unknown method {config.method!r}; choose one of {sorted(METHODS)}.")
+    method_class, settings_class = METHODS[config.method]
+    return method_class(settings_from(settings_class, config))

@@ -1,12 +1,14 @@
 """The contract between a method (objective + sampler) and a backbone.
 
-A method never sees a backbone: it receives ``predict(x, t) -> Prediction``, a closure over the observation
-context that the backbone computed once. Shapes: ``x`` (B, H, A), ``t`` (B,), velocity / log_var (B, H, A).
+A method never sees a backbone: it receives an ``Expert``, a callable ``expert(x, t, d=None) -> Prediction``
+bound to the observation context that the backbone computed once. Shapes: ``x`` (B, H, A), ``t`` (B,),
+``d`` (B,) step sizes or None, velocity / log_var (B, H, A). A method states what it needs from the expert
+beyond the velocity in an ``ExpertSpec`` (a log-variance head, a step-size input); a backbone builds what the
+spec asks for and nothing else, without knowing which method asked.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -16,13 +18,34 @@ from torch import Tensor
 
 @dataclass
 class Prediction:
-    """Output of one action-expert evaluation at (context, x, t)."""
+    """Output of one action-expert evaluation at (context, x, t[, d])."""
 
     velocity: Tensor  # (B, H, A)
     log_var: Tensor | None = None  # (B, H, A), only for experts with a variance head
 
 
-Predictor = Callable[[Tensor, Tensor], Prediction]
+@dataclass(frozen=True)
+class ExpertSpec:
+    """What a method needs from the action expert besides the velocity output."""
+
+    log_var_init: float | None = None  # a log-variance head whose output starts at this value (None: no head)
+    step_size_input: bool = False  # the expert is conditioned on a step size d (zero-initialised embedding)
+
+
+class Expert(Protocol):
+    """An action expert bound to one batch of observation contexts."""
+
+    def __call__(self, x: Tensor, t: Tensor, d: Tensor | None = None) -> Prediction: ...
+
+
+class SubsetExpert(Expert, Protocol):
+    """An expert that can be restricted to some rows of its batch (their contexts are sliced, not re-encoded)."""
+
+    def rows(self, index: Tensor) -> SubsetExpert: ...
+
+
+# Kept for readers of older code: a predictor is an expert.
+Predictor = Expert
 
 
 @dataclass
@@ -34,20 +57,38 @@ class LossOutput:
 
 
 class Method(Protocol):
-    """A training objective and its sampler over any ``Predictor``."""
+    """A training objective and its sampler over any ``Expert``.
+
+    ``step`` is the number of optimizer steps taken so far (a method with stages, such as CF's Phase I / II,
+    reads its stage from it; the others ignore it). ``teacher`` is a frozen expert on the same observations,
+    given to methods whose ``needs_teacher`` is true.
+    """
+
+    spec: ExpertSpec
+    needs_teacher: bool
 
     def loss(
-        self, predict: Predictor, actions: Tensor, noise: Tensor, mask: Tensor, phase: int
+        self,
+        expert: Expert,
+        actions: Tensor,
+        noise: Tensor,
+        mask: Tensor,
+        step: int,
+        teacher: Expert | None = None,
     ) -> LossOutput:
         """Training loss for target ``actions`` (B, H, A), ``noise`` (B, H, A) and a 0/1 ``mask`` (B, H, A)."""
         ...
 
-    def sample(self, predict: Predictor, noise: Tensor, phase: int) -> Tensor:
+    def sample(self, expert: Expert, noise: Tensor, step: int) -> Tensor:
         """Sample an action chunk (B, H, A) from ``noise`` (B, H, A)."""
         ...
 
-    def num_evaluations(self, phase: int) -> int:
+    def num_evaluations(self, step: int) -> int:
         """Expert evaluations per chunk (NFE)."""
+        ...
+
+    def stage(self, step: int) -> str | None:
+        """Name the training stage at ``step`` (logged when it changes); None for single-stage methods."""
         ...
 
 

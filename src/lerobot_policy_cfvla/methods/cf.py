@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .base import LossOutput, Prediction, Predictor, full_time, masked_mean
+from .base import Expert, ExpertSpec, LossOutput, Prediction, full_time, masked_mean
 from .gaussian import gaussian_kl, reparameterized_sample
 
 
@@ -33,6 +33,8 @@ class CFSettings:
     refinement: bool = True
     log_var_min: float = -5.0
     log_var_max: float = 20.0
+    phase1_steps: int = 5000  # optimizer steps of Phase I (warm-up) before Phase II (joint)
+    force_phase: int | None = None  # 1 or 2: that phase whatever the step ("w/o Phase II" = 1)
 
 
 def endpoint_loss(coarse: Prediction, u1: Tensor, log_var: Tensor, s: CFSettings) -> Tensor:
@@ -43,7 +45,7 @@ def endpoint_loss(coarse: Prediction, u1: Tensor, log_var: Tensor, s: CFSettings
     return loss
 
 
-def proxy_loss(predict: Predictor, actions: Tensor, eps1: Tensor, s: CFSettings) -> Tensor:
+def proxy_loss(predict: Expert, actions: Tensor, eps1: Tensor, s: CFSettings) -> Tensor:
     """Phase I proxy term: ``|pi_u(o, x_tf, t_f) - (eps1 - a)|^2`` with ``x_tf = t_f eps1 + (1 - t_f) a``."""
     x_tf = s.fine_time * eps1 + (1.0 - s.fine_time) * actions
     return (predict(x_tf, full_time(x_tf, s.fine_time)).velocity - (eps1 - actions)).pow(2)
@@ -65,14 +67,30 @@ def fine_loss(fine: Prediction, eps_tilde: Tensor, actions: Tensor) -> Tensor:
 class CFMethod:
     """Coarse-to-fine objective (Phase I warm-up, Phase II joint) and its two-step sampler."""
 
+    needs_teacher = False
+
     def __init__(self, settings: CFSettings) -> None:
         self.s = settings
+
+    @property
+    def spec(self) -> ExpertSpec:
+        """A log-variance head starting at log sigma_noise^2 (with variance modelling)."""
+        return ExpertSpec(log_var_init=math.log(self.s.noise_variance) if self.s.variance_modeling else None)
+
+    def phase(self, step: int) -> int:
+        """1 (warm-up) before ``phase1_steps`` optimizer steps, 2 (joint) after; ``force_phase`` overrides."""
+        if self.s.force_phase is not None:
+            return self.s.force_phase
+        return 1 if step < self.s.phase1_steps else 2
+
+    def stage(self, step: int) -> str | None:
+        return "Phase I (warm-up)" if self.phase(step) == 1 else "Phase II (joint)"
 
     def coarse_input(self, noise: Tensor) -> Tensor:
         """eps1: the Gaussian noise (paper) or zeros (release, so that u1 = -a)."""
         return torch.zeros_like(noise) if self.s.coarse_input == "zeros" else noise
 
-    def _coarse(self, predict: Predictor, eps1: Tensor) -> tuple[Prediction, Tensor]:
+    def _coarse(self, predict: Expert, eps1: Tensor) -> tuple[Prediction, Tensor]:
         """Coarse pass at t=1; returns the prediction and its (clamped or fixed) log-variance."""
         coarse = predict(eps1, full_time(eps1, 1.0))
         if self.s.variance_modeling:
@@ -94,9 +112,10 @@ class CFMethod:
         return eps1 - u_hat
 
     def loss(
-        self, predict: Predictor, actions: Tensor, noise: Tensor, mask: Tensor, phase: int
+        self, predict: Expert, actions: Tensor, noise: Tensor, mask: Tensor, step: int, teacher=None
     ) -> LossOutput:
         """Phase I: ``L_endpoint + alpha L_proxy``; Phase II: ``L_fine + lambda KL``."""
+        phase = self.phase(step)
         eps1 = self.coarse_input(noise)
         u1 = eps1 - actions
         coarse, log_var = self._coarse(predict, eps1)
@@ -117,7 +136,7 @@ class CFMethod:
         return LossOutput(per_sample=total, logs=logs)
 
     @torch.no_grad()
-    def sample(self, predict: Predictor, noise: Tensor, phase: int) -> Tensor:
+    def sample(self, predict: Expert, noise: Tensor, step: int) -> Tensor:
         """Coarse pass at t=1, then (with refinement) one fine pass at t_f.
 
         Phase II model: ``a_hat = eps_tilde - step * pi_u(o, eps_tilde, t_f)``.
@@ -125,6 +144,7 @@ class CFMethod:
         ``x_tf = t_f eps1 + (1 - t_f) a``, so the consistent input is ``x = t_f eps1 + (1 - t_f) eps_tilde``
         (equal to the release's ``(1 - t_f) eps_tilde`` when eps1 = 0) and ``a_hat = x - t_f pi_u(o, x, t_f)``.
         """
+        phase = self.phase(step)
         eps1 = self.coarse_input(noise)
         coarse, log_var = self._coarse(predict, eps1)
         eps_tilde = self._initialisation(
@@ -138,5 +158,5 @@ class CFMethod:
             return x - t_f * predict(x, full_time(x, t_f)).velocity
         return eps_tilde - self.s.fine_step_size * predict(eps_tilde, full_time(eps_tilde, t_f)).velocity
 
-    def num_evaluations(self, phase: int) -> int:
+    def num_evaluations(self, step: int = 0) -> int:
         return 2 if self.s.refinement else 1

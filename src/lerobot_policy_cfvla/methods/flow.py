@@ -8,7 +8,7 @@ import torch
 from lerobot.policies.common.flow_matching import euler_integrate, sample_time_beta
 from torch import Tensor
 
-from .base import LossOutput, Predictor, masked_mean
+from .base import Expert, ExpertSpec, LossOutput, masked_mean
 
 
 @dataclass
@@ -16,11 +16,11 @@ class FlowSettings:
     """Flow-matching switches (pi0.5 defaults)."""
 
     num_inference_steps: int = 10
-    time_beta_alpha: float = 1.5
-    time_beta_beta: float = 1.0
+    flow_time_beta_alpha: float = 1.5
+    flow_time_beta_beta: float = 1.0
 
 
-def flow_matching_loss(predict: Predictor, actions: Tensor, noise: Tensor, time: Tensor) -> Tensor:
+def flow_matching_loss(predict: Expert, actions: Tensor, noise: Tensor, time: Tensor) -> Tensor:
     """``|pi_u(o, x_t, t) - (eps - a)|^2`` with ``x_t = t eps + (1 - t) a`` (elementwise, (B, H, A))."""
     t = time[:, None, None]
     x_t = t * noise + (1.0 - t) * actions
@@ -30,6 +30,9 @@ def flow_matching_loss(predict: Predictor, actions: Tensor, noise: Tensor, time:
 class FlowMethod:
     """Flow matching with ``t = Beta(1.5, 1) * 0.999 + 0.001`` and N Euler steps (the pi0.5 baseline)."""
 
+    spec = ExpertSpec()
+    needs_teacher = False
+
     def __init__(self, settings: FlowSettings) -> None:
         self.s = settings
 
@@ -38,23 +41,26 @@ class FlowMethod:
         return sample_time_beta(
             batch_size,
             device,
-            alpha=self.s.time_beta_alpha,
-            beta=self.s.time_beta_beta,
+            alpha=self.s.flow_time_beta_alpha,
+            beta=self.s.flow_time_beta_beta,
             scale=0.999,
             offset=0.001,
         )
 
     def loss(
-        self, predict: Predictor, actions: Tensor, noise: Tensor, mask: Tensor, phase: int
+        self, predict: Expert, actions: Tensor, noise: Tensor, mask: Tensor, step: int = 0, teacher=None
     ) -> LossOutput:
         time = self.sample_time(actions.shape[0], actions.device)
         loss = masked_mean(flow_matching_loss(predict, actions, noise, time), mask)
         return LossOutput(per_sample=loss, logs={"loss_flow": loss.mean().item()})
 
     @torch.no_grad()
-    def sample(self, predict: Predictor, noise: Tensor, phase: int) -> Tensor:
+    def sample(self, predict: Expert, noise: Tensor, step: int = 0) -> Tensor:
         """Euler: ``x <- x - (1/N) pi_u(o, x, t)`` for t = 1, 1 - 1/N, ..., 1/N."""
         return euler_integrate(lambda x, t: predict(x, t).velocity, noise, self.s.num_inference_steps)
 
-    def num_evaluations(self, phase: int) -> int:
+    def num_evaluations(self, step: int = 0) -> int:
         return self.s.num_inference_steps
+
+    def stage(self, step: int) -> str | None:
+        return None

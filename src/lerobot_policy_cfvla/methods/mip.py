@@ -12,27 +12,30 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .base import LossOutput, Predictor, full_time, masked_mean
+from .base import Expert, ExpertSpec, LossOutput, full_time, masked_mean
 
 
 @dataclass
 class MIPSettings:
     """MIP switches."""
 
-    fine_time: float = 0.1  # t_m
+    mip_fine_time: float = 0.1  # t_m
 
 
 class MIPMethod:
     """MIP: one regression step from zeros at t=1, one flow step at t_m."""
 
+    spec = ExpertSpec()
+    needs_teacher = False
+
     def __init__(self, settings: MIPSettings) -> None:
         self.s = settings
 
     def loss(
-        self, predict: Predictor, actions: Tensor, noise: Tensor, mask: Tensor, phase: int
+        self, predict: Expert, actions: Tensor, noise: Tensor, mask: Tensor, step: int = 0, teacher=None
     ) -> LossOutput:
         """``|pi_u(o, x, t) - (eps' - a)|^2`` with (x, t, eps') = (0, 1, 0) or (t_m eps + (1-t_m) a, t_m, eps)."""
-        t_m = self.s.fine_time
+        t_m = self.s.mip_fine_time
         coarse = torch.rand(actions.shape[0], device=actions.device) < 0.5  # (B,)
         time = torch.where(coarse, 1.0, t_m).to(torch.float32)
         eps = torch.where(coarse[:, None, None], torch.zeros_like(noise), noise)
@@ -42,11 +45,14 @@ class MIPMethod:
         return LossOutput(per_sample=loss, logs={"loss_mip": loss.mean().item()})
 
     @torch.no_grad()
-    def sample(self, predict: Predictor, noise: Tensor, phase: int) -> Tensor:
-        t_m = self.s.fine_time
+    def sample(self, predict: Expert, noise: Tensor, step: int = 0) -> Tensor:
+        t_m = self.s.mip_fine_time
         x = torch.zeros_like(noise)
         x = x - (1.0 - t_m) * predict(x, full_time(x, 1.0)).velocity
         return x - t_m * predict(x, full_time(x, t_m)).velocity
 
-    def num_evaluations(self, phase: int) -> int:
+    def num_evaluations(self, step: int = 0) -> int:
         return 2
+
+    def stage(self, step: int) -> str | None:
+        return None
