@@ -114,3 +114,38 @@ def test_multi_process_training_with_accelerate(tmp_path):
     )
     assert "loss_proxy" in log and "loss_fine" in log
     assert trained_steps(out_dir / "checkpoints" / "000004" / "pretrained_model") == 4
+
+
+def test_flow_checkpoint_fine_tuned_into_a_shortcut_policy_trains_and_evaluates(tmp_path):
+    """The "turn my flow policy into a two-step policy" path: lerobot-train --policy.path=<flow> --policy.method=shortcut."""
+    write_tiny_dataset(tmp_path / "dataset", episodes=2, frames=16)
+    flow_args = [*TINY, "--policy.method=flow"]
+    run_cli(
+        [
+            str(BIN / "lerobot-train"),
+            *flow_args,
+            *train_args(tmp_path / "dataset", tmp_path / "flow", 2, 2, 4),
+        ],
+        tmp_path,
+    )
+    flow = tmp_path / "flow" / "checkpoints" / "000002" / "pretrained_model"
+    log = run_cli(
+        [
+            str(BIN / "lerobot-train"),
+            f"--policy.path={flow}",
+            "--policy.method=shortcut",
+            "--policy.num_inference_steps=2",
+            f"--policy.shortcut_teacher_path={flow}",
+            "--policy.shortcut_map_fraction=0.5",
+            *train_args(tmp_path / "dataset", tmp_path / "shortcut", 2, 2, 4),
+        ],
+        tmp_path,
+    )
+    assert "initialised from the method=flow checkpoint" in log and "step_mlp.2.weight (zeros)" in log
+    assert "distilled from the frozen flow teacher" in log and "loss_map" in log
+    pretrained = tmp_path / "shortcut" / "checkpoints" / "000002" / "pretrained_model"
+    saved = json.loads((pretrained / "config.json").read_text())
+    assert saved["method"] == "shortcut" and saved["num_inference_steps"] == 2
+    assert trained_steps(pretrained) == 2  # counted from the start of the fine-tuning run
+    overall = eval_pusht_episode(pretrained, tmp_path / "eval", tmp_path)
+    assert overall["avg_max_reward"] > 0.0

@@ -433,3 +433,67 @@ def test_the_backbone_is_not_built_twice_when_loading(pi05_dir, tmp_path):
     with mock.patch("lerobot_policy_cfvla.backbones.pi05.load_pi05_weights") as loader:
         CFVLAPolicy.from_pretrained(tmp_path)
     loader.assert_not_called()
+
+
+# --- method=shortcut on pi05 -------------------------------------------------------------------------------
+
+
+def test_shortcut_from_pi05_is_pi05_at_any_step_size_and_logs_its_new_parameters(
+    pi05_dir, lerobot_pi05, caplog
+):
+    with caplog.at_level(logging.INFO, logger="lerobot_policy_cfvla"):
+        policy = cfvla_from(pi05_dir, method="shortcut").eval()
+    assert "step_mlp_out.weight (zeros)" in caplog.text and "step_mlp_in.weight (default)" in caplog.text
+    assert policy.model.backbone.log_var_head is None
+    batch = pi05_batch()
+    x, t = torch.randn(3, CHUNK, 32), torch.tensor([1.0, 0.55, 0.1])
+    with torch.no_grad():
+        context = policy.model.backbone.encode(batch)
+        pad, cache = reference_prefix_cache(lerobot_pi05.model, *reference_inputs(lerobot_pi05, batch))
+        theirs = lerobot_pi05.model.denoise_step(pad, cache, x, t)
+        for d in (0.0, 1 / 128, 0.5, 1.0):
+            ours = policy.model.backbone.predict(context, x, t, torch.full((3,), d)).velocity
+            torch.testing.assert_close(ours, theirs, rtol=0, atol=PARITY_ATOL)
+    # K = 2 shortcut sampling is then pi0.5's own 2-step Euler sampler
+    noise = torch.randn(3, CHUNK, 32, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        reference = lerobot_pi05.model.sample_actions(
+            *reference_inputs(lerobot_pi05, batch), noise=noise, num_steps=2
+        )
+    torch.testing.assert_close(
+        policy.predict_action_chunk(batch, noise=noise), reference[..., :ACTION_DIM], rtol=0, atol=PARITY_ATOL
+    )
+
+
+def test_pi05_context_rows_equal_encoding_them_alone(pi05_dir):
+    policy = cfvla_from(pi05_dir, method="shortcut").eval()
+    backbone = policy.model.backbone
+    batch = pi05_batch()
+    index = torch.tensor([2, 0])
+    alone = {k: v[index] for k, v in batch.items()}
+    x, t, d = torch.randn(2, CHUNK, 32), torch.tensor([0.5, 1.0]), torch.tensor([0.5, 1.0])
+    with torch.no_grad():
+        context = backbone.encode(batch)
+        rows = backbone.expert(context).rows(index)(x, t, d).velocity
+        expected = backbone.expert(backbone.encode(alone))(x, t, d).velocity
+        # the full context is untouched by the selection
+        again = backbone.expert(context)(torch.randn(3, CHUNK, 32), torch.ones(3), torch.ones(3)).velocity
+    torch.testing.assert_close(rows, expected, rtol=0, atol=PARITY_ATOL)
+    assert again.shape == (3, CHUNK, 32)
+
+
+@pytest.mark.parametrize("checkpointing", [False, True])
+def test_shortcut_trains_on_pi05_and_the_step_embedding_gets_gradients(pi05_dir, checkpointing):
+    policy = cfvla_from(
+        pi05_dir, method="shortcut", shortcut_map_fraction=0.5, pi05_gradient_checkpointing=checkpointing
+    ).train()
+    with (
+        torch.no_grad()
+    ):  # a fresh AdaRMS ignores its conditioning (zero-initialised modulation): give it some
+        for name, param in policy.model.backbone.named_parameters():
+            if name.startswith(EXPERT) and "layernorm.dense.weight" in name:
+                param.normal_(std=0.02)
+    loss, logs = policy.forward(pi05_batch(batch_size=4))
+    loss.backward()
+    assert torch.isfinite(loss) and {"loss_flow", "loss_map"} <= set(logs)
+    assert policy.model.backbone.step_mlp_out.weight.grad.abs().sum() > 0

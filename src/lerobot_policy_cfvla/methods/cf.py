@@ -84,7 +84,7 @@ class CFMethod:
         return 1 if step < self.s.phase1_steps else 2
 
     def stage(self, step: int) -> str | None:
-        return "Phase I (warm-up)" if self.phase(step) == 1 else "Phase II (joint)"
+        return "Phase I warm-up" if self.phase(step) == 1 else "Phase II (joint)"
 
     def coarse_input(self, noise: Tensor) -> Tensor:
         """eps1: the Gaussian noise (paper) or zeros (release, so that u1 = -a)."""
