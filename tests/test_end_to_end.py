@@ -117,7 +117,7 @@ def test_multi_process_training_with_accelerate(tmp_path):
 
 
 def test_flow_checkpoint_fine_tuned_into_a_shortcut_policy_trains_and_evaluates(tmp_path):
-    """The "turn my flow policy into a two-step policy" path: lerobot-train --policy.path=<flow> --policy.method=shortcut."""
+    """Turn a flow policy into a two-step one: lerobot-train --policy.path=<flow ckpt> --policy.method=shortcut."""
     write_tiny_dataset(tmp_path / "dataset", episodes=2, frames=16)
     flow_args = [*TINY, "--policy.method=flow"]
     run_cli(
