@@ -26,11 +26,12 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from benchmarks.common.results import ResultCache, aggregate, markdown_table, run_metadata  # noqa: E402
-from benchmarks.common.rows import ROWS, ROWS_BY_ID  # noqa: E402
+from benchmarks.common.rows import ROWS, ROWS_BY_ID, SHORTCUT_ROWS, SHORTCUT_VARIANT_ROWS  # noqa: E402
 from benchmarks.synthetic.runner import METRICS, Settings, run_benchmark  # noqa: E402
 from benchmarks.synthetic.task import SyntheticTask  # noqa: E402
 
-CORE_ROWS = ("cf", "cf_nfe1", "flow10", "flow2", "mip")
+CORE_ROWS = ("cf", "cf_nfe1", "flow10", "flow2", "mip", *(row.id for row in SHORTCUT_ROWS))
+TIER_ROWS = (*ROWS, *SHORTCUT_VARIANT_ROWS)  # every row of the other tiers plus the other shortcut targets
 
 
 @dataclass(frozen=True)
@@ -96,7 +97,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def describe_rows() -> dict[str, dict]:
-    return {row.id: {"label": row.label, "train": row.train, "infer": row.infer} for row in ROWS}
+    return {row.id: {"label": row.label, "train": row.train, "infer": row.infer} for row in TIER_ROWS}
 
 
 def write_report(
@@ -104,7 +105,7 @@ def write_report(
 ) -> None:
     """Aggregate the per-seed records into synthetic_results.json, synthetic_table.md and the PNG."""
     entries = aggregate(records, METRICS)
-    labels = {row.id: row.label for row in ROWS}
+    labels = {row.id: row.label for row in TIER_ROWS}
     settings = profile.settings.as_dict()
     runs = [
         {k: v for k, v in r.items() if k != "result"} | {"result": _without_plot(r["result"])}
@@ -164,7 +165,7 @@ def write_report(
         *[
             f"- {row.label}: `{_fields(row.train)}`"
             + (f", evaluated with `{_fields(row.infer)}`" if row.infer else "")
-            for row in ROWS
+            for row in TIER_ROWS
         ],
         "",
         f"Samples: `synthetic_samples.png` (one observation per task, seed {profile.seeds[0]}).",
@@ -204,7 +205,7 @@ def main(argv: list[str] | None = None) -> None:
         profile = replace(profile, modes=tuple(int(k) for k in args.modes.split(",")))
     if args.steps:
         profile = replace(profile, settings=replace(profile.settings, steps=args.steps))
-    selected = [row.id for row in ROWS] if not args.rows else args.rows.split(",")
+    selected = [row.id for row in TIER_ROWS] if not args.rows else args.rows.split(",")
     unknown = [r for r in selected if r not in ROWS_BY_ID]
     if unknown:
         raise SystemExit(f"unknown rows {unknown}; choose from {list(ROWS_BY_ID)}")

@@ -209,10 +209,8 @@ def test_shortcut_trains_with_one_encoding_and_round_trips(make_policy, tmp_path
     batch = pre(raw_batch(4))
     loss, logs = policy.forward(batch)
     loss.backward()
-    # self-distillation: 8 no-grad teacher steps at d_min = 1/128 on the map rows, then one gradient pass
-    assert (
-        counts["encode"] == 1 and counts["step"][:8] == [round(1 / 128, 4)] * 8 and len(counts["step"]) == 9
-    )
+    # self-distillation: 8 no-grad teacher steps at d_min = 1/8 (shortcut_grid) on the map rows, then one gradient pass
+    assert counts["encode"] == 1 and counts["step"][:8] == [round(1 / 8, 4)] * 8 and len(counts["step"]) == 9
     assert {"loss_flow", "loss_map"} <= set(logs) and policy.phase is None
     assert all(p.grad is not None for n, p in policy.named_parameters() if "step_mlp.2" in n)
     policy.update()

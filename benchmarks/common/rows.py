@@ -32,6 +32,34 @@ ROWS: tuple[Row, ...] = (
     Row("cf_nfe1", "cf w/o refinement (NFE 1)", {"method": "cf"}, {"refinement": False}),
     Row("cf_release", "cf release recipe", {"method": "cf", "recipe": "release"}),
 )
-ROWS_BY_ID = {row.id: row for row in ROWS}
 
-__all__ = ["ROWS", "ROWS_BY_ID", "Row"]
+# A training field value that a tier replaces with the path of its flow row's checkpoint (same task and seed).
+FLOW_TEACHER = "@flow"
+
+
+def shortcut_rows(prefix: str, label: str, train: dict[str, Any]) -> tuple[Row, ...]:
+    """One shortcut checkpoint evaluated at NFE 1, 2 and 4 (``num_inference_steps`` set at evaluation)."""
+    return tuple(
+        Row(f"{prefix}{k}", f"{label}, NFE {k}", train, {"num_inference_steps": k}) for k in (1, 2, 4)
+    )
+
+
+# The plugin's default shortcut (distilled from its own smallest-step prediction): in every tier.
+SHORTCUT_ROWS = shortcut_rows("shortcut", "shortcut (distil, own d_min)", {"method": "shortcut"})
+# The other two target sources of the shortcut issue, measured in the synthetic tier.
+SHORTCUT_VARIANT_ROWS = (
+    *shortcut_rows(
+        "shortcut_sc",
+        "shortcut (self-consistency)",
+        {"method": "shortcut", "shortcut_targets": "consistency"},
+    ),
+    *shortcut_rows(
+        "shortcut_teacher",
+        "shortcut (distil, flow teacher)",
+        {"method": "shortcut", "shortcut_teacher_path": FLOW_TEACHER},
+    ),
+)
+ROWS = (*ROWS, *SHORTCUT_ROWS)
+ROWS_BY_ID = {row.id: row for row in (*ROWS, *SHORTCUT_VARIANT_ROWS)}
+
+__all__ = ["FLOW_TEACHER", "ROWS", "ROWS_BY_ID", "SHORTCUT_ROWS", "SHORTCUT_VARIANT_ROWS", "Row"]

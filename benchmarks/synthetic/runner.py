@@ -15,6 +15,7 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,8 +25,8 @@ from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 
 from lerobot_policy_cfvla import CFVLAConfig, CFVLAPolicy, make_cfvla_pre_post_processors
 
-from ..common.results import ResultCache, RunSpec
-from ..common.rows import Row
+from ..common.results import ResultCache, RunSpec, config_key
+from ..common.rows import FLOW_TEACHER, Row
 from .metrics import mean_metrics, observation_metrics
 from .task import ACTION_DIM, STATE_DIM, SyntheticDataset, SyntheticTask, make_dataset
 
@@ -240,6 +241,29 @@ def run_spec(task: SyntheticTask, row: Row, seed: int, settings: Settings) -> Ru
 
 
 TrainFn = Callable[[CFVLAConfig, SyntheticDataset, Settings, int], Trained]
+TEACHER_DIR = Path.home() / ".cache" / "lerobot_policy_cfvla" / "synthetic_teachers"
+
+
+def with_teacher(
+    train: dict[str, Any],
+    task: SyntheticTask,
+    dataset: SyntheticDataset,
+    settings: Settings,
+    seed: int,
+    train_fn: TrainFn,
+    teacher_dir: Path,
+) -> dict[str, Any]:
+    """Replace ``FLOW_TEACHER`` in a row's training fields by the flow row's checkpoint (trained once, kept)."""
+    if FLOW_TEACHER not in train.values():
+        return train
+    flow = {"method": "flow"}
+    key = config_key(
+        {"bench": BENCH_VERSION, "task": task.as_dict(), "settings": settings.as_dict(), "seed": seed}
+    )
+    path = teacher_dir / f"{task.name}-seed{seed}-{key}"
+    if not (path / "model.safetensors").is_file():
+        train_fn(policy_config(task, settings, flow), dataset, settings, seed).policy.save_pretrained(path)
+    return {k: (str(path) if v == FLOW_TEACHER else v) for k, v in train.items()}
 
 
 def run_benchmark(
@@ -251,6 +275,7 @@ def run_benchmark(
     train_fn: TrainFn = train_policy,
     log: Callable[[str], None] = print,
     provenance: dict[str, Any] | None = None,
+    teacher_dir: Path = TEACHER_DIR,
 ) -> list[dict]:
     """Every (task, row, seed) record, computing only the missing ones (one training per checkpoint group).
 
@@ -282,12 +307,13 @@ def run_benchmark(
     datasets = {task.name: make_dataset(task, settings.dataset_size, settings.data_seed) for task in tasks}
     start = time.perf_counter()
     for done, (task, seed, missing) in enumerate(todo, start=1):
-        config = policy_config(task, settings, missing[0].train)
-        trained = train_fn(config, datasets[task.name], settings, seed)
+        data = datasets[task.name]
+        train = with_teacher(missing[0].train, task, data, settings, seed, train_fn, teacher_dir)
+        trained = train_fn(policy_config(task, settings, train), data, settings, seed)
         with tempfile.TemporaryDirectory() as workdir:
             for row in missing:
                 policy = with_overrides(trained, row.infer, workdir)
-                result = evaluate(policy, trained, task, datasets[task.name], settings, seed)
+                result = evaluate(policy, trained, task, data, settings, seed)
                 spec = run_spec(task, row, seed, settings)
                 records[spec.key] = cache.put(spec, result, **(provenance or {}))
                 log(

@@ -27,7 +27,7 @@ def test_inference_only_rows_share_their_training_and_nothing_else_does():
     for row in SIM_ROWS:
         by_training.setdefault(row.train_id, set()).add(row.id)
     shared = sorted(sorted(ids) for ids in by_training.values() if len(ids) > 1)
-    assert shared == [["cf", "cf_nfe1"], ["flow10", "flow2"]]
+    assert shared == [["cf", "cf_nfe1"], ["flow10", "flow2"], ["shortcut1", "shortcut2", "shortcut4"]]
 
 
 def test_cli_values_are_what_draccus_parses():

@@ -1,9 +1,10 @@
 import json
+from pathlib import Path
 
 import pytest
 
 from benchmarks.common.results import ResultCache
-from benchmarks.common.rows import ROWS, ROWS_BY_ID
+from benchmarks.common.rows import ROWS, ROWS_BY_ID, SHORTCUT_VARIANT_ROWS
 from benchmarks.synthetic.runner import Settings, run_benchmark, train_policy
 from benchmarks.synthetic.task import SyntheticTask
 
@@ -40,11 +41,38 @@ def test_rows_cover_the_issue():
         "cf_no_variance",
         "cf_nfe1",
         "cf_release",
+        "shortcut1",
+        "shortcut2",
+        "shortcut4",
     ]
     # Inference-only variants share their training row's checkpoint.
     assert ROWS_BY_ID["flow2"].train_id == ROWS_BY_ID["flow10"].train_id
     assert ROWS_BY_ID["cf_nfe1"].train_id == ROWS_BY_ID["cf"].train_id
-    assert len({r.train_id for r in ROWS}) == 7
+    assert ROWS_BY_ID["shortcut1"].train_id == ROWS_BY_ID["shortcut4"].train_id
+    assert len({r.train_id for r in ROWS}) == 8
+    assert {r.infer["num_inference_steps"] for r in SHORTCUT_VARIANT_ROWS} == {1, 2, 4}
+    assert len({r.train_id for r in SHORTCUT_VARIANT_ROWS}) == 2
+
+
+def test_flow_teacher_rows_distil_from_the_flow_checkpoint_trained_once(tmp_path):
+    task = SyntheticTask(num_modes=2, horizon=4)
+    rows = {task.name: [ROWS_BY_ID["shortcut_teacher2"], ROWS_BY_ID["shortcut_teacher1"]]}
+    configs = []
+
+    def train(config, dataset, settings, seed):
+        configs.append((config.method, config.shortcut_teacher_path))
+        return train_policy(config, dataset, settings, seed)
+
+    teachers = tmp_path / "teachers"
+    run = dict(train_fn=train, log=lambda _: None, teacher_dir=teachers)
+    records = run_benchmark([task], rows, [0], TINY, ResultCache(tmp_path / "runs"), **run)
+    assert [c[0] for c in configs] == ["flow", "shortcut"]
+    teacher = configs[1][1]
+    assert teacher.startswith(str(teachers)) and (Path(teacher) / "model.safetensors").is_file()
+    assert {r["row"]: r["result"]["nfe"] for r in records} == {"shortcut_teacher2": 2, "shortcut_teacher1": 1}
+    configs.clear()  # a new seed reuses nothing; the kept teacher is reused for a retraining of seed 0
+    run_benchmark([task], rows, [0], TINY, ResultCache(tmp_path / "other"), **run)
+    assert [c[0] for c in configs] == ["shortcut"]
 
 
 def test_second_run_is_served_from_the_cache(tmp_path):

@@ -40,8 +40,8 @@ class ShortcutSettings:
 
     num_inference_steps: int = 2  # K: Euler steps of size 1/K at sampling (a power of two <= shortcut_grid)
     shortcut_targets: str = "distill"  # "distill" (teacher ODE) or "consistency" (two half steps)
-    shortcut_map_fraction: float = 0.25  # share of each batch trained on flow-map targets (the rest: flow)
-    shortcut_grid: int = 128  # d_min = 1 / grid; flow-map steps d = 2/grid, 4/grid, ..., 1 (powers of two)
+    shortcut_map_fraction: float = 0.5  # share of each batch trained on flow-map targets (the rest: flow)
+    shortcut_grid: int = 8  # d_min = 1 / grid; flow-map steps d = 2/grid, 4/grid, ..., 1 (powers of two)
     shortcut_teacher_path: str | None = None  # distill: frozen flow checkpoint; None = own d_min prediction
     shortcut_teacher_steps: int = 8  # distill: Euler steps of the teacher per flow-map target
     flow_time_beta_alpha: float = 1.5  # flow-matching part: t = Beta(alpha, beta) * 0.999 + 0.001 (pi0.5)
