@@ -14,6 +14,7 @@ import json
 import platform
 import statistics
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,7 +29,11 @@ ROWS = {
     "flow NFE 10": {"method": "flow", "num_inference_steps": 10},
     "flow NFE 2": {"method": "flow", "num_inference_steps": 2},
     "mip (NFE 2)": {"method": "mip"},
+    "shortcut NFE 2 (distil, own d_min)": {"method": "shortcut"},
+    "shortcut NFE 2 (self-consistency)": {"method": "shortcut", "shortcut_targets": "consistency"},
+    "shortcut NFE 2 (distil, flow teacher)": {"method": "shortcut", "shortcut_teacher_path": "@flow"},
 }
+TEACHER = "@flow"  # replaced by a saved method=flow policy of the same sizes
 
 
 def build(row: dict, args: argparse.Namespace):
@@ -98,7 +103,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    built = {name: build(row, args) for name, row in ROWS.items()}
+    teacher_dir = tempfile.mkdtemp(prefix="lite_speed_teacher_")
+    build({"method": "flow"}, args)[0].save_pretrained(teacher_dir)
+    rows = {name: {k: teacher_dir if v == TEACHER else v for k, v in row.items()} for name, row in ROWS.items()}
+    built = {name: build(row, args) for name, row in rows.items()}
     train_batch = {name: pre(raw(args.batch_size, args, True)) for name, (_, pre) in built.items()}
     sample_batch = {name: pre(raw(1, args, False)) for name, (_, pre) in built.items()}
     optimizers = {name: torch.optim.AdamW(p.parameters(), lr=1e-4) for name, (p, _) in built.items()}
@@ -132,6 +140,7 @@ def main() -> None:
         results.append(row)
     by_name = {r["row"]: r for r in results}
     for r in results:
+        r["train_step_ratio_to_flow"] = r["train_step_s"] / by_name[ref]["train_step_s"]
         r["predict_chunk_ratio_to_flow10"] = r["predict_chunk_ms"] / by_name[ref]["predict_chunk_ms"]
         r["action_sampling_ratio_to_flow10"] = r["action_sampling_ms"] / by_name[ref]["action_sampling_ms"]
 
@@ -151,12 +160,14 @@ def main() -> None:
         f"({meta['machine']}), commit {commit[:9]}",
         f"Command: `{meta['command']}`",
         "",
-        "| row | NFE | train step (s) | steps/s | predict_action_chunk (ms) | ratio | action sampling (ms) | ratio |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| row | NFE | train step (s) | steps/s | train step ratio to flow | predict_action_chunk (ms) | ratio "
+        "| action sampling (ms) | ratio |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
         lines.append(
             f"| {r['row']} | {r['nfe']} | {r['train_step_s']:.3f} | {1 / r['train_step_s']:.2f} | "
+            f"{r['train_step_ratio_to_flow']:.2f} | "
             f"{r['predict_chunk_ms']:.1f} | {r['predict_chunk_ratio_to_flow10']:.2f} | "
             f"{r['action_sampling_ms']:.1f} | {r['action_sampling_ratio_to_flow10']:.2f} |"
         )

@@ -54,11 +54,40 @@ def test_release_recipe_sets_the_release_switches_and_explicit_fields_win():
         ({"lite_dim": 40, "lite_heads": 3}, "divisible"),
         ({"lite_dim": 36}, "multiple of 8"),
         ({"task_when_missing": "  "}, "task_when_missing"),
+        ({"method": "shortcut", "num_inference_steps": 3}, "power|K = 1, 2, 4"),
+        ({"method": "shortcut", "num_inference_steps": 16}, "shortcut_grid=8"),
+        ({"shortcut_grid": 12}, "shortcut_grid must be a power of two"),
+        ({"shortcut_grid": 1}, "shortcut_grid"),
+        ({"shortcut_map_fraction": 1.0}, "shortcut_map_fraction"),
+        ({"shortcut_map_fraction": -0.1}, "shortcut_map_fraction"),
+        ({"shortcut_targets": "ema"}, "shortcut_targets"),
+        ({"shortcut_teacher_steps": 0}, "shortcut_teacher_steps"),
+        ({"method": "shortcut", "shortcut_targets": "consistency", "shortcut_teacher_path": "x"}, "distill"),
     ],
 )
 def test_bad_settings_raise_clear_errors(overrides, message):
     with pytest.raises(ValueError, match=message):
         CFVLAConfig(device="cpu", **overrides)
+
+
+def test_num_inference_steps_default_depends_on_the_method_and_an_explicit_value_wins():
+    assert CFVLAConfig(device="cpu", method="flow").num_inference_steps == 10
+    assert CFVLAConfig(device="cpu", method="shortcut").num_inference_steps == 2
+    assert CFVLAConfig(device="cpu", method="shortcut", num_inference_steps=4).num_inference_steps == 4
+
+
+def test_method_defaults_are_the_settings_dataclasses():
+    from dataclasses import fields
+
+    from lerobot_policy_cfvla.methods import METHODS
+
+    config = CFVLAConfig(device="cpu")
+    for name, (_, settings_class) in METHODS.items():
+        defaults = settings_class()
+        for f in fields(settings_class):
+            if f.name in ("num_inference_steps", "fine_step_size", "coarse_input", "coarse_inference"):
+                continue  # resolved per method / recipe in the config
+            assert getattr(config, f.name) == getattr(defaults, f.name), (name, f.name)
 
 
 def test_missing_action_feature_is_named():
