@@ -105,7 +105,9 @@ def main() -> None:
 
     teacher_dir = tempfile.mkdtemp(prefix="lite_speed_teacher_")
     build({"method": "flow"}, args)[0].save_pretrained(teacher_dir)
-    rows = {name: {k: teacher_dir if v == TEACHER else v for k, v in row.items()} for name, row in ROWS.items()}
+    rows = {
+        name: {k: teacher_dir if v == TEACHER else v for k, v in row.items()} for name, row in ROWS.items()
+    }
     built = {name: build(row, args) for name, row in rows.items()}
     train_batch = {name: pre(raw(args.batch_size, args, True)) for name, (_, pre) in built.items()}
     sample_batch = {name: pre(raw(1, args, False)) for name, (_, pre) in built.items()}

@@ -1,7 +1,7 @@
 """CF-VLA for LeRobot: coarse-to-fine two-step action generation (``--policy.type=cfvla``).
 
 Importing the package registers the ``cfvla`` config type, the custom processor steps and the
-``metaworld_fast`` env type (``envs.py``), which is what
+``metaworld_fast`` (``envs.py``) and ``cfvla_bypass`` (``bypass.py``) env types, which is what
 LeRobot's plugin discovery (any installed ``lerobot_policy_*`` distribution) relies on.
 """
 
@@ -11,7 +11,7 @@ from ._compat import check_lerobot_api
 
 check_lerobot_api()
 
-from . import envs  # noqa: E402,F401 (registers --env.type=metaworld_fast)
+from . import bypass, envs  # noqa: E402,F401 (register --env.type=cfvla_bypass and metaworld_fast)
 from .configuration_cfvla import CFVLAConfig  # noqa: E402 (after the LeRobot check)
 from .modeling_cfvla import CFVLAPolicy  # noqa: E402
 from .processor_cfvla import (  # noqa: E402

@@ -1,0 +1,154 @@
+"""Record the bypass task's scripted expert (``--env.type=cfvla_bypass``) as a LeRobotDataset.
+
+Each episode the expert picks a side at random (left or right, equally likely) and follows its route; the
+executed action (expert action plus optional Gaussian noise, clipped to [-1, 1]) is recorded with the
+observation it was taken from, in the format a policy sees at evaluation: ``observation.image`` (the env's
+``pixels``), ``observation.state`` (``agent_pos``), ``action`` and the env's task string. Only successful
+episodes are kept (noise can make the expert clip the obstacle); the summary counts both routes.
+
+Example::
+
+    python -m lerobot_policy_cfvla.data.bypass_demos --episodes 100 --root /tmp/bypass_demos
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..bypass import TASK, BypassEnv, expert_action
+
+logger = logging.getLogger(__name__)
+
+REPO_ID = "local/cfvla_bypass_demos"
+
+
+@dataclass
+class BypassSummary:
+    """What was recorded."""
+
+    episodes: int
+    frames: int
+    left: int
+    right: int
+    attempts: int
+    root: str
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def dataset_features(image_size: int) -> dict:
+    """LeRobotDataset features of the bypass demos."""
+    return {
+        "observation.image": {
+            "dtype": "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channels"],
+        },
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["vx", "vy"]},
+    }
+
+
+def rollout(
+    env: BypassEnv, seed: int, side: int, noise_std: float, rng: np.random.Generator
+) -> tuple[list, bool]:
+    """One expert episode: ``[(observation, executed action), ...]`` and whether it succeeded."""
+    observation, _ = env.reset(seed=seed)
+    frames = []
+    for _ in range(env.max_episode_steps):
+        action = expert_action(observation["agent_pos"], side, env.geometry)
+        if noise_std:
+            action = np.clip(action + noise_std * rng.standard_normal(2), -1.0, 1.0).astype(np.float32)
+        frames.append((observation, action))
+        observation, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return frames, bool(info["is_success"])
+    return frames, False
+
+
+def record_bypass_demos(
+    root: Path,
+    episodes: int,
+    seed: int = 0,
+    noise_std: float = 0.1,
+    image_size: int = 32,
+    max_episode_steps: int = 60,
+    repo_id: str = REPO_ID,
+) -> BypassSummary:
+    """Record ``episodes`` successful expert episodes (env seeds from ``seed``) into a new dataset at ``root``."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    root = Path(root)
+    if root.exists() and any(root.iterdir()):
+        raise FileExistsError(f"{root} is not empty: record into a new folder (--root).")
+    if root.exists():
+        root.rmdir()  # LeRobotDataset.create insists on creating the folder itself
+    env = BypassEnv(image_size=image_size, max_episode_steps=max_episode_steps)
+    dataset = LeRobotDataset.create(
+        repo_id=repo_id, fps=10, root=root, features=dataset_features(image_size), use_videos=False
+    )
+    rng = np.random.default_rng(seed)
+    kept, frames, sides, attempt = 0, 0, {-1: 0, 1: 0}, 0
+    while kept < episodes:
+        if attempt >= 10 * episodes:
+            raise RuntimeError(
+                f"the expert succeeded only {kept} of {attempt} times; lower --action-noise-std"
+            )
+        side = int(rng.choice([-1, 1]))
+        steps, success = rollout(env, seed + attempt, side, noise_std, rng)
+        attempt += 1
+        if not success:
+            continue
+        for observation, action in steps:
+            dataset.add_frame(
+                {
+                    "observation.image": observation["pixels"],
+                    "observation.state": observation["agent_pos"],
+                    "action": action,
+                    "task": TASK,
+                }
+            )
+        dataset.save_episode()
+        kept, frames, sides[side] = kept + 1, frames + len(steps), sides[side] + 1
+    dataset.finalize()
+    return BypassSummary(kept, frames, sides[-1], sides[1], attempt, str(root))
+
+
+def main(argv: Sequence[str] | None = None) -> BypassSummary:
+    """Command line: record the demos and print the summary as JSON."""
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--root", type=Path, required=True, help="new folder for the dataset")
+    parser.add_argument("--episodes", type=int, default=100, help="successful episodes to keep")
+    parser.add_argument("--seed", type=int, default=0, help="attempt k uses env seed SEED+k")
+    parser.add_argument("--action-noise-std", type=float, default=0.1)
+    parser.add_argument("--image-size", type=int, default=32)
+    parser.add_argument("--max-steps", type=int, default=60)
+    parser.add_argument("--repo-id", default=REPO_ID)
+    args = parser.parse_args(argv)
+    summary = record_bypass_demos(
+        args.root,
+        args.episodes,
+        args.seed,
+        args.action_noise_std,
+        args.image_size,
+        args.max_steps,
+        args.repo_id,
+    )
+    print(json.dumps(summary.as_dict()))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
