@@ -149,3 +149,39 @@ def test_flow_checkpoint_fine_tuned_into_a_shortcut_policy_trains_and_evaluates(
     assert trained_steps(pretrained) == 2  # counted from the start of the fine-tuning run
     overall = eval_pusht_episode(pretrained, tmp_path / "eval", tmp_path)
     assert overall["avg_max_reward"] > 0.0
+
+
+def test_lerobot_eval_runs_the_bypass_env_type(tmp_path):
+    """`lerobot-eval --env.type=cfvla_bypass` on a lite checkpoint trained on the recorded bypass demos."""
+    from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
+
+    record_bypass_demos(tmp_path / "dataset", episodes=4, image_size=16, repo_id="local/cfvla_tiny")
+    args = [a for a in TINY if "task_when_missing" not in a and "image_size" not in a]
+    run_cli(
+        [
+            str(BIN / "lerobot-train"),
+            *args,
+            "--policy.method=shortcut",
+            "--policy.lite_image_size=16",
+            *train_args(tmp_path / "dataset", tmp_path / "train", 2, 2, 4),
+        ],
+        tmp_path,
+    )
+    pretrained = tmp_path / "train" / "checkpoints" / "000002" / "pretrained_model"
+    run_cli(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={pretrained}",
+            "--policy.device=cpu",
+            "--env.type=cfvla_bypass",
+            "--env.image_size=16",
+            "--env.max_episode_steps=20",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            "--eval.use_async_envs=true",
+            f"--output_dir={tmp_path / 'eval'}",
+        ],
+        tmp_path,
+    )
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2 and [t["task_group"] for t in info["per_task"]] == ["bypass"]

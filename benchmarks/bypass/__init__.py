@@ -1,0 +1,1 @@
+"""Bypass tier: a closed-loop task where averaging the modes fails."""

@@ -1,0 +1,221 @@
+"""The bypass tier: record the expert once, train each row with lerobot-train, evaluate with LeRobot's eval loop.
+
+Training reuses the MetaWorld tier's ``lerobot-train`` runner (``sim.train.run_training``) and row settings
+(``sim.rows``) through a ``SimProfile`` with the bypass budget; evaluation is LeRobot's ``eval_policy`` on the
+``cfvla_bypass`` env (seeded as ``lerobot-eval`` seeds it), with the episode trajectories returned so that each
+episode's outcome can be classified: success, collision with the obstacle, or time-out, and the route it took
+(left / right of the obstacle, or neither). Every training and evaluation is cached like the other tiers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.envs.factory import make_env, make_env_pre_post_processors
+from lerobot.envs.utils import close_envs
+from lerobot.scripts.lerobot_eval import eval_policy
+from lerobot.utils.random_utils import set_seed
+
+from lerobot_policy_cfvla.bypass import OBSTACLE, BypassEnvConfig, BypassGeometry
+from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
+
+from ..common.results import ResultCache, RunSpec, config_key
+from ..sim.dataset import REPO_ID
+from ..sim.evaluate import load_policy
+from ..sim.profile import SimProfile
+from ..sim.rows import SIM_ROWS_BY_ID, SimRow, policy_fields
+from ..sim.train import run_training
+
+BENCH_VERSION = 1
+ROW_IDS = ("cf", "flow10", "flow2", "mip", "shortcut1", "shortcut2", "shortcut4", "act", "diffusion")
+
+
+@dataclass(frozen=True)
+class BypassProfile:
+    """Every setting (besides the row and the seed) that a bypass-tier result depends on."""
+
+    seeds: tuple[int, ...]
+    demos: int
+    steps: int
+    eval_episodes: int  # per training seed
+    batch_size: int = 32
+    chunk_size: int = 16
+    n_action_steps: int = 8
+    image_size: int = 32
+    max_episode_steps: int = 60
+    demo_noise_std: float = 0.1
+    demo_seed: int = 0
+    eval_start_seed: int = 1000
+    eval_batch_size: int = 10
+
+    def sim_profile(self) -> SimProfile:
+        """The same budget as a ``SimProfile`` (what the shared lerobot-train runner and row settings read)."""
+        return SimProfile(
+            tasks=("bypass",),
+            seeds=self.seeds,
+            demos_per_task=self.demos,
+            steps=self.steps,
+            eval_episodes=self.eval_episodes,
+            batch_size=self.batch_size,
+            chunk_size=self.chunk_size,
+            n_action_steps=self.n_action_steps,
+            image_size=self.image_size,
+        )
+
+    def env_config(self) -> BypassEnvConfig:
+        return BypassEnvConfig(image_size=self.image_size, max_episode_steps=self.max_episode_steps)
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+PROFILES = {
+    "quick": BypassProfile(seeds=(0,), demos=40, steps=100, eval_episodes=10),
+    "full": BypassProfile(seeds=(0, 1, 2), demos=100, steps=1000, eval_episodes=20),
+}
+
+
+def tier_row(row_id: str) -> SimRow:
+    """A row of the tier: the MetaWorld tier's row, with diffusion's 84-pixel random crop off (32-pixel images)."""
+    row = SIM_ROWS_BY_ID[row_id]
+    if row.policy_type == "diffusion":
+        return replace(row, train={**row.train, "crop_shape": None})
+    return row
+
+
+def ensure_dataset(profile: BypassProfile, work_dir: Path) -> tuple[Path, dict]:
+    """Record the demos under ``work_dir`` unless a finished recording with these settings is there."""
+    settings = {k: getattr(profile, k) for k in ("demos", "demo_seed", "demo_noise_std", "image_size")}
+    settings["max_episode_steps"] = profile.max_episode_steps
+    root = Path(work_dir) / "datasets" / f"bypass-{config_key(settings)}"
+    marker = root / "cfvla_bench_dataset.json"
+    if marker.is_file():
+        return root, json.loads(marker.read_text())["summary"]
+    if root.exists():
+        shutil.rmtree(root)
+    summary = record_bypass_demos(
+        root,
+        profile.demos,
+        seed=profile.demo_seed,
+        noise_std=profile.demo_noise_std,
+        image_size=profile.image_size,
+        max_episode_steps=profile.max_episode_steps,
+        repo_id=REPO_ID,
+    ).as_dict()
+    marker.write_text(json.dumps({"settings": settings, "summary": summary}, indent=1))
+    return root, summary
+
+
+def classify(states: np.ndarray, success: bool, geometry: BypassGeometry | None = None) -> dict[str, Any]:
+    """An episode's outcome from its agent positions (T, 2): success / collision / time-out, and its route."""
+    g = geometry or BypassGeometry()
+    crossed = np.nonzero((states[:-1, 1] < OBSTACLE[1]) & (states[1:, 1] >= OBSTACLE[1]))[0]
+    route = 0 if len(crossed) == 0 else (-1 if states[crossed[0] + 1, 0] < OBSTACLE[0] else 1)
+    collided = bool(np.hypot(*(states[-1] - OBSTACLE)) < g.obstacle_radius)
+    outcome = "success" if success else ("collision" if collided else "timeout")
+    return {"outcome": outcome, "route": route}
+
+
+def evaluate(checkpoint: str | Path, overrides: dict[str, Any], profile: BypassProfile) -> dict[str, Any]:
+    """``eval_policy`` on the bypass env: successes and each episode's outcome and route."""
+    env_cfg = profile.env_config()
+    set_seed(profile.eval_start_seed)
+    n_envs = min(profile.eval_batch_size, profile.eval_episodes)
+    envs = make_env(env_cfg, n_envs=n_envs, use_async_envs=False)
+    policy, pre, post = load_policy(checkpoint, overrides, env_cfg)
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    start = time.perf_counter()
+    try:
+        with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()):
+            info = eval_policy(
+                env=envs["bypass"][0],
+                policy=policy,
+                env_preprocessor=env_pre,
+                env_postprocessor=env_post,
+                preprocessor=pre,
+                postprocessor=post,
+                n_episodes=profile.eval_episodes,
+                return_episode_data=True,
+                start_seed=profile.eval_start_seed,
+            )
+    finally:
+        close_envs(envs)
+    episodes = info["episodes"]
+    index = episodes["episode_index"].numpy()
+    states = episodes["observation.state"].numpy()
+    successes = [bool(e["success"]) for e in info["per_episode"]]
+    outcomes = [classify(states[index == i], successes[i]) for i in range(len(successes))]
+    return {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
+
+
+def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
+    config = {
+        "bench_version": BENCH_VERSION,
+        "profile": {k: v for k, v in profile.as_dict().items() if k not in ("seeds", "eval_episodes")},
+        "policy_type": row.policy_type,
+        "fields": policy_fields(row, profile.sim_profile()),
+    }
+    return RunSpec(group="train", row=row.train_id, seed=seed, config=config)
+
+
+def eval_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
+    config = train_spec(row, seed, profile).config | {
+        "eval_episodes": profile.eval_episodes,
+        "infer": row.infer,
+    }
+    return RunSpec(group="eval", row=row.id, seed=seed, config=config)
+
+
+def run_bypass_benchmark(
+    profile: BypassProfile,
+    rows: list[SimRow],
+    cache: ResultCache,
+    work_dir: Path,
+    train_fn=run_training,
+    eval_fn=evaluate,
+    log=print,
+    provenance: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Train and evaluate what is missing; return the dataset summary, trainings and evaluations."""
+    provenance = provenance or {}
+    dataset_root, summary = ensure_dataset(profile, work_dir)
+    log(
+        f"dataset {dataset_root}: {summary['episodes']} episodes ({summary['left']} left, {summary['right']} right)"
+    )
+    groups: dict[str, list[SimRow]] = {}
+    for row in rows:
+        groups.setdefault(row.train_id, []).append(row)
+    trainings, evaluations = [], []
+    for seed in profile.seeds:
+        for group in groups.values():
+            tspec = train_spec(group[0], seed, profile)
+            trained = cache.get(tspec)
+            needed = any(cache.get(eval_spec(r, seed, profile)) is None for r in group)
+            if needed and (
+                trained is None or not Path(trained["result"]["checkpoint"], "config.json").is_file()
+            ):
+                log(f"training {group[0].train_id} seed {seed} ({profile.steps} steps)")
+                out_dir = Path(work_dir) / "checkpoints" / f"bypass-{tspec.key}-seed{seed}"
+                result = train_fn(group[0], profile.sim_profile(), dataset_root, out_dir, seed)
+                trained = cache.put(tspec, result, **provenance)
+            if trained is not None:
+                trainings.append(trained)
+            for row in group:
+                espec = eval_spec(row, seed, profile)
+                record = cache.get(espec)
+                if record is None:
+                    result = eval_fn(trained["result"]["checkpoint"], row.infer, profile)
+                    result["checkpoint"] = trained["result"]["checkpoint"]
+                    record = cache.put(espec, result, **provenance)
+                    log(f"  {row.id:12s} seed {seed}: {sum(result['successes'])}/{len(result['successes'])}")
+                evaluations.append(record)
+    return {"dataset": summary, "trainings": trainings, "evaluations": evaluations}

@@ -1,0 +1,169 @@
+"""Bypass tier: closed-loop success on a task whose demonstrations take one of two routes (``cfvla_bypass``).
+
+    python benchmarks/bypass_tier.py --profile full
+
+The expert passes a round obstacle on the left or on the right (chosen per episode); the average of the two
+routes collides. Every row (cf, flow NFE 10 / 2, mip, shortcut NFE 1 / 2 / 4, LeRobot's ACT and diffusion)
+trains with ``lerobot-train`` on the same recorded demos and is evaluated in closed loop with LeRobot's eval
+loop. Reported per row: success % (Wilson 95% over the episodes pooled across training seeds), and the share of
+episodes that committed to a route (passed the obstacle on one side), collided, or timed out. Finished
+trainings and evaluations are cached under ``<out>/runs``; checkpoints and demos live in ``--work-dir``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from benchmarks.bypass.runner import PROFILES, ROW_IDS, run_bypass_benchmark, tier_row  # noqa: E402
+from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
+from benchmarks.common.stats import wilson_interval  # noqa: E402
+from benchmarks.sim.rows import cli_fields, policy_fields  # noqa: E402
+
+
+def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
+    """Per row: success with its Wilson interval, and the outcome / route shares over all episodes."""
+    entries = []
+    for row in rows:
+        records = [r for r in evaluations if r["row"] == row.id]
+        if not records:
+            continue
+        successes = [s for r in records for s in r["result"]["successes"]]
+        episodes = [e for r in records for e in r["result"]["episodes"]]
+        n = len(episodes)
+        interval = wilson_interval(sum(successes), len(successes))
+        entries.append(
+            {
+                "row": row.id,
+                "label": row.label,
+                "seeds": sorted(r["seed"] for r in records),
+                "episodes": n,
+                "success": {"rate": interval.mean, "low": interval.low, "high": interval.high},
+                "committed": sum(e["route"] != 0 for e in episodes) / n,
+                "left": sum(e["route"] < 0 for e in episodes) / n,
+                "right": sum(e["route"] > 0 for e in episodes) / n,
+                "collision": sum(e["outcome"] == "collision" for e in episodes) / n,
+                "timeout": sum(e["outcome"] == "timeout" for e in episodes) / n,
+            }
+        )
+    return entries
+
+
+def table(entries: list[dict]) -> str:
+    lines = [
+        "| row | seeds | episodes | success % [Wilson 95%] | committed to a route % (left / right) | collided % "
+        "| timed out % |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for e in entries:
+        s = e["success"]
+        lines.append(
+            f"| {e['label']} | {len(e['seeds'])} | {e['episodes']} | {100 * s['rate']:.0f} "
+            f"[{100 * s['low']:.0f}, {100 * s['high']:.0f}] | {100 * e['committed']:.0f} "
+            f"({100 * e['left']:.0f} / {100 * e['right']:.0f}) | {100 * e['collision']:.0f} | "
+            f"{100 * e['timeout']:.0f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
+    parser.add_argument("--rows", default=",".join(ROW_IDS))
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument(
+        "--work-dir", type=Path, default=Path.home() / ".cache" / "lerobot_policy_cfvla" / "bench"
+    )
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    profile = PROFILES[args.profile]
+    rows = [tier_row(r.strip()) for r in args.rows.split(",")]
+    out = args.out or Path(f"benchmarks/results/bypass_{args.profile}")
+    out.mkdir(parents=True, exist_ok=True)
+    meta = run_metadata()
+    start = time.perf_counter()
+    outcome = run_bypass_benchmark(
+        profile,
+        rows,
+        ResultCache(out / "runs"),
+        args.work_dir,
+        log=lambda m: print(m, flush=True),
+        provenance={"git_commit": meta["git_commit"], "git_dirty": meta["git_dirty"]},
+    )
+    seconds = time.perf_counter() - start
+    entries = aggregate(outcome["evaluations"], rows)
+    sim = profile.sim_profile()
+    results = {
+        "tier": "bypass",
+        "profile": args.profile,
+        "settings": profile.as_dict(),
+        "meta": meta,
+        "wall_seconds": seconds,
+        "dataset": outcome["dataset"],
+        "rows": {
+            r.id: {
+                "label": r.label,
+                "policy_type": r.policy_type,
+                "train": policy_fields(r, sim),
+                "infer": r.infer,
+            }
+            for r in rows
+        },
+        "aggregate": entries,
+        "trainings": outcome["trainings"],
+        "evaluations": outcome["evaluations"],
+    }
+    (out / "bypass_results.json").write_text(json.dumps(results, indent=1))
+    train_min = sum(t["result"]["train_seconds"] for t in outcome["trainings"]) / 60
+    eval_min = sum(e["result"]["eval_seconds"] for e in outcome["evaluations"]) / 60
+    d = outcome["dataset"]
+    n_envs = min(profile.eval_batch_size, profile.eval_episodes)
+    lines = [
+        f"# Bypass tier ({args.profile} profile)",
+        "",
+        f"Commit `{meta['git_commit'][:12]}`{' (with local changes)' if meta['git_dirty'] else ''}, "
+        f"{meta['machine']['processor']}, {meta['machine']['cpu_count']} CPUs, torch {meta['torch']}, lerobot "
+        f"{meta['lerobot']}. This invocation took {seconds / 60:.1f} min; the trainings behind these results took "
+        f"{train_min:.1f} min and the evaluations {eval_min:.1f} min (cached runs are not redone).",
+        f"Command: `{meta['command']}`",
+        "",
+        f"{d['episodes']} expert demos ({d['left']} left, {d['right']} right, {d['frames']} frames, action noise "
+        f"std {profile.demo_noise_std}); every row trains {profile.steps} steps at batch {profile.batch_size}, "
+        f"seeds {list(profile.seeds)}, and is evaluated on {profile.eval_episodes} episodes per seed (env seeds from "
+        f"{profile.eval_start_seed}, at most {profile.max_episode_steps} steps). Success % pools the episodes of "
+        "all seeds (Wilson 95%); committed = the agent passed the obstacle on one side; collided = it hit the "
+        "obstacle; timed out = neither success nor collision within the step limit.",
+        "",
+        table(entries),
+        "Rows (`--policy.*` at training; evaluation-time overrides):",
+        "",
+        *[
+            f"- {r.label}: `--policy.type={r.policy_type} {' '.join(cli_fields(policy_fields(r, sim)))}`"
+            + (f"; evaluated with `{' '.join(cli_fields(r.infer))}`" if r.infer else "")
+            for r in rows
+        ],
+        "",
+        "The same evaluation from the command line: `lerobot-eval --policy.path=<checkpoint> --env.type=cfvla_bypass "
+        f"--env.image_size={profile.image_size} --env.max_episode_steps={profile.max_episode_steps} "
+        f"--eval.n_episodes={profile.eval_episodes} --eval.batch_size={n_envs} "
+        f"--eval.use_async_envs=false --seed={profile.eval_start_seed}`",
+        "",
+    ]
+    (out / "bypass_table.md").write_text("\n".join(lines))
+    print((out / "bypass_table.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,45 @@
+import numpy as np
+
+from benchmarks.bypass.runner import PROFILES, classify, eval_spec, tier_row, train_spec
+from benchmarks.bypass_tier import aggregate, table
+
+
+def test_episode_outcomes_and_routes_from_trajectories():
+    left = np.array([[0.0, -0.8], [-0.4, -0.3], [-0.5, 0.1], [0.0, 0.8]])
+    assert classify(left, success=True) == {"outcome": "success", "route": -1}
+    right = np.array([[0.0, -0.8], [0.5, -0.1], [0.5, 0.2]])
+    assert classify(right, success=False) == {"outcome": "timeout", "route": 1}
+    crash = np.array([[0.0, -0.8], [0.0, -0.5], [0.0, -0.25]])
+    assert classify(crash, success=False) == {"outcome": "collision", "route": 0}
+
+
+def test_rows_and_cache_keys():
+    assert tier_row("diffusion").train["crop_shape"] is None  # 32-pixel images: no 84-pixel random crop
+    assert tier_row("cf").train == {"method": "cf"}
+    profile = PROFILES["quick"]
+    a, b = train_spec(tier_row("shortcut1"), 0, profile), train_spec(tier_row("shortcut4"), 0, profile)
+    assert a.key == b.key  # one training for the NFE 1 / 2 / 4 rows
+    assert (
+        eval_spec(tier_row("shortcut1"), 0, profile).key != eval_spec(tier_row("shortcut4"), 0, profile).key
+    )
+
+
+def test_aggregate_shares_and_table():
+    rows = [tier_row("cf"), tier_row("shortcut2")]
+    episodes = [{"outcome": "collision", "route": 0}] * 3 + [{"outcome": "success", "route": -1}]
+    evaluations = [
+        {"row": "cf", "seed": 0, "result": {"successes": [False, False, False, True], "episodes": episodes}},
+        {
+            "row": "cf",
+            "seed": 1,
+            "result": {"successes": [False] * 4, "episodes": [*episodes[:3], episodes[0]]},
+        },
+    ]
+    (entry,) = aggregate(evaluations, rows)
+    assert entry["episodes"] == 8 and entry["seeds"] == [0, 1]
+    assert entry["collision"] == 7 / 8 and entry["committed"] == entry["left"] == 1 / 8
+    assert (
+        abs(entry["success"]["rate"] - 1 / 8) < 1e-9
+        and entry["success"]["low"] < 1 / 8 < entry["success"]["high"]
+    )
+    assert "| cf (full, NFE 2) | 2 | 8 | 12 [" in table([entry])
