@@ -20,17 +20,15 @@ from typing import Any
 
 import numpy as np
 import torch
-from lerobot.envs.factory import make_env, make_env_pre_post_processors
 from lerobot.envs.utils import close_envs
 from lerobot.scripts.lerobot_eval import eval_policy
-from lerobot.utils.random_utils import set_seed
 
 from lerobot_policy_cfvla.bypass import OBSTACLE, BypassEnvConfig, BypassGeometry
 from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
 
 from ..common.results import ResultCache, RunSpec, config_key
 from ..sim.dataset import REPO_ID
-from ..sim.evaluate import load_policy
+from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
 from ..sim.rows import SIM_ROWS_BY_ID, SimRow, policy_fields
 from ..sim.train import run_training
@@ -127,12 +125,10 @@ def classify(states: np.ndarray, success: bool, geometry: BypassGeometry | None 
 
 def evaluate(checkpoint: str | Path, overrides: dict[str, Any], profile: BypassProfile) -> dict[str, Any]:
     """``eval_policy`` on the bypass env: successes and each episode's outcome and route."""
-    env_cfg = profile.env_config()
-    set_seed(profile.eval_start_seed)
     n_envs = min(profile.eval_batch_size, profile.eval_episodes)
-    envs = make_env(env_cfg, n_envs=n_envs, use_async_envs=False)
-    policy, pre, post = load_policy(checkpoint, overrides, env_cfg)
-    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    envs, policy, pre, post, env_pre, env_post = prepare_evaluation(
+        checkpoint, overrides, profile.env_config(), profile.eval_start_seed, n_envs, use_async=False
+    )
     start = time.perf_counter()
     try:
         with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()):

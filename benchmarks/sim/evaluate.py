@@ -76,16 +76,26 @@ def eval_command(checkpoint: str | Path, overrides: dict[str, Any], profile: Sim
     return " ".join(parts)
 
 
+def prepare_evaluation(
+    checkpoint: str | Path, overrides: dict[str, Any], env_cfg: Any, seed: int, n_envs: int, use_async: bool
+) -> tuple:
+    """``lerobot-eval``'s set-up in its order: seed, envs, policy and processors, env processors."""
+    set_seed(seed)
+    envs = make_env(env_cfg, n_envs=n_envs, use_async_envs=use_async)
+    policy, pre, post = load_policy(checkpoint, overrides, env_cfg)
+    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    return envs, policy, pre, post, env_pre, env_post
+
+
 def evaluate(checkpoint: str | Path, overrides: dict[str, Any], profile: SimProfile) -> dict[str, Any]:
     """Every task's episodes: ``{"tasks": {task: [success, ...]}, "sum_rewards": {task: [...]}, "eval_seconds"}``.
 
     Seeded, envs made, then the policy, in ``eval_main``'s order, so the random state each sees is the same.
     """
     env_cfg = env_config(profile)
-    set_seed(profile.eval_start_seed)
-    envs = make_env(env_cfg, n_envs=profile.eval_n_envs, use_async_envs=profile.eval_async_envs)
-    policy, pre, post = load_policy(checkpoint, overrides, env_cfg)
-    env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy.config)
+    envs, policy, pre, post, env_pre, env_post = prepare_evaluation(
+        checkpoint, overrides, env_cfg, profile.eval_start_seed, profile.eval_n_envs, profile.eval_async_envs
+    )
     start = time.perf_counter()
     try:
         with torch.no_grad():
