@@ -9,6 +9,7 @@ spec asks for and nothing else, without knowing which method asked.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -47,6 +48,9 @@ class SubsetExpert(Expert, Protocol):
 # Kept for readers of older code: a predictor is an expert.
 Predictor = Expert
 
+# A function that returns a frozen teacher expert on the given rows (1-d index) of the training batch.
+TeacherFactory = Callable[[Tensor], Expert]
+
 
 @dataclass
 class LossOutput:
@@ -74,7 +78,7 @@ class Method(Protocol):
         noise: Tensor,
         mask: Tensor,
         step: int,
-        teacher: Expert | None = None,
+        teacher: TeacherFactory | None = None,
     ) -> LossOutput:
         """Training loss for target ``actions`` (B, H, A), ``noise`` (B, H, A) and a 0/1 ``mask`` (B, H, A)."""
         ...

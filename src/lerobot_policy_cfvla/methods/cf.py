@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .base import Expert, ExpertSpec, LossOutput, Prediction, full_time, masked_mean
+from .base import Expert, ExpertSpec, LossOutput, Prediction, TeacherFactory, full_time, masked_mean
 from .gaussian import gaussian_kl, reparameterized_sample
 
 
@@ -112,7 +112,13 @@ class CFMethod:
         return eps1 - u_hat
 
     def loss(
-        self, predict: Expert, actions: Tensor, noise: Tensor, mask: Tensor, step: int, teacher=None
+        self,
+        predict: Expert,
+        actions: Tensor,
+        noise: Tensor,
+        mask: Tensor,
+        step: int,
+        teacher: TeacherFactory | None = None,
     ) -> LossOutput:
         """Phase I: ``L_endpoint + alpha L_proxy``; Phase II: ``L_fine + lambda KL``."""
         phase = self.phase(step)

@@ -8,7 +8,7 @@ import torch
 from lerobot.policies.common.flow_matching import euler_integrate, sample_time_beta
 from torch import Tensor
 
-from .base import Expert, ExpertSpec, LossOutput, masked_mean
+from .base import Expert, ExpertSpec, LossOutput, TeacherFactory, masked_mean
 
 
 @dataclass
@@ -48,7 +48,13 @@ class FlowMethod:
         )
 
     def loss(
-        self, predict: Expert, actions: Tensor, noise: Tensor, mask: Tensor, step: int = 0, teacher=None
+        self,
+        predict: Expert,
+        actions: Tensor,
+        noise: Tensor,
+        mask: Tensor,
+        step: int = 0,
+        teacher: TeacherFactory | None = None,
     ) -> LossOutput:
         time = self.sample_time(actions.shape[0], actions.device)
         loss = masked_mean(flow_matching_loss(predict, actions, noise, time), mask)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .base import Expert, ExpertSpec, LossOutput, full_time, masked_mean
+from .base import Expert, ExpertSpec, LossOutput, TeacherFactory, full_time, masked_mean
 
 
 @dataclass
@@ -32,7 +32,13 @@ class MIPMethod:
         self.s = settings
 
     def loss(
-        self, predict: Expert, actions: Tensor, noise: Tensor, mask: Tensor, step: int = 0, teacher=None
+        self,
+        predict: Expert,
+        actions: Tensor,
+        noise: Tensor,
+        mask: Tensor,
+        step: int = 0,
+        teacher: TeacherFactory | None = None,
     ) -> LossOutput:
         """``|pi_u(o, x, t) - (eps' - a)|^2`` with (x, t, eps') = (0, 1, 0) or (t_m eps + (1-t_m) a, t_m, eps)."""
         t_m = self.s.mip_fine_time

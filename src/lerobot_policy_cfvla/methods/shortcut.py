@@ -26,12 +26,9 @@ import torch
 from lerobot.policies.common.flow_matching import euler_integrate, sample_time_beta
 from torch import Tensor
 
-from .base import Expert, ExpertSpec, LossOutput, SubsetExpert, masked_mean
+from .base import Expert, ExpertSpec, LossOutput, SubsetExpert, TeacherFactory, masked_mean
 
 SHORTCUT_TARGETS = ("distill", "consistency")
-
-# A function that returns a frozen teacher expert on the given rows of the training batch.
-TeacherFactory = Callable[[Tensor], Expert]
 
 
 @dataclass
