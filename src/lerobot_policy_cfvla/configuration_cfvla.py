@@ -61,6 +61,10 @@ PI05_NORMALIZATION = {
 }
 
 
+# Backbones whose default normalisation is not MEAN_STD (a mapping set explicitly always wins).
+NORMALIZATION_DEFAULTS = {"pi05": PI05_NORMALIZATION}
+
+
 # Per-backbone optimiser defaults. lite trains from scratch; pi05 fine-tunes pi0.5 with the paper's lr 5e-5
 # (60k steps; LeRobot shortens the schedule when --steps is smaller) and pi0.5's weight decay and warm-up.
 OPTIMIZER_DEFAULTS = {
@@ -200,8 +204,10 @@ class CFVLAConfig(PreTrainedConfig):
     def __post_init__(self) -> None:
         super().__post_init__()
         _choice("backbone", self.backbone, BACKBONES)
-        if self.backbone == "pi05" and isinstance(self.normalization_mapping, DefaultNormalization):
-            self.normalization_mapping = dict(PI05_NORMALIZATION)
+        if self.backbone in NORMALIZATION_DEFAULTS and isinstance(
+            self.normalization_mapping, DefaultNormalization
+        ):
+            self.normalization_mapping = dict(NORMALIZATION_DEFAULTS[self.backbone])
         for name, value in OPTIMIZER_DEFAULTS[self.backbone].items():
             if getattr(self, name) is None:
                 setattr(self, name, value)

@@ -170,32 +170,35 @@ def make_cfvla_pre_post_processors(
     """Build the CF-VLA pipelines; saved pipelines reload with ``make_pre_post_processors(pretrained_path=...)``."""
     check_dataset_stats(config, dataset_stats)
     steps = make_default_policy_processor_steps(config, dataset_stats)
-    if config.backbone == "pi05":
-        return make_policy_processor_pipelines(
-            input_steps=[
-                steps.rename_observations,
-                steps.add_batch_dim,
-                steps.normalize,  # before the prompt step: it discretises the state normalised to [-1, 1]
-                FillMissingTaskStep(task_when_missing=config.task_when_missing),
-                Pi05PrepareStateTokenizerProcessorStep(max_state_dim=config.pi05_max_state_dim),
-                pi05_tokenizer_step(config),
-                steps.to_device,
-            ],
-            output_steps=[steps.unnormalize, steps.to_cpu],
-        )
+    return make_policy_processor_pipelines(
+        input_steps=INPUT_STEPS[config.backbone](config, steps),
+        output_steps=[steps.unnormalize, steps.to_cpu],
+    )
+
+
+def pi05_input_steps(config: CFVLAConfig, steps: Any) -> list:
+    """Build pi0.5's input pipeline: normalise, then the discretised state and the task go into the prompt."""
+    return [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        steps.normalize,  # before the prompt step: it discretises the state normalised to [-1, 1]
+        FillMissingTaskStep(task_when_missing=config.task_when_missing),
+        Pi05PrepareStateTokenizerProcessorStep(max_state_dim=config.pi05_max_state_dim),
+        pi05_tokenizer_step(config),
+        steps.to_device,
+    ]
+
+
+def lite_input_steps(config: CFVLAConfig, steps: Any) -> list:
+    """Build the lite input pipeline: byte-level task tokens, then normalisation on the device."""
     tokenizer = ByteTaskTokenizerStep(
         max_length=config.lite_max_task_tokens, task_when_missing=config.task_when_missing
     )
-    return make_policy_processor_pipelines(
-        input_steps=[
-            steps.rename_observations,
-            steps.add_batch_dim,
-            tokenizer,
-            steps.to_device,
-            steps.normalize,
-        ],
-        output_steps=[steps.unnormalize, steps.to_cpu],
-    )
+    return [steps.rename_observations, steps.add_batch_dim, tokenizer, steps.to_device, steps.normalize]
+
+
+# backbone name -> the input steps it needs (a new backbone adds one line here)
+INPUT_STEPS = {"lite": lite_input_steps, "pi05": pi05_input_steps}
 
 
 def pi05_tokenizer_step(config: CFVLAConfig) -> TokenizerProcessorStep:

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from .base import Backbone, BoundExpert
@@ -67,29 +68,42 @@ def _pi05(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Backbone:
     )
 
 
-# backbone name -> builder (imports its module lazily: pi05 pulls in transformers)
-BACKBONES = {"lite": _lite, "pi05": _pi05}
+@dataclass(frozen=True)
+class BackboneEntry:
+    """A registered backbone: how to build it, and the policy type whose checkpoints can initialise it."""
+
+    build: Callable[[CFVLAConfig, int, ExpertSpec], Backbone]
+    initialised_from: str | None = None  # a LeRobot policy type (config.json "type"), e.g. "pi05"
+    weights_field: str | None = None  # the config field that names such a checkpoint
+
+
+# backbone name -> entry (the builders import their modules lazily: pi05 pulls in transformers)
+BACKBONES = {
+    "lite": BackboneEntry(_lite),
+    "pi05": BackboneEntry(_pi05, initialised_from="pi05", weights_field="pi05_weights"),
+}
 
 
 def make_backbone(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Backbone:
     """Build the backbone named by ``config.backbone`` for ``action_dim``-dim actions, with what ``spec`` asks."""
     if config.backbone not in BACKBONES:
         raise ValueError(f"Unknown backbone {config.backbone!r}; choose one of {sorted(BACKBONES)}.")
-    return BACKBONES[config.backbone](config, action_dim, spec)
+    return BACKBONES[config.backbone].build(config, action_dim, spec)
 
 
 def adopt_initialisation_checkpoint(config: CFVLAConfig, path: str | os.PathLike) -> bool:
     """Whether ``path`` is a checkpoint of the policy the backbone is built on (pi0.5 for ``pi05``).
 
-    If it is, the config is turned into a fresh run initialised from it (``pi05_weights = path``,
+    If it is, the config is turned into a fresh run initialised from it (e.g. ``pi05_weights = path``,
     ``pretrained_path = None``), which is what ``--policy.pretrained_path=<pi0.5 checkpoint>`` means.
     """
-    if config.backbone != "pi05":
+    entry = BACKBONES[config.backbone]
+    if entry.initialised_from is None:
         return False
     from .pi05_checkpoint import checkpoint_type
 
-    if checkpoint_type(path) != "pi05":
+    if checkpoint_type(path) != entry.initialised_from:
         return False
-    config.pi05_weights = str(path)
+    setattr(config, entry.weights_field, str(path))
     config.pretrained_path = None
     return True
