@@ -63,6 +63,8 @@ def test_release_recipe_sets_the_release_switches_and_explicit_fields_win():
         ({"shortcut_targets": "ema"}, "shortcut_targets"),
         ({"shortcut_teacher_steps": 0}, "shortcut_teacher_steps"),
         ({"method": "shortcut", "shortcut_targets": "consistency", "shortcut_teacher_path": "x"}, "distill"),
+        ({"method": "flow", "shortcut_teacher_path": "x"}, "only read by method=shortcut"),
+        ({"method": "shortcut", "shortcut_teacher_path": "x", "shortcut_map_fraction": 0.0}, "never be used"),
     ],
 )
 def test_bad_settings_raise_clear_errors(overrides, message):

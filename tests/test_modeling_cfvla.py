@@ -1,6 +1,6 @@
 import pytest
 import torch
-from helpers import CHUNK, raw_batch, tiny_config
+from helpers import CHUNK, raw_batch, tiny_config, tiny_stats
 
 from lerobot_policy_cfvla import CFVLAPolicy
 from lerobot_policy_cfvla.methods import make_method
@@ -285,7 +285,9 @@ def test_flow_checkpoint_initialises_a_shortcut_policy_that_must_train_first(mak
 def test_shortcut_distils_from_a_flow_checkpoint_teacher_kept_out_of_the_state_dict(make_policy, tmp_path):
     flow, pre, _ = make_policy(method="flow")
     flow.save_pretrained(tmp_path / "teacher")
-    student, _, _ = make_policy(method="shortcut", shortcut_teacher_path=str(tmp_path / "teacher"))
+    pre.save_pretrained(tmp_path / "teacher")  # its normaliser statistics, compared with the student's
+    config = tiny_config(method="shortcut", shortcut_teacher_path=str(tmp_path / "teacher"))
+    student = CFVLAPolicy(config, dataset_stats=tiny_stats())
     keys = set(student.state_dict())
     loss, _ = student.forward(pre(raw_batch(4)))
     loss.backward()
@@ -302,3 +304,28 @@ def test_shortcut_distils_from_a_flow_checkpoint_teacher_kept_out_of_the_state_d
     other, _, _ = make_policy(method="shortcut", shortcut_teacher_path=str(tmp_path / "none"))
     with pytest.raises(FileNotFoundError, match="shortcut_teacher_path"):
         other.forward(pre(raw_batch(4)))
+    # a teacher normalised with other statistics (another dataset) or other features is refused, naming them
+    shifted = tiny_stats()
+    shifted["action"] = {**shifted["action"], "mean": shifted["action"]["mean"] + 0.5}
+    elsewhere = CFVLAPolicy(config, dataset_stats=shifted)
+    with pytest.raises(ValueError, match=r"action\.mean differs"):
+        elsewhere.forward(pre(raw_batch(4)))
+    wider = tiny_config(
+        method="shortcut", shortcut_teacher_path=str(tmp_path / "teacher"), lite_max_task_tokens=20
+    )
+    with pytest.raises(ValueError, match="lite_max_task_tokens"):
+        CFVLAPolicy(wider, dataset_stats=tiny_stats()).forward(pre(raw_batch(4)))
+
+
+def test_a_pi05_style_initialisation_with_fresh_method_parameters_refuses_to_sample_untrained(
+    make_policy, tmp_path
+):
+    """The flow -> shortcut adoption guard also covers a CF checkpoint adopted by a shortcut policy."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    cf, pre, _ = make_policy(method="cf")
+    cf.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--method=flow"])
+    flow = CFVLAPolicy.from_pretrained(tmp_path, config=config)  # flow adds nothing: drops the variance head
+    with pytest.raises(RuntimeError, match="has not been trained"):
+        flow.predict_action_chunk(pre(raw_batch(2, with_actions=False)))

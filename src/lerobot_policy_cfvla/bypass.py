@@ -1,11 +1,11 @@
 """``--env.type=cfvla_bypass``: a closed-loop task with two routes whose average fails.
 
 A point agent starts below a round obstacle and must reach the goal above it, passing the obstacle on the left
-or on the right. The scripted expert picks a side per episode (at random) and flies to a waypoint beside the
-obstacle, then to the goal. From the start, the two routes' first actions point up-left and up-right: their
-average points straight up, into the obstacle, so a policy that returns the mean of the modes collides. Once
-the agent is off the centre line, its position tells which route it took, so the task is multimodal only
-where it matters: at the start.
+or on the right. The scripted expert picks a side per episode (at random) and flies toward a waypoint beside
+the obstacle until it is level with it sideways (clear of the obstacle), then to the goal. From the start, the
+two routes' first actions point up-left and up-right: their average points straight up, into the obstacle, so
+a policy that returns the mean of the modes collides. Once the agent is off the centre line, its position
+tells which route it took, so the task is multimodal only where it matters: at the start.
 
 Pure numpy (no simulator): positions in [-1, 1]^2, an action is a velocity command in [-1, 1]^2 that moves the
 agent by ``action * max_speed`` (clipped to the box). An episode ends with success when the agent is within
@@ -21,6 +21,7 @@ demonstrations with ``python -m lerobot_policy_cfvla.data.bypass_demos``.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -29,6 +30,8 @@ import numpy as np
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
+
+logger = logging.getLogger(__name__)
 
 BYPASS = "cfvla_bypass"
 TASK = "Reach the green goal, passing the grey obstacle on either side."
@@ -140,7 +143,8 @@ class BypassEnv(gym.Env):
 def expert_action(pos: np.ndarray, side: int, geometry: BypassGeometry | None = None) -> np.ndarray:
     """Return the scripted expert's action at ``pos`` on route ``side`` (-1 left, +1 right).
 
-    Full speed toward the waypoint beside the obstacle until level with it, then toward the goal.
+    Full speed toward the waypoint ``(side * waypoint_x, 0)`` until the agent's x reaches the waypoint's (or it is
+    past the obstacle), then toward the goal; the path keeps ~0.06 clear of the obstacle.
     """
     g = geometry or BypassGeometry()
     waypoint = np.array([side * g.waypoint_x, OBSTACLE[1]])
@@ -180,13 +184,17 @@ class BypassEnvConfig(EnvConfig):
         return {"image_size": self.image_size, "max_episode_steps": self.max_episode_steps}
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
-        """``{"bypass": {0: vector env of n_envs BypassEnv}}``."""
+        """``{"bypass": {0: vector env of n_envs BypassEnv}}``, always stepped in this process.
+
+        A step is a few microseconds of numpy, while each worker process of an async vector env would import
+        torch and LeRobot first (tens of seconds on a small CPU): so ``use_async_envs`` is not used, and said so.
+        """
         if n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
-        kwargs = self.gym_kwargs
-        fns = [lambda: BypassEnv(**kwargs) for _ in range(n_envs)]
         if use_async_envs and n_envs > 1:
-            vec = gym.vector.AsyncVectorEnv(fns, context="forkserver")
-        else:
-            vec = gym.vector.SyncVectorEnv(fns)
+            logger.info(
+                f"{BYPASS}: stepping the {n_envs} envs in this process (pure numpy); use_async_envs unused."
+            )
+        kwargs = self.gym_kwargs
+        vec = gym.vector.SyncVectorEnv([lambda: BypassEnv(**kwargs) for _ in range(n_envs)])
         return {self.task or "bypass": {0: vec}}

@@ -69,6 +69,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         self._queue: deque[Tensor] = deque(maxlen=config.n_action_steps)
         # Not submodules: the teacher is never saved with the policy, and is read only when training starts.
         self.__dict__["_teacher"] = None
+        self.__dict__["_dataset_stats"] = dataset_stats  # compared with a distillation teacher's
         self.__dict__["_untrained_adoption"] = None  # "<method> checkpoint <path>" until the first update()
 
     # --- Training progress ------------------------------------------------------------------------
@@ -120,7 +121,8 @@ class CFVLAPolicy(PreTrainedPolicy):
     def _teacher_factory(self, batch: dict[str, Tensor], size: int):
         """Return a function of batch rows -> the frozen teacher's expert on them (the teacher is read once)."""
         if self._teacher is None:
-            self.__dict__["_teacher"] = load_teacher(self.config, self.model.trained_steps.device)
+            device = self.model.trained_steps.device
+            self.__dict__["_teacher"] = load_teacher(self.config, device, self._dataset_stats)
         teacher = self._teacher.model.backbone
         if teacher.chunk_dim != self.model.backbone.chunk_dim:
             raise ValueError(
@@ -186,6 +188,8 @@ class CFVLAPolicy(PreTrainedPolicy):
             kwargs = {k: v for k, v in kwargs.items() if k in ("config", "dataset_stats", "dataset_meta")}
             policy = cls(**kwargs)
             policy.to(config.device)
+            if policy.model.backbone.spec_parameters():
+                policy.__dict__["_untrained_adoption"] = f"pi0.5 checkpoint {pretrained_name_or_path}"
             return policy.eval()
         saved = checkpoint_config(pretrained_name_or_path) if config is not None else None
         saved_method = (saved or {}).get("method")
@@ -225,7 +229,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         if missing or unexpected:
             raise RuntimeError(
                 f"{model_file} does not match this CF-VLA config: missing keys {sorted(missing)[:8]}, unexpected "
-                f"keys {sorted(unexpected)[:8]}. Was it saved with other backbone sizes or another method?"
+                f"keys {sorted(unexpected)[:8]}. Was it saved with other backbone sizes? Load it with "
+                "--policy.path=<checkpoint dir>, which reuses the sizes saved in its config.json."
             )
         return model
 

@@ -10,12 +10,16 @@ from __future__ import annotations
 
 import copy
 import logging
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
+from safetensors.torch import load_file
 from torch import Tensor
 
 from .backbones.pi05_checkpoint import checkpoint_config
+
+EMPTY_CAMERA = "empty_camera"  # pi05_empty_cameras adds these padding-only cameras to the features
 
 if TYPE_CHECKING:
     from .configuration_cfvla import CFVLAConfig
@@ -33,8 +37,15 @@ SHARED_FIELDS = (
 )
 
 
-def load_teacher(config: CFVLAConfig, device: torch.device) -> CFVLAPolicy:
-    """Build the frozen teacher named by ``config.shortcut_teacher_path`` on ``device``."""
+def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict | None = None) -> CFVLAPolicy:
+    """Build the frozen teacher named by ``config.shortcut_teacher_path`` on ``device``.
+
+    It must read the student's batch as its own: same features and chunks (compared with its saved config), same
+    normalisation modes, and the same normalisation statistics as ``dataset_stats`` (compared with the
+    statistics saved in its preprocessor, for a local checkpoint directory).
+    """
+    from lerobot.configs.policies import PreTrainedConfig
+
     from .modeling_cfvla import CFVLAPolicy
 
     path = config.shortcut_teacher_path
@@ -48,6 +59,7 @@ def load_teacher(config: CFVLAConfig, device: torch.device) -> CFVLAPolicy:
     if saved.get("type") == "pi05":
         if config.backbone != "pi05":
             raise ValueError(f"The teacher {path} is a pi0.5 checkpoint: it needs backbone=pi05.")
+        _check_features(config, saved, path)
         teacher_config = copy.deepcopy(config)
         teacher_config.method = "flow"
         teacher_config.pi05_weights = str(path)
@@ -60,16 +72,71 @@ def load_teacher(config: CFVLAConfig, device: torch.device) -> CFVLAPolicy:
                 f"The teacher {path} was trained with method={saved.get('method')}; the distillation teacher must "
                 "be a method=flow checkpoint (its velocity field is integrated over each step)."
             )
-        teacher = CFVLAPolicy.from_pretrained(path)
+        teacher_config = PreTrainedConfig.from_pretrained(
+            str(path), cli_overrides=["--pi05_compile_sampler=false"]
+        )
+        teacher = CFVLAPolicy.from_pretrained(path, config=teacher_config)
         check_compatible(config, teacher.config, path)
     else:
         raise ValueError(
             f"The teacher {path} is a {saved.get('type')!r} checkpoint; use a cfvla or pi05 one."
         )
+    check_statistics(config, dataset_stats, path)
     teacher.to(device).eval()
     teacher.requires_grad_(False)
     logger.info(f"shortcut: flow-map targets distilled from the frozen flow teacher {path}.")
     return teacher
+
+
+def _shapes(features: dict | None) -> dict[str, tuple]:
+    """``{key: shape}`` of features given as ``PolicyFeature`` objects or as saved JSON dicts."""
+    out = {}
+    for key, feature in (features or {}).items():
+        shape = feature["shape"] if isinstance(feature, dict) else feature.shape
+        out[key] = tuple(shape)
+    return out
+
+
+def _modes(mapping: dict | None) -> dict[str, str]:
+    return {str(k): getattr(v, "value", v) for k, v in (mapping or {}).items()}
+
+
+def _feature_mismatches(student: CFVLAConfig, inputs: Any, outputs: Any, mapping: Any) -> list[str]:
+    wrong = []
+    for side, theirs in (("input_features", inputs), ("output_features", outputs)):
+        mine = {k: v for k, v in _shapes(getattr(student, side)).items() if EMPTY_CAMERA not in k}
+        theirs = {k: v for k, v in _shapes(theirs).items() if EMPTY_CAMERA not in k}
+        if mine != theirs:
+            wrong.append(f"{side}: student {mine}, teacher {theirs}")
+    if _modes(student.normalization_mapping) != _modes(mapping):
+        wrong.append(
+            f"normalization_mapping: student {_modes(student.normalization_mapping)}, teacher {_modes(mapping)}"
+        )
+    return wrong
+
+
+def _refuse(path: Any, wrong: list[str]) -> None:
+    if wrong:
+        raise ValueError(
+            f"The teacher {path} does not fit this policy: "
+            + "; ".join(wrong)
+            + ". The distillation teacher must "
+            "be trained on this dataset with the same features and normalisation (or set "
+            "--policy.shortcut_teacher_path=null to distil from the policy's own smallest-step prediction)."
+        )
+
+
+def _check_features(student: CFVLAConfig, saved: dict, path: Any) -> None:
+    """Refuse a pi0.5 checkpoint whose saved features or normalisation modes differ from the student's."""
+    _refuse(
+        path,
+        _feature_mismatches(
+            student,
+            saved.get("input_features"),
+            saved.get("output_features"),
+            saved.get("normalization_mapping"),
+        ),
+    )
 
 
 def check_compatible(student: CFVLAConfig, teacher: CFVLAConfig, path: Any) -> None:
@@ -79,13 +146,47 @@ def check_compatible(student: CFVLAConfig, teacher: CFVLAConfig, path: Any) -> N
         for name in SHARED_FIELDS
         if getattr(student, name) != getattr(teacher, name)
     ]
-    for side in ("input_features", "output_features"):
-        mine = {k: tuple(v.shape) for k, v in (getattr(student, side) or {}).items()}
-        theirs = {k: tuple(v.shape) for k, v in (getattr(teacher, side) or {}).items()}
-        if mine != theirs:
-            wrong.append(f"{side}: student {mine}, teacher {theirs}")
-    if wrong:
-        raise ValueError(f"The teacher {path} does not fit this policy: " + "; ".join(wrong))
+    wrong += _feature_mismatches(
+        student, teacher.input_features, teacher.output_features, teacher.normalization_mapping
+    )
+    _refuse(path, wrong)
+
+
+# The statistics each normalisation mode reads.
+MODE_STATS = {"MEAN_STD": ("mean", "std"), "MIN_MAX": ("min", "max"), "QUANTILES": ("q01", "q99")}
+MODE_STATS["QUANTILE10"] = ("q10", "q90")
+
+
+def check_statistics(student: CFVLAConfig, dataset_stats: dict | None, path: Any) -> None:
+    """Refuse a teacher whose saved normalisation statistics differ from this dataset's (local checkpoints)."""
+    files = sorted(Path(str(path)).glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
+    if dataset_stats is None or not files:
+        why = (
+            "the policy was built without dataset statistics"
+            if dataset_stats is None
+            else (
+                "it holds no saved normaliser statistics (a hub id, or a checkpoint saved without its processors)"
+            )
+        )
+        logger.warning(
+            f"shortcut: could not compare the teacher {path}'s normalisation statistics with this dataset's: "
+            f"{why}. It must have been trained on this dataset."
+        )
+        return
+    saved = load_file(str(files[0]))
+    modes = _modes(student.normalization_mapping)
+    features = {**(student.input_features or {}), **(student.output_features or {})}
+    wrong = []
+    for key, feature in features.items():
+        for stat in MODE_STATS.get(modes.get(feature.type.value, "IDENTITY"), ()):
+            name = f"{key}.{stat}"
+            if key not in dataset_stats or stat not in dataset_stats[key] or name not in saved:
+                continue
+            ours = torch.as_tensor(dataset_stats[key][stat], dtype=torch.float32).flatten()
+            theirs = saved[name].to(torch.float32).flatten()
+            if ours.shape != theirs.shape or not torch.allclose(ours, theirs, rtol=1e-4, atol=1e-6):
+                wrong.append(f"{name} differs")
+    _refuse(path, wrong)
 
 
 def rows_of(batch: dict[str, Any], index: Tensor, size: int) -> dict[str, Any]:

@@ -497,3 +497,37 @@ def test_shortcut_trains_on_pi05_and_the_step_embedding_gets_gradients(pi05_dir,
     loss.backward()
     assert torch.isfinite(loss) and {"loss_flow", "loss_map"} <= set(logs)
     assert policy.model.backbone.step_mlp_out.weight.grad.abs().sum() > 0
+
+
+def test_an_untrained_cf_policy_from_pi05_refuses_to_sample_and_a_flow_one_does_not(pi05_dir):
+    batch = pi05_batch()
+    cf = CFVLAPolicy.from_pretrained(pi05_dir, config=tiny_pi05_config(pretrained_path=pi05_dir))
+    with pytest.raises(RuntimeError, match=r"pi0\.5 checkpoint"):
+        cf.predict_action_chunk(batch)
+    flow = CFVLAPolicy.from_pretrained(
+        pi05_dir, config=tiny_pi05_config(pretrained_path=pi05_dir, method="flow")
+    )
+    assert flow.predict_action_chunk(batch).shape == (3, CHUNK, ACTION_DIM)  # exactly pi0.5
+
+
+def test_no_grad_rows_of_a_checkpointing_context_get_a_cache_of_their_own(pi05_dir):
+    policy = cfvla_from(pi05_dir, method="shortcut", pi05_gradient_checkpointing=True).train()
+    backbone = policy.model.backbone
+    context = backbone.encode(pi05_batch())
+    assert context.past_key_values is None  # joint mode: each gradient pass re-runs the prefix
+    index = torch.tensor([1, 2])
+    with torch.no_grad():
+        rows = backbone.select(context, index)
+        x, t, d = torch.randn(2, CHUNK, 32), torch.tensor([0.5, 1.0]), torch.tensor([0.5, 1.0])
+        cached = backbone.predict(rows, x, t, d).velocity
+        joint = backbone.predict(_joint_rows(context, index), x, t, d)
+    assert rows.past_key_values is not None
+    torch.testing.assert_close(cached, joint.velocity, rtol=0, atol=PARITY_ATOL)
+
+
+def _joint_rows(context, index):
+    return Pi05Context(
+        prefix_pad_masks=context.prefix_pad_masks[index],
+        prefix_embs=context.prefix_embs[index],
+        prefix_att_masks=context.prefix_att_masks[index],
+    )

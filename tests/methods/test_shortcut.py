@@ -177,3 +177,21 @@ def test_flow_rows_are_trained_at_the_smallest_step():
     )
     assert oracle.steps == [round(1 / 64, 6)]
     assert math.isclose(ShortcutMethod(ShortcutSettings(shortcut_grid=64)).min_step, 1 / 64)
+
+
+def test_map_rows_keep_the_configured_share_at_any_batch_size():
+    from lerobot_policy_cfvla.methods.shortcut import map_rows_count
+
+    torch.manual_seed(0)
+    counts = [map_rows_count(1, 0.5, torch.device("cpu")) for _ in range(2000)]
+    assert set(counts) == {0, 1} and abs(sum(counts) / 2000 - 0.5) < 0.05  # batch 1: half of the steps
+    assert (
+        map_rows_count(8, 0.5, torch.device("cpu")) == 4 and map_rows_count(4, 0.0, torch.device("cpu")) == 0
+    )
+
+
+def test_logs_name_only_the_terms_the_batch_had():
+    a = _target(batch=1)
+    method = ShortcutMethod(ShortcutSettings(shortcut_map_fraction=0.0))
+    logs = method.loss(StepOracle(a), a, torch.randn_like(a), torch.ones_like(a)).logs
+    assert "loss_map" not in logs and logs["map_rows"] == 0.0 and "loss_flow" in logs

@@ -36,6 +36,7 @@ from lerobot.policies.common.vla_utils import (
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor, nn
+from transformers.cache_utils import DynamicCache
 
 from ..configuration_cfvla import CFVLAConfig
 from ..methods.base import ExpertSpec, Prediction
@@ -224,14 +225,27 @@ class Pi05Backbone(Backbone):
             if self.pi05.uses_bfloat16:
                 embs = embs.to(torch.bfloat16)
             return Pi05Context(prefix_pad_masks=pad_masks, prefix_embs=embs, prefix_att_masks=att_masks)
+        return self._prefix_cache(embs, pad_masks, att_masks)
+
+    def _prefix_cache(self, embs: Tensor, pad_masks: Tensor, att_masks: Tensor) -> Pi05Context:
+        """One VLM prefix pass over the prefix embeddings; the context keeps its KV cache."""
         att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
-        _, past_key_values = self.pi05.paligemma_with_expert.forward(
-            attention_mask=att_4d,
-            position_ids=torch.cumsum(pad_masks, dim=1) - 1,
-            past_key_values=None,
-            inputs_embeds=[embs, None],
-            use_cache=True,
-        )
+        # LeRobot's Gemma drops the cache whenever it checkpoints in training; a no-grad pass checkpoints nothing,
+        # so it may keep its cache: the language model's own training flag is lowered for that pass only.
+        language_model = self.pi05.paligemma_with_expert.paligemma.model.language_model
+        was_training = language_model.training
+        if not torch.is_grad_enabled():
+            language_model.training = False
+        try:
+            _, past_key_values = self.pi05.paligemma_with_expert.forward(
+                attention_mask=att_4d,
+                position_ids=torch.cumsum(pad_masks, dim=1) - 1,
+                past_key_values=None,
+                inputs_embeds=[embs, None],
+                use_cache=True,
+            )
+        finally:
+            language_model.training = was_training
         return Pi05Context(prefix_pad_masks=pad_masks, past_key_values=past_key_values)
 
     # --- predict ----------------------------------------------------------------------------------
@@ -305,17 +319,24 @@ class Pi05Backbone(Backbone):
         return self.padded_dim
 
     def select(self, context: Pi05Context, index: Tensor) -> Pi05Context:
-        """Return the rows ``index`` of the context: pad masks and a sliced copy of the KV cache (or embeddings)."""
-        past_key_values = None
+        """Return the rows ``index`` of the context: pad masks and the KV cache's rows (a new cache).
+
+        A joint-mode context (gradient checkpointing, no cache) selected without gradients, as for no-grad target
+        passes, gets one prefix pass over its rows, so that the passes on it run on a cache instead of each
+        re-running the VLM.
+        """
+        pad_masks = context.prefix_pad_masks[index]
         if context.past_key_values is not None:
-            past_key_values = clone_past_key_values(context.past_key_values)
-            past_key_values.batch_select_indices(index)
-        return Pi05Context(
-            prefix_pad_masks=context.prefix_pad_masks[index],
-            past_key_values=past_key_values,
-            prefix_embs=None if context.prefix_embs is None else context.prefix_embs[index],
-            prefix_att_masks=None if context.prefix_att_masks is None else context.prefix_att_masks[index],
-        )
+            rows = DynamicCache(
+                tuple(
+                    (keys[index], values[index], window) for keys, values, window in context.past_key_values
+                )
+            )
+            return Pi05Context(prefix_pad_masks=pad_masks, past_key_values=rows)
+        embs, att_masks = context.prefix_embs[index], context.prefix_att_masks[index]
+        if not torch.is_grad_enabled():
+            return self._prefix_cache(embs, pad_masks, att_masks)
+        return Pi05Context(prefix_pad_masks=pad_masks, prefix_embs=embs, prefix_att_masks=att_masks)
 
     def predict(self, context: Pi05Context, x: Tensor, t: Tensor, d: Tensor | None = None) -> Prediction:
         """Velocity and log-variance at (context, x (B, H, W), t (B,)[, d (B,)]), from one action-expert pass.
@@ -330,7 +351,7 @@ class Pi05Backbone(Backbone):
             hidden = self._joint_expert_pass(context, x, t, step_cond)
         else:
             expert_pass = self._cached_expert_pass
-            if self._compiled_expert_pass is not None and not torch.is_grad_enabled():
+            if self._compiled_expert_pass is not None and not torch.is_grad_enabled() and not self.training:
                 expert_pass = self._compiled_expert_pass
             hidden = expert_pass(context.prefix_pad_masks, context.past_key_values, x, t, step_cond)
         velocity = self.pi05.action_out_proj(hidden)[..., :width]

@@ -59,6 +59,16 @@ def sample_map_steps(n: int, settings: ShortcutSettings, device: torch.device) -
     return d, multiples * d
 
 
+def map_rows_count(batch: int, fraction: float, device: torch.device) -> int:
+    """Rows of a batch on flow-map targets: ``floor(batch * fraction)`` plus one with the remainder's probability.
+
+    So the expected share is exactly ``fraction`` at any batch size (batch 1 at 0.5: every other step on average).
+    """
+    whole = int(batch * fraction)
+    extra = bool(torch.rand((), device=device) < batch * fraction - whole)
+    return min(batch, whole + int(extra))
+
+
 def consistency_target(expert: Expert, x_t: Tensor, t: Tensor, d: Tensor) -> Tensor:
     """``(s(x_t, t, d/2) + s(x', t - d/2, d/2)) / 2`` with ``x' = x_t - (d/2) s(x_t, t, d/2)`` (no grad)."""
     with torch.no_grad():
@@ -144,7 +154,7 @@ class ShortcutMethod:
         targets cost 2 (consistency) or N (distill) no-grad passes over the map rows only.
         """
         batch, device = actions.shape[0], actions.device
-        num_map = round(batch * self.s.shortcut_map_fraction)
+        num_map = map_rows_count(batch, self.s.shortcut_map_fraction, device)
         time = self._flow_time(batch, device)
         d = torch.full_like(time, self.min_step)
         target = noise - actions  # flow-matching target
@@ -154,13 +164,18 @@ class ShortcutMethod:
             time, d = time.index_copy(0, map_rows, map_t), d.index_copy(0, map_rows, map_d)
         x_t = time[:, None, None] * noise + (1.0 - time[:, None, None]) * actions
         if num_map:
-            map_target = self._targets(expert, x_t[map_rows], map_t, map_d, map_rows, teacher)
+            with torch.no_grad():  # the targets, and the context rows they are computed on, carry no gradient
+                map_target = self._targets(expert, x_t[map_rows], map_t, map_d, map_rows, teacher)
             target = target.index_copy(0, map_rows, map_target)
         per_element = flow_map_loss(expert(x_t, time, d).velocity, target)
         per_sample = masked_mean(per_element, mask)
         is_map = torch.zeros(batch, dtype=torch.bool, device=device)
         is_map[map_rows] = True
-        logs = {"loss_flow": _mean_over(per_sample, ~is_map), "loss_map": _mean_over(per_sample, is_map)}
+        logs = {"map_rows": float(num_map)}
+        if num_map < batch:
+            logs["loss_flow"] = per_sample[~is_map].mean().item()
+        if num_map:  # logged only when the batch had flow-map rows (never a 0 that looks like a perfect loss)
+            logs["loss_map"] = per_sample[is_map].mean().item()
         return LossOutput(per_sample=per_sample, logs=logs)
 
     @torch.no_grad()
@@ -184,10 +199,6 @@ def _rows(expert: Expert, rows: Tensor) -> Expert:
             "method=shortcut needs an expert that can select rows of its batch (expert.rows(index))."
         )
     return expert.rows(rows)  # type: ignore[union-attr]
-
-
-def _mean_over(values: Tensor, select: Tensor) -> float:
-    return values[select].mean().item() if bool(select.any()) else 0.0
 
 
 __all__ = ["SHORTCUT_TARGETS", "ShortcutMethod", "ShortcutSettings", "SubsetExpert", "TeacherFactory"]
