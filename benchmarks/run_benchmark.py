@@ -1,11 +1,12 @@
-"""The whole CF-VLA benchmark in one resumable command: the synthetic tier, then the MetaWorld tier.
+"""The whole CF-VLA benchmark in one resumable command: the synthetic tier, the MetaWorld tier, the bypass tier.
 
-    python benchmarks/run_benchmark.py --profile quick   # both tiers' quick profiles
-    python benchmarks/run_benchmark.py --profile full    # both tiers' full profiles (~2.75 h on 2 CPU cores)
+    python benchmarks/run_benchmark.py --profile quick   # every tier's quick profile
+    python benchmarks/run_benchmark.py --profile full    # every tier's full profile (not timed from scratch)
 
-Each tier caches every finished run under its results folder (``benchmarks/results/synthetic_<profile>``
-and ``benchmarks/results/sim_<profile>``), so rerunning the command after an interruption continues where it
-stopped. Extra arguments after ``--`` go to the MetaWorld tier (``benchmarks/sim_tier.py --help``).
+Each tier caches every finished run under its results folder (``benchmarks/results/synthetic_<profile>``,
+``benchmarks/results/sim_<profile>``, ``benchmarks/results/bypass_<profile>``), so rerunning the command after
+an interruption continues where it stopped. Extra arguments after ``--`` go to the MetaWorld tier
+(``benchmarks/sim_tier.py --help``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--profile", choices=("quick", "full"), default="quick")
-    parser.add_argument("--skip-synthetic", action="store_true", help="run only the MetaWorld tier")
+    parser.add_argument("--skip-synthetic", action="store_true", help="do not run the synthetic tier")
+    parser.add_argument("--skip-bypass", action="store_true", help="do not run the bypass tier")
     parser.add_argument("sim_args", nargs=argparse.REMAINDER, help="-- then arguments for sim_tier.py")
     args = parser.parse_args(argv)
     sim_args = [a for a in args.sim_args if a != "--"]
@@ -35,6 +37,8 @@ def main(argv: list[str] | None = None) -> int:
             [str(HERE / "synthetic_tier.py"), "--profile", args.profile, "--out", str(synthetic_out)]
         )
     steps.append([str(HERE / "sim_tier.py"), "--profile", args.profile, "--no-progress", *sim_args])
+    if not args.skip_bypass:
+        steps.append([str(HERE / "bypass_tier.py"), "--profile", args.profile])
     for command in steps:
         start = time.perf_counter()
         print("+ python " + " ".join(command), flush=True)
