@@ -78,7 +78,7 @@ class BypassProfile:
 
 PROFILES = {
     "quick": BypassProfile(seeds=(0,), demos=40, steps=100, eval_episodes=10),
-    "full": BypassProfile(seeds=(0, 1, 2), demos=100, steps=500, eval_episodes=20),
+    "full": BypassProfile(seeds=(0, 1, 2), demos=100, steps=400, eval_episodes=20),
 }
 
 
