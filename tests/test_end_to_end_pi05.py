@@ -72,7 +72,7 @@ def pi05_run(tmp_path_factory):
 def test_train_from_a_pi05_checkpoint_checkpoints_and_resumes_across_the_phase_switch(pi05_run):
     _, out_dir, first, resumed, pi05_state, pi05 = pi05_run
     assert "is a pi0.5 checkpoint: initialising a fresh CF-VLA policy" in first
-    assert "CF-only parameters initialised here (not in pi0.5): log_var_head.weight (zeros)" in first
+    assert "Parameters the method adds, initialised here (not in pi0.5): log_var_head.weight (zeros)" in first
     for step, counter in (("000002", 2), ("000004", 4)):
         pretrained = out_dir / "checkpoints" / step / "pretrained_model"
         assert trained_steps(pretrained) == counter
