@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> None:
         "--work-dir", type=Path, default=Path.home() / ".cache" / "lerobot_policy_cfvla" / "bench"
     )
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--report-only", action="store_true", help="report the cached runs; train nothing")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     profile = PROFILES[args.profile]
@@ -101,6 +102,7 @@ def main(argv: list[str] | None = None) -> None:
         args.work_dir,
         log=lambda m: print(m, flush=True),
         provenance={"git_commit": meta["git_commit"], "git_dirty": meta["git_dirty"]},
+        run_missing=not args.report_only,
     )
     seconds = time.perf_counter() - start
     entries = aggregate(outcome["evaluations"], rows)

@@ -180,8 +180,12 @@ def run_bypass_benchmark(
     eval_fn=evaluate,
     log=print,
     provenance: dict[str, Any] | None = None,
+    run_missing: bool = True,
 ) -> dict[str, Any]:
-    """Train and evaluate what is missing; return the dataset summary, trainings and evaluations."""
+    """Train and evaluate what is missing; return the dataset summary, trainings and evaluations.
+
+    ``run_missing=False`` only collects what is cached (a report of a partial run; nothing is trained).
+    """
     provenance = provenance or {}
     dataset_root, summary = ensure_dataset(profile, work_dir)
     log(
@@ -195,7 +199,7 @@ def run_bypass_benchmark(
         for group in groups.values():
             tspec = train_spec(group[0], seed, profile)
             trained = cache.get(tspec)
-            needed = any(cache.get(eval_spec(r, seed, profile)) is None for r in group)
+            needed = run_missing and any(cache.get(eval_spec(r, seed, profile)) is None for r in group)
             if needed and (
                 trained is None or not Path(trained["result"]["checkpoint"], "config.json").is_file()
             ):
@@ -208,6 +212,8 @@ def run_bypass_benchmark(
             for row in group:
                 espec = eval_spec(row, seed, profile)
                 record = cache.get(espec)
+                if record is None and not run_missing:
+                    continue
                 if record is None:
                     result = eval_fn(trained["result"]["checkpoint"], row.infer, profile)
                     result["checkpoint"] = trained["result"]["checkpoint"]

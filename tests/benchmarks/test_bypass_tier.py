@@ -43,3 +43,32 @@ def test_aggregate_shares_and_table():
         and entry["success"]["low"] < 1 / 8 < entry["success"]["high"]
     )
     assert "| cf (full, NFE 2) | 2 | 8 | 12 [" in table([entry])
+
+
+def test_report_only_collects_the_cache_and_runs_nothing(tmp_path):
+    from benchmarks.bypass.runner import BypassProfile, run_bypass_benchmark
+    from benchmarks.common.results import ResultCache
+
+    profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
+    rows = [tier_row("cf"), tier_row("shortcut2")]
+    cache = ResultCache(tmp_path / "runs")
+    spec = eval_spec(rows[0], 0, profile)
+    cache.put(
+        spec, {"successes": [True], "episodes": [{"outcome": "success", "route": 1}], "eval_seconds": 1.0}
+    )
+
+    def never(*args, **kwargs):
+        raise AssertionError("report-only must not train or evaluate")
+
+    out = run_bypass_benchmark(
+        profile,
+        rows,
+        cache,
+        tmp_path / "work",
+        train_fn=never,
+        eval_fn=never,
+        log=lambda _: None,
+        run_missing=False,
+    )
+    assert [e["row"] for e in out["evaluations"]] == ["cf"] and out["trainings"] == []
+    assert out["dataset"]["episodes"] == 2 and out["dataset"]["left"] + out["dataset"]["right"] == 2
