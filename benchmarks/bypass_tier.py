@@ -16,6 +16,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -87,9 +88,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--report-only", action="store_true", help="report the cached runs; train nothing")
+    parser.add_argument(
+        "--seeds", default=None, help="comma-separated training seeds (default: the profile's)"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     profile = PROFILES[args.profile]
+    if args.seeds:
+        profile = replace(profile, seeds=tuple(int(x) for x in args.seeds.split(",")))
     rows = [tier_row(r.strip()) for r in args.rows.split(",")]
     out = args.out or Path(f"benchmarks/results/bypass_{args.profile}")
     out.mkdir(parents=True, exist_ok=True)

@@ -78,15 +78,23 @@ class BypassProfile:
 
 PROFILES = {
     "quick": BypassProfile(seeds=(0,), demos=40, steps=100, eval_episodes=10),
-    "full": BypassProfile(seeds=(0, 1, 2), demos=100, steps=400, eval_episodes=20),
+    "full": BypassProfile(seeds=(0, 1, 2), demos=100, steps=1500, eval_episodes=20),
 }
 
 
+# A smaller lite network than the MetaWorld tier's (the observation is a 2-d position and a 32-pixel image), so
+# that every row can train long enough on 2 CPU cores: at the default sizes and 400 steps no row had learnt the
+# task yet (flow NFE 10: 0 of 20, its loss still falling).
+LITE_FIELDS = {"lite_dim": 96, "lite_encoder_layers": 1, "lite_expert_layers": 1}
+
+
 def tier_row(row_id: str) -> SimRow:
-    """A row of the tier: the MetaWorld tier's row, with diffusion's 84-pixel random crop off (32-pixel images)."""
+    """A row of the tier: the MetaWorld tier's row with the tier's lite sizes; diffusion without its 84-pixel crop."""
     row = SIM_ROWS_BY_ID[row_id]
     if row.policy_type == "diffusion":
         return replace(row, train={**row.train, "crop_shape": None})
+    if row.policy_type == "cfvla":
+        return replace(row, train={**LITE_FIELDS, **row.train})
     return row
 
 

@@ -15,7 +15,12 @@ def test_episode_outcomes_and_routes_from_trajectories():
 
 def test_rows_and_cache_keys():
     assert tier_row("diffusion").train["crop_shape"] is None  # 32-pixel images: no 84-pixel random crop
-    assert tier_row("cf").train == {"method": "cf"}
+    assert tier_row("cf").train == {
+        "lite_dim": 96,
+        "lite_encoder_layers": 1,
+        "lite_expert_layers": 1,
+        "method": "cf",
+    }
     profile = PROFILES["quick"]
     a, b = train_spec(tier_row("shortcut1"), 0, profile), train_spec(tier_row("shortcut4"), 0, profile)
     assert a.key == b.key  # one training for the NFE 1 / 2 / 4 rows
