@@ -26,7 +26,7 @@ import torch
 from lerobot.policies.common.flow_matching import euler_integrate, sample_time_beta
 from torch import Tensor
 
-from .base import Expert, ExpertSpec, LossOutput, SubsetExpert, TeacherFactory, masked_mean
+from .base import Expert, ExpertSpec, LossOutput, TeacherFactory, masked_mean
 
 SHORTCUT_TARGETS = ("distill", "consistency")
 
@@ -201,4 +201,4 @@ def _rows(expert: Expert, rows: Tensor) -> Expert:
     return expert.rows(rows)  # type: ignore[union-attr]
 
 
-__all__ = ["SHORTCUT_TARGETS", "ShortcutMethod", "ShortcutSettings", "SubsetExpert", "TeacherFactory"]
+__all__ = ["SHORTCUT_TARGETS", "ShortcutMethod", "ShortcutSettings"]
