@@ -81,6 +81,7 @@ def build_config(args: argparse.Namespace) -> CFVLAConfig:
         pi05_dtype=args.dtype,
         pi05_compile_sampler=args.compile,
         pi05_weights=args.weights,
+        pi05_from_scratch=args.weights is None,  # random weights time the same as trained ones
         force_phase=2,
         push_to_hub=False,
         **{f"pi05_{name}": value for name, value in vars(sizes).items()},

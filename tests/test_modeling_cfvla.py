@@ -136,10 +136,63 @@ def test_loading_refuses_missing_or_mismatched_weights(make_policy, tmp_path):
         CFVLAPolicy.from_pretrained(tmp_path)
     policy.save_pretrained(tmp_path)
     bigger = tiny_config(lite_dim=64)
-    with pytest.raises(RuntimeError, match="does not match"):
+    with pytest.raises(ValueError, match=r"variance_modeling=False \(saved: True\)"):
         CFVLAPolicy.from_pretrained(tmp_path, config=tiny_config(variance_modeling=False))
-    with pytest.raises(RuntimeError):
+    with pytest.raises(ValueError, match=r"other network sizes.*lite_dim=64 \(saved: 32\)"):
         CFVLAPolicy.from_pretrained(tmp_path, config=bigger)
+    # a key mismatch the saved config does not explain (a hand-edited file) is still refused
+    saved = policy.state_dict()
+    saved.pop("model.backbone.log_var_head.bias")
+    from safetensors.torch import save_file
+
+    save_file({k: v.contiguous() for k, v in saved.items()}, tmp_path / "model.safetensors")
+    with pytest.raises(RuntimeError, match="does not match"):
+        CFVLAPolicy.from_pretrained(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "override",
+    ["--fine_time=0.3", "--coarse_input=zeros", "--phase1_steps=0", "--force_phase=1", "--recipe=release"],
+)
+def test_a_checkpoint_loaded_with_changed_training_settings_refuses_to_sample_until_trained(
+    make_policy, tmp_path, override
+):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, pre, _ = make_policy()
+    policy.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=[override])
+    loaded = CFVLAPolicy.from_pretrained(tmp_path, config=config)
+    batch = pre(raw_batch(2, with_actions=False))
+    field, value = override.removeprefix("--").split("=")
+    with pytest.raises(RuntimeError, match=rf"{field}=.*{value}.*\(saved: .*\).*Drop these"):
+        loaded.predict_action_chunk(batch)
+    loaded.update()  # fine-tuning with the new value is allowed: after an optimizer step it samples
+    assert loaded.predict_action_chunk(batch).shape == (2, CHUNK, 2)
+
+
+def test_inference_settings_may_change_at_load(make_policy, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, pre, _ = make_policy()
+    policy.save_pretrained(tmp_path)
+    overrides = [
+        "--coarse_inference=mean",
+        "--fine_step_size=0.1",
+        "--refinement=false",
+        "--n_action_steps=2",
+    ]
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=overrides)
+    loaded = CFVLAPolicy.from_pretrained(tmp_path, config=config)
+    assert loaded.predict_action_chunk(pre(raw_batch(2, with_actions=False))).shape == (2, CHUNK, 2)
+
+
+def test_another_policy_types_checkpoint_is_named(tmp_path):
+    import json
+
+    (tmp_path / "config.json").write_text(json.dumps({"type": "act"}))
+    with pytest.raises(ValueError, match="policy type 'act', not a CF-VLA"):
+        CFVLAPolicy.from_pretrained(tmp_path, config=tiny_config())
 
 
 def test_select_action_serves_queue_and_reset_clears_it(make_policy):
@@ -278,7 +331,7 @@ def test_flow_checkpoint_initialises_a_shortcut_policy_that_must_train_first(mak
         CFVLAPolicy.from_pretrained(tmp_path / "cf", config=config)
     assert "dropped model.backbone.log_var_head" in caplog.text
     config.lite_dim = 64
-    with pytest.raises(RuntimeError):
+    with pytest.raises(ValueError, match="lite_dim=64"):
         CFVLAPolicy.from_pretrained(tmp_path / "cf", config=config)
 
 
@@ -329,3 +382,20 @@ def test_a_pi05_style_initialisation_with_fresh_method_parameters_refuses_to_sam
     flow = CFVLAPolicy.from_pretrained(tmp_path, config=config)  # flow adds nothing: drops the variance head
     with pytest.raises(RuntimeError, match="has not been trained"):
         flow.predict_action_chunk(pre(raw_batch(2, with_actions=False)))
+
+
+@pytest.mark.parametrize("method", ["cf", "flow", "shortcut"])
+def test_a_nan_in_the_batch_stops_training_naming_the_step_and_the_entry(make_policy, method):
+    policy, pre, _ = make_policy(method=method)
+    for _ in range(3):
+        policy.update()
+    batch = pre(raw_batch(4))
+    batch["observation.state"][1, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match=r"step 3: the loss is NaN.*observation\.state"):
+        policy.forward(batch)
+    clean = pre(raw_batch(4))
+    clean["action"][0, 0, 0] = float("inf")
+    with pytest.raises(FloatingPointError, match=r"batch entries with NaN/inf: \['action'\]"):
+        policy.forward(clean)
+    loss, _ = policy.forward(pre(raw_batch(4)))
+    assert torch.isfinite(loss)

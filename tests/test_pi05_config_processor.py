@@ -42,6 +42,7 @@ def test_pi05_defaults_to_pi05_quantile_normalisation_and_an_explicit_mapping_wi
     assert pi05.normalization_mapping == {
         "VISUAL": NormalizationMode.IDENTITY,
         "STATE": NormalizationMode.QUANTILES,
+        "ENV": NormalizationMode.QUANTILES,
         "ACTION": NormalizationMode.QUANTILES,
     }
     assert pi05_sizes(pi05) == FULL_SIZES  # the defaults are pi0.5's sizes
@@ -184,3 +185,17 @@ def test_saved_pi05_pipeline_reloads(tokenizer_dir, tmp_path):
     a, b = pre(batch), pre2(batch)
     assert torch.equal(a["observation.language.tokens"], b["observation.language.tokens"])
     assert a["observation.state"].shape == (2, STATE_DIM)
+
+
+def test_full_size_pi05_without_weights_is_refused_unless_from_scratch_is_asked_for():
+    inputs, outputs = tiny_features()
+    config = CFVLAConfig(device="cpu", backbone="pi05", input_features=inputs, output_features=outputs)
+    assert config.pi05_full_size and not CFVLAConfig(device="cpu", pi05_vlm_depth=2).pi05_full_size
+    with pytest.raises(
+        ValueError, match=r"--policy\.pi05_weights=.*--policy\.backbone=lite.*pi05_from_scratch"
+    ):
+        CFVLAPolicy(config)
+    config.pi05_from_scratch = True
+    with torch.device("meta"):  # the 3.6B network is built (on the meta device: no memory)
+        policy = CFVLAPolicy(config)
+    assert sum(p.numel() for p in policy.parameters()) > 3e9

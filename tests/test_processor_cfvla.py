@@ -70,3 +70,45 @@ def test_saved_pipelines_reload_through_lerobot_factory(tmp_path):
     for key in ("observation.state", OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK):
         assert torch.equal(a[key], b[key])
     torch.testing.assert_close(post(torch.ones(2, 2)), post2(torch.ones(2, 2)))
+
+
+def test_a_task_longer_than_the_tokenizer_keeps_is_cut_with_one_warning(caplog):
+    import logging
+
+    from lerobot_policy_cfvla import CFVLAConfig
+
+    libero = "put both the alphabet soup and the cream cheese box in the basket and put the bowl on the plate"
+    assert len(libero.encode()) > 48 and CFVLAConfig(device="cpu").lite_max_task_tokens >= len(
+        libero.encode()
+    )
+    step = ByteTaskTokenizerStep(max_length=8)
+    with caplog.at_level(logging.WARNING, logger="lerobot_policy_cfvla"):
+        _ids, mask = step.tokenize(["pick up the cup", "open the drawer"])
+        step.tokenize(["pick up the cup"])
+    assert mask.sum(1).tolist() == [8, 8]
+    assert caplog.text.count("lite_max_task_tokens") == 1 and "15 UTF-8 bytes" in caplog.text
+
+
+def test_a_dataset_with_only_the_environment_state_is_accepted_and_it_is_normalised():
+    import numpy as np
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_policy_cfvla import CFVLAPolicy
+
+    inputs = {"observation.environment_state": PolicyFeature(FeatureType.ENV, (5,))}
+    config = tiny_config(input_features=inputs)
+    stats = {
+        "observation.environment_state": {
+            "mean": np.full(5, 2.0, np.float32),
+            "std": np.full(5, 4.0, np.float32),
+        },
+        "action": tiny_stats()["action"],
+    }
+    pre, _ = make_cfvla_pre_post_processors(config, stats)
+    raw = {"observation.environment_state": torch.full((3, 5), 6.0), "task": [TASK] * 3}
+    out = pre(raw)
+    torch.testing.assert_close(out["observation.environment_state"], torch.ones(3, 5))  # (6 - 2) / 4
+    policy = CFVLAPolicy(config).eval()
+    assert policy.predict_action_chunk(out).shape == (3, config.chunk_size, 2)
+    with pytest.raises(ValueError, match="environment_state"):
+        make_cfvla_pre_post_processors(config, {"action": tiny_stats()["action"]})

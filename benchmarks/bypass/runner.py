@@ -33,8 +33,52 @@ from ..sim.profile import SimProfile
 from ..sim.rows import SIM_ROWS_BY_ID, SimRow, policy_fields
 from ..sim.train import run_training
 
-BENCH_VERSION = 1
-ROW_IDS = ("cf", "flow10", "flow2", "mip", "shortcut1", "shortcut2", "shortcut4", "act", "diffusion")
+# 3: the expert branches at a line below the obstacle (BypassGeometry.branch_y) from a fixed start, with
+# balanced routes and, below the branch line, demo noise along the path only; version 1 branched at the start
+# (from a jittered start), where a learnt mean policy (flow NFE 1) succeeded in 68% of episodes.
+BENCH_VERSION = 3
+
+# Rows of this tier only: flow NFE 1 returns the conditional mean of the actions (one Euler step from noise to
+# E[a | o]), the policy a task that punishes averaging must fail; shortcut NFE 8 runs the shortcut checkpoint at
+# its smallest step, the flow it learns by flow matching and distils; shortcut_f25 is the shortcut at
+# Frans et al.'s share of flow-map rows (1/4 of each batch, against the plugin's default 1/2).
+_SHORTCUT = {"method": "shortcut"}
+_SHORTCUT_F25 = {"method": "shortcut", "shortcut_map_fraction": 0.25}
+BYPASS_ROWS = {
+    "flow1": SimRow(
+        "flow1",
+        "flow NFE 1 (same ckpt; the conditional mean)",
+        {"method": "flow"},
+        {"num_inference_steps": 1},
+    ),
+    "shortcut8": SimRow(
+        "shortcut8", "shortcut (distil, own d_min), NFE 8 (its flow)", _SHORTCUT, {"num_inference_steps": 8}
+    ),
+    "shortcut_f25_2": SimRow(
+        "shortcut_f25_2", "shortcut, map share 1/4, NFE 2", _SHORTCUT_F25, {"num_inference_steps": 2}
+    ),
+    "shortcut_f25_8": SimRow(
+        "shortcut_f25_8",
+        "shortcut, map share 1/4, NFE 8 (its flow)",
+        _SHORTCUT_F25,
+        {"num_inference_steps": 8},
+    ),
+}
+ROW_IDS = (
+    "cf",
+    "flow10",
+    "flow2",
+    "flow1",
+    "mip",
+    "shortcut1",
+    "shortcut2",
+    "shortcut4",
+    "shortcut8",
+    "shortcut_f25_2",
+    "shortcut_f25_8",
+    "act",
+    "diffusion",
+)
 
 
 @dataclass(frozen=True)
@@ -90,7 +134,7 @@ LITE_FIELDS = {"lite_dim": 96, "lite_encoder_layers": 1, "lite_expert_layers": 1
 
 def tier_row(row_id: str) -> SimRow:
     """A row of the tier: the MetaWorld tier's row with the tier's lite sizes; diffusion without its 84-pixel crop."""
-    row = SIM_ROWS_BY_ID[row_id]
+    row = BYPASS_ROWS.get(row_id) or SIM_ROWS_BY_ID[row_id]
     if row.policy_type == "diffusion":
         return replace(row, train={**row.train, "crop_shape": None})
     if row.policy_type == "cfvla":
@@ -102,6 +146,9 @@ def ensure_dataset(profile: BypassProfile, work_dir: Path) -> tuple[Path, dict]:
     """Record the demos under ``work_dir`` unless a finished recording with these settings is there."""
     settings = {k: getattr(profile, k) for k in ("demos", "demo_seed", "demo_noise_std", "image_size")}
     settings["max_episode_steps"] = profile.max_episode_steps
+    settings["geometry"] = asdict(
+        BypassGeometry()
+    )  # the expert's route (branch line, waypoints) is in the key
     root = Path(work_dir) / "datasets" / f"bypass-{config_key(settings)}"
     marker = root / "cfvla_bench_dataset.json"
     if marker.is_file():
@@ -167,6 +214,7 @@ def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
         "profile": {k: v for k, v in profile.as_dict().items() if k not in ("seeds", "eval_episodes")},
         "policy_type": row.policy_type,
         "fields": policy_fields(row, profile.sim_profile()),
+        "geometry": asdict(BypassGeometry()),
     }
     return RunSpec(group="train", row=row.train_id, seed=seed, config=config)
 

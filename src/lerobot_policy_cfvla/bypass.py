@@ -1,11 +1,16 @@
 """``--env.type=cfvla_bypass``: a closed-loop task with two routes whose average fails.
 
 A point agent starts below a round obstacle and must reach the goal above it, passing the obstacle on the left
-or on the right. The scripted expert picks a side per episode (at random) and flies toward a waypoint beside
-the obstacle until it is level with it sideways (clear of the obstacle), then to the goal. From the start, the
-two routes' first actions point up-left and up-right: their average points straight up, into the obstacle, so
-a policy that returns the mean of the modes collides. Once the agent is off the centre line, its position
-tells which route it took, so the task is multimodal only where it matters: at the start.
+or on the right. The scripted expert picks a side per episode (at random), flies straight up to a branch line
+below the obstacle, then toward a waypoint beside the obstacle until it is level with it sideways (clear of
+the obstacle), then to the goal. Up to the branch line the two routes are the same path, so the position does
+not tell which route an episode will take; there the routes' actions point up-left and up-right and their
+average points straight up, into the obstacle: a policy that returns the mean of the modes collides, in
+closed loop too. (An earlier version branched at the start, from a jittered start position, and a learnt mean
+policy escaped: flow NFE 1 succeeded in 68% of episodes, because a network can learn which route each demo
+took from where it started. The start is now fixed and the demos' noise before the branch line is along the
+path only, so both routes share the same positions up to it.) Once the agent is off the centre line, its
+position tells which route it took, so the task is multimodal only where it matters: at the branch line.
 
 Pure numpy (no simulator): positions in [-1, 1]^2, an action is a velocity command in [-1, 1]^2 that moves the
 agent by ``action * max_speed`` (clipped to the box). An episode ends with success when the agent is within
@@ -47,8 +52,9 @@ class BypassGeometry:
     obstacle_radius: float = 0.3
     goal_radius: float = 0.1
     max_speed: float = 0.06  # displacement per step at |action| = 1 per axis
-    start_jitter: float = 0.05  # the start is uniform in a square of this half-width around START
+    start_jitter: float = 0.0  # the start is uniform in a square of this half-width around START
     waypoint_x: float = 0.55  # the expert's waypoints beside the obstacle: (+-waypoint_x, 0)
+    branch_y: float = -0.5  # the expert flies straight up (either route) until y reaches this line
 
 
 class BypassEnv(gym.Env):
@@ -143,10 +149,13 @@ class BypassEnv(gym.Env):
 def expert_action(pos: np.ndarray, side: int, geometry: BypassGeometry | None = None) -> np.ndarray:
     """Return the scripted expert's action at ``pos`` on route ``side`` (-1 left, +1 right).
 
-    Full speed toward the waypoint ``(side * waypoint_x, 0)`` until the agent's x reaches the waypoint's (or it is
-    past the obstacle), then toward the goal; the path keeps ~0.06 clear of the obstacle.
+    Full speed straight up (the same on both routes) while the agent is below ``branch_y``; then toward the
+    waypoint ``(side * waypoint_x, 0)`` until the agent's x reaches the waypoint's (or it is past the
+    obstacle), then toward the goal; the path keeps ~0.06 clear of the obstacle.
     """
     g = geometry or BypassGeometry()
+    if pos[1] < g.branch_y - 1e-6:
+        return np.array([0.0, min(1.0, (g.branch_y - pos[1]) / g.max_speed)], dtype=np.float32)
     waypoint = np.array([side * g.waypoint_x, OBSTACLE[1]])
     target = waypoint if pos[1] < OBSTACLE[1] - 1e-6 and abs(pos[0] - waypoint[0]) > 1e-3 else GOAL
     delta = target - pos

@@ -48,6 +48,7 @@ def _default_normalization() -> DefaultNormalization:
         {
             "VISUAL": NormalizationMode.IDENTITY,
             "STATE": NormalizationMode.MEAN_STD,
+            "ENV": NormalizationMode.MEAN_STD,  # observation.environment_state, normalised like the state
             "ACTION": NormalizationMode.MEAN_STD,
         }
     )
@@ -57,6 +58,7 @@ def _default_normalization() -> DefaultNormalization:
 PI05_NORMALIZATION = {
     "VISUAL": NormalizationMode.IDENTITY,
     "STATE": NormalizationMode.QUANTILES,
+    "ENV": NormalizationMode.QUANTILES,
     "ACTION": NormalizationMode.QUANTILES,
 }
 
@@ -157,12 +159,13 @@ class CFVLAConfig(PreTrainedConfig):
     lite_image_size: int = 96
     lite_vision_encoder: str = "cnn"
     lite_pretrained_vision_weights: bool = False
-    lite_max_task_tokens: int = 48
+    lite_max_task_tokens: int = 128  # UTF-8 bytes of the task kept (LIBERO's longest is ~86)
 
     # --- pi05 backbone ----------------------------------------------------------------------------
     # LeRobot's pi0.5 (PaliGemma + Gemma action expert with AdaRMS). Sizes default to pi0.5's; smaller ones build
     # a structurally identical network (tests, CPU). The VLM and the expert have 8 query heads, 1 KV head.
     pi05_weights: str | None = None  # pi0.5 checkpoint (hub id or local dir) to initialise a fresh model from
+    pi05_from_scratch: bool = False  # allow a pi0.5-sized network from random weights (no pi05_weights)
     pi05_vlm_width: int = 2048
     pi05_vlm_depth: int = 18  # also the expert's depth (the two share every attention layer)
     pi05_vlm_mlp_dim: int = 16_384
@@ -383,6 +386,14 @@ class CFVLAConfig(PreTrainedConfig):
         if self.pi05_weights is not None and not str(self.pi05_weights).strip():
             raise ValueError("pi05_weights must be a hub id or a directory of a pi0.5 checkpoint, or null.")
 
+    @property
+    def pi05_full_size(self) -> bool:
+        """Whether the pi05 network has pi0.5's VLM and expert sizes (billions of parameters)."""
+        return all(
+            getattr(self, name) == getattr(type(self), name)
+            for name in ("pi05_vlm_width", "pi05_vlm_depth", "pi05_vlm_mlp_dim", "pi05_expert_width")
+        )
+
     # --- Derived ----------------------------------------------------------------------------------
     @property
     def expert_spec(self):
@@ -407,9 +418,12 @@ class CFVLAConfig(PreTrainedConfig):
                 f"Raise it with --policy.max_action_dim={action_shape[0]}."
             )
         inputs = self.input_features or {}
-        if not any(ft.type in (FeatureType.VISUAL, FeatureType.STATE) for ft in inputs.values()):
+        if not any(
+            ft.type in (FeatureType.VISUAL, FeatureType.STATE, FeatureType.ENV) for ft in inputs.values()
+        ):
             raise ValueError(
-                f"CF-VLA needs at least one image or 'observation.state' input, got {list(inputs)}."
+                "CF-VLA needs at least one image, 'observation.state' or 'observation.environment_state' input, "
+                f"got {list(inputs)}."
             )
         for key, ft in self.image_features.items():
             if len(ft.shape) != 3:

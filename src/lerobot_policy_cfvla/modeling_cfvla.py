@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections import deque
 from contextlib import contextmanager
@@ -20,6 +21,7 @@ from .backbones import Backbone, adopt_initialisation_checkpoint, loading_checkp
 from .backbones.pi05_checkpoint import checkpoint_config
 from .configuration_cfvla import CFVLAConfig
 from .methods import ExpertSpec, Method, make_method
+from .reload import TRAINED_FOR_FIELDS, changed_fields, check_structure, describe
 from .teacher import load_teacher, rows_of
 
 logger = logging.getLogger(__name__)
@@ -71,6 +73,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.__dict__["_teacher"] = None
         self.__dict__["_dataset_stats"] = dataset_stats  # compared with a distillation teacher's
         self.__dict__["_untrained_adoption"] = None  # "<method> checkpoint <path>" until the first update()
+        self.__dict__["_untrained_changes"] = None  # (path, {field: (saved, now)}) until the first update()
 
     # --- Training progress ------------------------------------------------------------------------
     @property
@@ -89,6 +92,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         before = self.method.stage(self.trained_steps)
         self.model.trained_steps += 1
         self.__dict__["_untrained_adoption"] = None
+        self.__dict__["_untrained_changes"] = None
         after = self.method.stage(self.trained_steps)
         if after != before:
             logger.info(f"CF-VLA: {before} done after {self.trained_steps} steps; {after} starts.")
@@ -115,8 +119,26 @@ class CFVLAPolicy(PreTrainedPolicy):
         expert = backbone.expert(backbone.encode(batch))
         teacher = self._teacher_factory(batch, actions.shape[0]) if self.method.needs_teacher else None
         out = self.method.loss(expert, actions, noise, mask, self.trained_steps, teacher)
+        if not torch.isfinite(out.per_sample).all():
+            self._raise_not_finite(batch, out.logs)
         loss = out.per_sample if reduction == "none" else out.per_sample.mean()
         return loss, out.logs
+
+    def _raise_not_finite(self, batch: dict[str, Tensor], logs: dict[str, float]) -> None:
+        """Stop training on a NaN / inf loss, naming the step, the loss terms and the batch entries at fault."""
+        inputs = [
+            key
+            for key, value in batch.items()
+            if isinstance(value, Tensor) and value.is_floating_point() and not torch.isfinite(value).all()
+        ]
+        terms = [name for name, value in logs.items() if not math.isfinite(value)]
+        weights = [name for name, p in self.named_parameters() if not torch.isfinite(p).all()]
+        raise FloatingPointError(
+            f"CF-VLA training step {self.trained_steps}: the loss is NaN or inf (stopped before it reaches the "
+            f"weights or a checkpoint). Loss terms not finite: {terms or 'none logged'}; batch entries with NaN/inf: "
+            f"{inputs or 'none'}; parameters with NaN/inf: {weights[:5] or 'none'}. Clean the dataset entries "
+            "named, or lower --policy.optimizer_lr if the parameters diverged."
+        )
 
     def _teacher_factory(self, batch: dict[str, Tensor], size: int):
         """Return a function of batch rows -> the frozen teacher's expert on them (the teacher is read once)."""
@@ -151,6 +173,15 @@ class CFVLAPolicy(PreTrainedPolicy):
                 f"initialised {self.config.method} parameters. Train it first (lerobot-train --policy.path=... "
                 f"--policy.method={self.config.method}), or evaluate the checkpoint with the method it was "
                 "trained with (leave --policy.method unset)."
+            )
+        if self._untrained_changes is not None:
+            path, changes = self._untrained_changes
+            raise RuntimeError(
+                f"The checkpoint {path} was trained with other values of settings its network's outputs depend "
+                f"on: {describe(changes)}. Sampling it with the new values would give wrong actions. Drop these "
+                "--policy.<field> overrides to evaluate it (inference settings such as num_inference_steps, "
+                "coarse_inference, fine_step_size and refinement may change), or train it with the new values "
+                "first (lerobot-train --policy.path=...)."
             )
         context = self.model.backbone.encode(batch)
         noise = kwargs.get("noise")  # (B, H, A) or (B, H, chunk_dim); missing dims are zero
@@ -192,11 +223,26 @@ class CFVLAPolicy(PreTrainedPolicy):
                 policy.__dict__["_untrained_adoption"] = f"pi0.5 checkpoint {pretrained_name_or_path}"
             return policy.eval()
         saved = checkpoint_config(pretrained_name_or_path) if config is not None else None
+        if saved is not None and saved.get("type") not in (None, cls.name):
+            raise ValueError(
+                f"{pretrained_name_or_path} is a checkpoint of LeRobot policy type {saved.get('type')!r}, not a "
+                f"CF-VLA (cfvla) checkpoint. Evaluate it with its own type (--policy.path=... alone), or start a "
+                "CF-VLA run from pi0.5 with --policy.backbone=pi05 --policy.pi05_weights=<pi0.5 checkpoint>."
+            )
+        if saved is not None:
+            check_structure(saved, config, str(pretrained_name_or_path))
         saved_method = (saved or {}).get("method")
-        if saved and saved.get("type") == "cfvla" and saved_method and saved_method != config.method:
+        if saved and saved_method and saved_method != config.method:
             return cls._adopt(pretrained_name_or_path, saved_method, **kwargs)
         with loading_checkpoint():
-            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+            policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        changes = changed_fields(saved or {}, policy.config, TRAINED_FOR_FIELDS)
+        if changes:
+            logger.warning(
+                f"{pretrained_name_or_path}: loaded with changed training settings {describe(changes)}."
+            )
+            policy.__dict__["_untrained_changes"] = (str(pretrained_name_or_path), changes)
+        return policy
 
     @classmethod
     def _adopt(cls, path: str | os.PathLike, saved_method: str, **kwargs: Any) -> CFVLAPolicy:

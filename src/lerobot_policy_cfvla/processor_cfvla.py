@@ -8,7 +8,8 @@ directory) -> device; post: unnormalize -> cpu.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -27,6 +28,8 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 
 from .configuration_cfvla import CFVLAConfig
+
+logger = logging.getLogger(__name__)
 
 # Statistics each normalisation mode reads (LeRobot's NormalizerProcessorStep silently skips a feature whose
 # stats are missing, so they are checked here, before training starts).
@@ -66,11 +69,13 @@ class ByteTaskTokenizerStep(ObservationProcessorStep):
 
     Adds ``observation.language.tokens`` (B, max_length) int64 and ``observation.language.attention_mask``
     (B, max_length) bool. An empty task is an error unless ``task_when_missing`` names the instruction to use.
+    A task longer than ``max_length`` bytes is cut, with a warning the first time.
     """
 
-    max_length: int = 48
+    max_length: int = 128
     task_when_missing: str | None = None
     task_key: str = "task"
+    _warned_cut: bool = field(default=False, init=False, repr=False)
 
     def _tasks(self) -> list[str]:
         data = self.transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
@@ -82,7 +87,15 @@ class ByteTaskTokenizerStep(ObservationProcessorStep):
         """Byte ids (B, max_length) and attention mask (B, max_length); long tasks are truncated."""
         ids = torch.zeros(len(tasks), self.max_length, dtype=torch.long)
         for i, task in enumerate(tasks):
-            data = list(task.encode("utf-8"))[: self.max_length]
+            data = list(task.encode("utf-8"))
+            if len(data) > self.max_length and not self._warned_cut:
+                logger.warning(
+                    f"The task {task!r} is {len(data)} UTF-8 bytes long; the lite tokenizer keeps the first "
+                    f"{self.max_length} (--policy.lite_max_task_tokens). Raise it for a new training run to keep "
+                    "whole instructions (a trained checkpoint keeps its own)."
+                )
+                self._warned_cut = True
+            data = data[: self.max_length]
             ids[i, : len(data)] = torch.tensor(data, dtype=torch.long) + 1
         return ids, ids != 0
 

@@ -27,6 +27,13 @@ def test_rows_and_cache_keys():
     assert (
         eval_spec(tier_row("shortcut1"), 0, profile).key != eval_spec(tier_row("shortcut4"), 0, profile).key
     )
+    # the tier's own rows: the mean policy and the shortcut's smallest step evaluate the flow / shortcut
+    # checkpoints; the 1/4 map share trains a checkpoint of its own
+    assert train_spec(tier_row("flow1"), 0, profile).key == train_spec(tier_row("flow10"), 0, profile).key
+    assert tier_row("flow1").infer == {"num_inference_steps": 1}
+    assert train_spec(tier_row("shortcut8"), 0, profile).key == a.key
+    f25 = train_spec(tier_row("shortcut_f25_2"), 0, profile)
+    assert f25.key != a.key and f25.key == train_spec(tier_row("shortcut_f25_8"), 0, profile).key
 
 
 def test_aggregate_shares_and_table():

@@ -63,9 +63,16 @@ def _pi05(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Backbone:
     check_lerobot_api(PI05_LEROBOT_API)
     from .pi05 import Pi05Backbone
 
-    return Pi05Backbone(
-        config, action_dim=action_dim, spec=spec, load_initial_weights=not _LOADING_CHECKPOINT.get()
-    )
+    fresh = not _LOADING_CHECKPOINT.get()
+    if fresh and not config.pi05_weights and config.pi05_full_size and not config.pi05_from_scratch:
+        raise ValueError(
+            "backbone=pi05 at pi0.5's full size with no pi05_weights would train a 3.6B-parameter network from "
+            "random weights, which is almost never meant. Start from pi0.5 with "
+            "--policy.pi05_weights=lerobot/pi05_base (a hub id or a local checkpoint directory), train the small "
+            "backbone with --policy.backbone=lite, or, to train pi0.5 from scratch on purpose, pass "
+            "--policy.pi05_from_scratch=true."
+        )
+    return Pi05Backbone(config, action_dim=action_dim, spec=spec, load_initial_weights=fresh)
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,48 @@ from torch import Tensor, nn
 from ..methods.base import ExpertSpec, Prediction
 
 
+def camera_images(
+    batch: dict[str, Any], expected: list[str], optional: tuple[str, ...] = ()
+) -> dict[str, Tensor]:
+    """Return the batch's (B, C, H, W) float images of the ``expected`` cameras (``optional`` ones may be absent).
+
+    A camera missing from the batch is an error naming it and the cameras the policy was trained with (a
+    checkpoint's cameras are matched by name, never by position); so is a uint8 or channels-last image, which
+    LeRobot's own pipeline (``preprocess_observation``, datasets) never gives: float in [0, 1], channels first.
+    """
+    missing = [key for key in expected if key not in batch and key not in optional]
+    if missing:
+        given = sorted(key for key in batch if key.startswith("observation.image"))
+        raise ValueError(
+            f"The batch lacks the camera(s) {missing}. This policy was trained with the cameras {expected} and "
+            f"got {given}. Give every camera under its trained name (lerobot-eval / lerobot-train "
+            '--rename_map=\'{"<your key>": "<trained key>"}\'); if the batch is a raw observation, run the '
+            "policy's preprocessor (make_pre_post_processors) first."
+        )
+    images = {}
+    for key in expected:
+        if key not in batch:
+            continue
+        image = batch[key]
+        if not isinstance(image, Tensor) or image.ndim != 4:
+            raise ValueError(
+                f"Camera '{key}' must be a (B, C, H, W) tensor, got "
+                f"{tuple(image.shape) if isinstance(image, Tensor) else type(image).__name__}."
+            )
+        if not image.is_floating_point():
+            raise TypeError(
+                f"Camera '{key}' is {image.dtype} (0-255 pixels?); the policy reads float images in [0, 1], as "
+                "LeRobot's pipeline gives them: convert with image.float() / 255."
+            )
+        if image.shape[1] not in (1, 3) and image.shape[-1] in (1, 3):
+            raise ValueError(
+                f"Camera '{key}' has shape {tuple(image.shape)}, channels last; the policy reads (B, C, H, W): "
+                "convert with image.permute(0, 3, 1, 2)."
+            )
+        images[key] = image
+    return images
+
+
 class Backbone(nn.Module, ABC):
     """An observation encoder plus an action expert over chunks of shape (B, H, action_dim)."""
 

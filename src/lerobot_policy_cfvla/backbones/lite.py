@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from ..configuration_cfvla import CFVLAConfig
 from ..images import resize_square
 from ..methods.base import ExpertSpec, Prediction
-from .base import Backbone
+from .base import Backbone, camera_images
 
 BYTE_VOCAB_SIZE = 257  # 0 = padding, 1..256 = UTF-8 bytes + 1
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -222,9 +222,9 @@ class LiteBackbone(Backbone):
 
     def _image_tokens(self, batch: dict) -> list[Tensor]:
         tokens = []
+        given = camera_images(batch, self.image_keys)
         for i, key in enumerate(self.image_keys):
-            images = _require(batch, key)  # (B, C, H, W) in [0, 1]
-            images = resize_square(images, self.image_size)
+            images = resize_square(given[key], self.image_size)  # (B, C, H, W) in [0, 1]
             features = self.vision[str(i)](images)  # (B, D, g, g)
             tokens.append(features.flatten(2).transpose(1, 2) + self.image_pos[i])
         return tokens

@@ -38,9 +38,9 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from torch import Tensor, nn
 from transformers.cache_utils import DynamicCache
 
-from ..configuration_cfvla import CFVLAConfig
+from ..configuration_cfvla import EMPTY_CAMERA_TAG, CFVLAConfig
 from ..methods.base import ExpertSpec, Prediction
-from .base import Backbone
+from .base import Backbone, camera_images
 from .pi05_checkpoint import load_pi05_weights
 from .pi05_network import Pi05Sizes, SizedPI05
 
@@ -104,27 +104,25 @@ def pi05_config(config: CFVLAConfig) -> PI05Config:
 def preprocess_images(
     batch: dict[str, Tensor], image_keys: list[str], size: int
 ) -> tuple[list[Tensor], list[Tensor]]:
-    """pi0.5's image inputs: (B, 3, S, S) in [-1, 1] per camera and a (B,) mask (False for absent cameras).
+    """pi0.5's image inputs: (B, 3, S, S) in [-1, 1] per camera and a (B,) mask (False for padding cameras).
 
     Images in [0, 1] are resized with padding to ``size`` (LeRobot's ``resize_with_pad_torch``, aspect kept).
-    Cameras missing from the batch (e.g. ``pi05_empty_cameras``) become all -1 images with a False mask.
+    The padding cameras of ``pi05_empty_cameras`` become all -1 images with a False mask; a real camera missing
+    from the batch is an error (``camera_images``), never a shift of the others into its slot.
     """
-    present = [key for key in image_keys if key in batch]
-    if not present:
-        raise KeyError(
-            f"The batch has none of the cameras {image_keys}. Run the policy's preprocessor on raw observations "
-            f"first; got keys {sorted(batch)}."
-        )
-    images, masks = [], []
-    for key in present:
-        image = batch[key].to(torch.float32)  # (B, 3, H, W) in [0, 1]
+    optional = tuple(key for key in image_keys if EMPTY_CAMERA_TAG in key)
+    given = camera_images(batch, image_keys, optional)
+    images, masks, reference = [], [], next(iter(given.values()))
+    for key in image_keys:
+        if key not in given:
+            images.append(torch.full((reference.shape[0], 3, size, size), -1.0, device=reference.device))
+            masks.append(torch.zeros(reference.shape[0], dtype=torch.bool, device=reference.device))
+            continue
+        image = given[key].to(torch.float32)  # (B, 3, H, W) in [0, 1]
         if image.shape[-2:] != (size, size):
             image = resize_with_pad_torch(image, size, size)
         images.append(image * 2.0 - 1.0)
         masks.append(torch.ones(image.shape[0], dtype=torch.bool, device=image.device))
-    for _ in range(len(image_keys) - len(present)):
-        images.append(torch.full_like(images[0], -1.0))
-        masks.append(torch.zeros_like(masks[0]))
     return images, masks
 
 

@@ -1,7 +1,10 @@
 """Record the bypass task's scripted expert (``--env.type=cfvla_bypass``) as a LeRobotDataset.
 
-Each episode the expert picks a side at random (left or right, equally likely) and follows its route; the
-executed action (expert action plus optional Gaussian noise, clipped to [-1, 1]) is recorded with the
+Each episode the expert picks a side at random and follows its route; the draw keeps the two routes' counts
+equal (the side with fewer kept episodes, a fair coin when they are even), so that the data's mean action at
+the branch line points into the obstacle rather than toward the more frequent route. The
+executed action (expert action plus optional Gaussian noise, clipped to [-1, 1]; below the branch line the
+noise is along the path only) is recorded with the
 observation it was taken from, in the format a policy sees at evaluation: ``observation.image`` (the env's
 ``pixels``), ``observation.state`` (``agent_pos``), ``action`` and the env's task string. Only successful
 episodes are kept (noise can make the expert clip the obstacle); the summary counts both routes.
@@ -57,6 +60,13 @@ def dataset_features(image_size: int) -> dict:
     }
 
 
+def pick_side(kept: dict[int, int], rng: np.random.Generator) -> int:
+    """Pick the next episode's route: the side with fewer kept episodes, a fair coin when both have as many."""
+    if kept[-1] == kept[1]:
+        return int(rng.choice([-1, 1]))
+    return min(kept, key=kept.get)
+
+
 def rollout(
     env: BypassEnv, seed: int, side: int, noise_std: float, rng: np.random.Generator
 ) -> tuple[list, bool]:
@@ -66,7 +76,10 @@ def rollout(
     for _ in range(env.max_episode_steps):
         action = expert_action(observation["agent_pos"], side, env.geometry)
         if noise_std:
-            action = np.clip(action + noise_std * rng.standard_normal(2), -1.0, 1.0).astype(np.float32)
+            noise = noise_std * rng.standard_normal(2)
+            if observation["agent_pos"][1] < env.geometry.branch_y:
+                noise[0] = 0.0  # along the path only: both routes share their positions up to the branch line
+            action = np.clip(action + noise, -1.0, 1.0).astype(np.float32)
         frames.append((observation, action))
         observation, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
@@ -104,7 +117,7 @@ def record_bypass_demos(
             raise RuntimeError(
                 f"the expert succeeded only {kept} of {attempt} times; lower --action-noise-std"
             )
-        side = int(rng.choice([-1, 1]))
+        side = pick_side(sides, rng)
         steps, success = rollout(env, seed + attempt, side, noise_std, rng)
         attempt += 1
         if not success:

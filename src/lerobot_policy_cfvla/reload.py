@@ -1,0 +1,99 @@
+"""Which config fields of a saved CF-VLA checkpoint may change when it is loaded again, and which may not.
+
+LeRobot builds the config of ``--policy.path=<checkpoint>`` from the saved ``config.json`` plus the command
+line's ``--policy.<field>=`` overrides, so a difference from the saved value is always something the user asked
+for. Three kinds of field:
+
+* ``STRUCTURAL_FIELDS`` shape the network: another value cannot load the saved weights. Refused at load, with
+  the saved value named, for evaluation and fine-tuning alike.
+* ``TRAINED_FOR_FIELDS`` change what the trained network's outputs mean to the sampler (the CF times, the
+  coarse input, the phase schedule, ...). A checkpoint sampled with another value samples garbage, so a policy
+  loaded with one refuses to sample until it has been trained with it (fine-tuning with new values is fine).
+* Every other field may change at load: the inference settings (``num_inference_steps``, ``coarse_inference``,
+  ``fine_step_size``, ``refinement``, ``n_action_steps``, ``device``, compilation), and the training-only
+  settings (optimiser, loss weights, shortcut targets) that a fine-tuning run may set anew.
+
+``method`` is handled by the policy: another method fine-tunes the checkpoint's shared weights (see
+``CFVLAPolicy._adopt``) and refuses to sample until trained.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+STRUCTURAL_FIELDS = (
+    "backbone",
+    "chunk_size",
+    "max_action_dim",
+    "variance_modeling",
+    "lite_dim",
+    "lite_heads",
+    "lite_encoder_layers",
+    "lite_expert_layers",
+    "lite_mlp_ratio",
+    "lite_image_size",
+    "lite_vision_encoder",
+    "lite_max_task_tokens",
+    "pi05_vlm_width",
+    "pi05_vlm_depth",
+    "pi05_vlm_mlp_dim",
+    "pi05_expert_width",
+    "pi05_expert_mlp_dim",
+    "pi05_head_dim",
+    "pi05_vision_width",
+    "pi05_vision_depth",
+    "pi05_vision_heads",
+    "pi05_vision_mlp_dim",
+    "pi05_vision_patch_size",
+    "pi05_vocab_size",
+    "pi05_image_size",
+    "pi05_empty_cameras",
+    "pi05_max_state_dim",
+)
+
+TRAINED_FOR_FIELDS = (
+    "recipe",
+    "coarse_input",
+    "noise_variance",
+    "log_var_min",
+    "log_var_max",
+    "fine_time",
+    "phase1_steps",
+    "force_phase",
+    "mip_fine_time",
+    "pi05_min_period",
+    "pi05_max_period",
+)
+
+
+def _normal(value: Any) -> Any:
+    """Return the value as JSON stores it (tuples are lists)."""
+    return list(value) if isinstance(value, tuple) else value
+
+
+def changed_fields(saved: dict[str, Any], config: Any, fields: tuple[str, ...]) -> dict[str, tuple[Any, Any]]:
+    """``{field: (saved value, value now)}`` for the ``fields`` that differ (fields the save lacks are skipped)."""
+    return {
+        name: (saved[name], getattr(config, name))
+        for name in fields
+        if name in saved and _normal(saved[name]) != _normal(getattr(config, name))
+    }
+
+
+def describe(changes: dict[str, tuple[Any, Any]]) -> str:
+    """``field=now (saved: value)`` for each change, comma-separated."""
+    return ", ".join(f"{name}={now!r} (saved: {was!r})" for name, (was, now) in changes.items())
+
+
+def check_structure(saved: dict[str, Any], config: Any, path: str) -> None:
+    """Refuse a change of a field that shapes the network (the saved weights could not load)."""
+    changes = changed_fields(saved, config, STRUCTURAL_FIELDS)
+    if changes:
+        raise ValueError(
+            f"The checkpoint {path} was saved with other network sizes than this config asks for: "
+            f"{describe(changes)}. Its weights fit only the saved values: drop these --policy.<field> overrides "
+            "(--policy.path reuses the sizes saved in its config.json)."
+        )
+
+
+__all__ = ["STRUCTURAL_FIELDS", "TRAINED_FOR_FIELDS", "changed_fields", "check_structure", "describe"]
