@@ -399,3 +399,69 @@ def test_a_nan_in_the_batch_stops_training_naming_the_step_and_the_entry(make_po
         policy.forward(clean)
     loss, _ = policy.forward(pre(raw_batch(4)))
     assert torch.isfinite(loss)
+
+
+def test_checkpoints_load_onto_this_processs_gpu_not_gpu_zero(monkeypatch):
+    from lerobot_policy_cfvla.modeling_cfvla import load_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 3)  # rank 3 of an accelerate launch
+    assert load_device("cuda") == "cuda:3"
+    assert load_device("cuda:1") == "cuda:1" and load_device("cpu") == "cpu"
+    assert load_device("mps") == "cpu" and load_device(None) == "cpu"
+
+
+@pytest.mark.parametrize(
+    ("argv", "steps_after"),
+    [
+        (["/venv/bin/lerobot-train", "--policy.path=ckpt", "--steps=50"], 0),  # fine-tuning: a new run
+        (["/venv/bin/lerobot-train", "--config_path=ckpt/train_config.json", "--resume=true"], 3),
+        (["python", "my_own_loop.py"], 3),  # the Python API keeps the saved counter
+    ],
+)
+def test_fine_tuning_restarts_the_step_counter_and_resuming_keeps_it(
+    make_policy, tmp_path, monkeypatch, argv, steps_after
+):
+    import sys
+
+    policy, _, _ = make_policy(phase1_steps=2)
+    for _ in range(3):
+        policy.update()
+    policy.save_pretrained(tmp_path)
+    loaded = CFVLAPolicy.from_pretrained(tmp_path)
+    assert loaded.trained_steps == 3
+    monkeypatch.setattr(sys, "argv", argv)
+    loaded.train()
+    assert loaded.trained_steps == steps_after
+    loaded.train()  # only the first switch to training settles it
+    assert loaded.trained_steps == steps_after
+
+
+def test_a_run_that_ends_in_phase_one_is_warned_about_and_the_saved_config_names_the_phase(
+    make_policy, tmp_path, monkeypatch, caplog
+):
+    import json
+    import logging
+    import sys
+
+    policy, _, _ = make_policy(phase1_steps=5)
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", "--policy.type=cfvla", "--steps=5"])
+    with caplog.at_level(logging.WARNING, logger="lerobot_policy_cfvla"):
+        policy.train()
+    assert (
+        "within CF's Phase I warm-up (phase1_steps=5)" in caplog.text
+        and "--policy.phase1_steps" in caplog.text
+    )
+    policy.update()
+    policy.save_pretrained(tmp_path / "phase1")
+    assert json.loads((tmp_path / "phase1" / "config.json").read_text())["trained_phase"] == 1
+    for _ in range(5):
+        policy.update()
+    policy.save_pretrained(tmp_path / "phase2")
+    assert json.loads((tmp_path / "phase2" / "config.json").read_text())["trained_phase"] == 2
+    caplog.clear()
+    longer, _, _ = make_policy(phase1_steps=5)
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", "--policy.type=cfvla", "--steps=6"])
+    with caplog.at_level(logging.WARNING, logger="lerobot_policy_cfvla"):
+        longer.train()
+    assert "Phase I" not in caplog.text

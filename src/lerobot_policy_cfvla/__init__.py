@@ -7,14 +7,18 @@ LeRobot's plugin discovery (any installed ``lerobot_policy_*`` distribution) rel
 
 from importlib.metadata import PackageNotFoundError, version
 
-from ._compat import check_lerobot_api
+from ._compat import check_lerobot_api, register_unavailable_policy
 
-check_lerobot_api()
+try:
+    check_lerobot_api()
+except ImportError as unsupported:
+    register_unavailable_policy(unsupported)  # so that --policy.type=cfvla names the reason
+    raise
 
-from . import bypass, envs  # noqa: E402,F401 (register --env.type=cfvla_bypass and metaworld_fast)
-from .configuration_cfvla import CFVLAConfig  # noqa: E402 (after the LeRobot check)
-from .modeling_cfvla import CFVLAPolicy  # noqa: E402
-from .processor_cfvla import (  # noqa: E402
+from . import bypass, envs  # noqa: F401 (register --env.type=cfvla_bypass and metaworld_fast)
+from .configuration_cfvla import CFVLAConfig
+from .modeling_cfvla import CFVLAPolicy
+from .processor_cfvla import (
     ByteTaskTokenizerStep,
     FillMissingTaskStep,
     make_cfvla_pre_post_processors,

@@ -41,3 +41,33 @@ def check_lerobot_api(required: tuple[tuple[str, str], ...] = REQUIRED_LEROBOT_A
                 f"({installed}) has no {module_name}.{attribute}. Install the supported release: "
                 f"pip install 'lerobot[dataset,training]=={SUPPORTED_LEROBOT}'."
             )
+
+
+def register_unavailable_policy(reason: ImportError, name: str = "cfvla") -> None:
+    """Register ``--policy.type=<name>`` as a config that raises ``reason``, when the plugin cannot load.
+
+    LeRobot's plugin discovery logs a plugin's import error and goes on, so the user would only see draccus'
+    "invalid choice cfvla" at the end of a long usage message. With this stand-in registered, choosing the
+    type raises the real reason (unsupported LeRobot, with the pip command) instead.
+    """
+    import logging
+    from dataclasses import dataclass
+
+    try:
+        from lerobot.configs.policies import PreTrainedConfig
+    except ImportError:  # no LeRobot config registry at all: nothing to register with
+        return
+    logging.getLogger(__name__).error(f"lerobot_policy_cfvla could not load: {reason}")
+    message = str(reason)
+
+    @dataclass
+    class UnavailableCFVLAConfig(PreTrainedConfig):
+        """Stand-in for CFVLAConfig when the plugin cannot load (see ``register_unavailable_policy``)."""
+
+        def __new__(cls, *args: object, **kwargs: object) -> UnavailableCFVLAConfig:
+            raise ImportError(f"--policy.type={name} is unavailable: {message}")
+
+    try:
+        PreTrainedConfig.register_subclass(name)(UnavailableCFVLAConfig)
+    except Exception:  # a registry of another shape: the logged error is all we can give
+        return

@@ -134,6 +134,9 @@ class CFVLAConfig(PreTrainedConfig):
     force_phase: int | None = CF.force_phase
     proxy_weight: float = CF.proxy_weight
     phase1_log_var_weight: float = CF.phase1_log_var_weight
+    trained_phase: int | None = (
+        None  # written when a checkpoint is saved: the CF phase it reached (read-only)
+    )
 
     # flow baseline (the time sampling is also shortcut's flow-matching part)
     flow_time_beta_alpha: float = FLOW.flow_time_beta_alpha

@@ -39,6 +39,38 @@ def _adopting(method: str):
         _ADOPTING_METHOD.reset(token)
 
 
+def lerobot_train_run(argv: list[str] | None = None) -> dict[str, Any] | None:
+    """Return ``{"steps", "resume"}`` of the ``lerobot-train`` run this process is (None when it is not one).
+
+    Read from the command line the way LeRobot reads ``--policy.path`` (``lerobot.configs.parser.parse_arg``);
+    ``steps`` defaults to ``TrainPipelineConfig.steps`` as lerobot-train's does.
+    """
+    import sys
+
+    from lerobot.configs.parser import parse_arg
+    from lerobot.configs.train import TrainPipelineConfig
+
+    argv = sys.argv if argv is None else argv
+    if not argv or "lerobot_train" not in argv[0].replace("-", "_"):
+        return None
+    steps = parse_arg("steps", argv[1:])
+    resume = (parse_arg("resume", argv[1:]) or "false").lower() in ("true", "1", "yes")
+    return {"steps": int(steps) if steps else TrainPipelineConfig.steps, "resume": resume}
+
+
+def load_device(map_location: str | None) -> str:
+    """Where checkpoint tensors are read to: this process's own GPU for a bare ``cuda``, never GPU 0 for all.
+
+    Under ``accelerate launch`` every rank loads with ``device=cuda``; accelerate has set each rank's current
+    CUDA device, so ``cuda`` resolves to ``cuda:<that index>``. ``mps`` and unset read to the CPU first.
+    """
+    if map_location in (None, "mps"):
+        return "cpu"
+    if str(map_location) == "cuda" and torch.cuda.is_available():
+        return f"cuda:{torch.cuda.current_device()}"
+    return str(map_location)
+
+
 class CFVLAModel(nn.Module):
     """Everything saved in ``model.safetensors``: the backbone and the optimizer-step counter."""
 
@@ -74,6 +106,9 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.__dict__["_dataset_stats"] = dataset_stats  # compared with a distillation teacher's
         self.__dict__["_untrained_adoption"] = None  # "<method> checkpoint <path>" until the first update()
         self.__dict__["_untrained_changes"] = None  # (path, {field: (saved, now)}) until the first update()
+        self.__dict__["_loaded_from"] = (
+            None  # the checkpoint this policy was loaded from, until training starts
+        )
 
     # --- Training progress ------------------------------------------------------------------------
     @property
@@ -86,6 +121,44 @@ class CFVLAPolicy(PreTrainedPolicy):
         """CF's phase at the current step (1 warm-up, 2 joint; ``force_phase`` overrides); None for other methods."""
         phase = getattr(self.method, "phase", None)
         return None if phase is None else phase(self.trained_steps)
+
+    def train(self, mode: bool = True) -> CFVLAPolicy:
+        """Switch to training mode; the first switch of a ``lerobot-train`` run settles the step counter.
+
+        Fine-tuning a CF-VLA checkpoint (``lerobot-train --policy.path=<checkpoint>``) restarts the counter at 0,
+        so the run's own schedule (CF's Phase I over ``phase1_steps``) starts from its first step; resuming
+        (``--resume=true``) keeps it. A run too short to reach CF's Phase II is warned about here.
+        """
+        super().train(mode)
+        if mode and self.__dict__.get("_loaded_from") is not None:
+            run = lerobot_train_run()
+            if run is not None and not run["resume"] and self.trained_steps:
+                logger.info(
+                    f"CF-VLA: fine-tuning {self._loaded_from} (trained {self.trained_steps} steps); this run's "
+                    "step counter starts at 0 (--resume=true continues a run instead)."
+                )
+                self.model.trained_steps.zero_()
+            self.__dict__["_loaded_from"] = None
+        if mode and not self.__dict__.get("_warned_schedule"):
+            self.__dict__["_warned_schedule"] = True
+            run, phase1 = lerobot_train_run(), self.config.phase1_steps
+            cf_schedule = self.config.method == "cf" and self.config.force_phase is None
+            if (
+                run is not None and cf_schedule and run["steps"] <= phase1
+            ):  # --steps: the step the run ends at
+                logger.warning(
+                    f"CF-VLA: this run ends at step {run['steps']}, within CF's Phase I warm-up "
+                    f"(phase1_steps={phase1}), so it never trains Phase II and yields the 'w/o Phase II' model. "
+                    "Raise --steps or lower --policy.phase1_steps (0 skips the warm-up)."
+                )
+        return self
+
+    def _save_pretrained(self, save_directory: Any, state_dict: Any = None) -> None:
+        """Save as LeRobot does, with the phase reached written into the config (``trained_phase``) and the log."""
+        self.config.trained_phase = self.phase
+        if self.phase is not None:
+            logger.info(f"CF-VLA: saving a checkpoint at step {self.trained_steps}, CF phase {self.phase}.")
+        super()._save_pretrained(save_directory, state_dict=state_dict)
 
     def update(self) -> None:
         """Advance the step counter (lerobot-train calls this after every optimizer step)."""
@@ -236,6 +309,7 @@ class CFVLAPolicy(PreTrainedPolicy):
             return cls._adopt(pretrained_name_or_path, saved_method, **kwargs)
         with loading_checkpoint():
             policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
+        policy.__dict__["_loaded_from"] = str(pretrained_name_or_path)
         changes = changed_fields(saved or {}, policy.config, TRAINED_FOR_FIELDS)
         if changes:
             logger.warning(
@@ -267,8 +341,7 @@ class CFVLAPolicy(PreTrainedPolicy):
                 f"No weights file at {model_file}. A CF-VLA checkpoint directory holds config.json and "
                 "model.safetensors (as written by lerobot-train under checkpoints/<step>/pretrained_model)."
             )
-        device = "cpu" if map_location in (None, "mps") else map_location
-        missing, unexpected = load_model(model, model_file, strict=False, device=device)
+        missing, unexpected = load_model(model, model_file, strict=False, device=load_device(map_location))
         saved_method = _ADOPTING_METHOD.get()
         if saved_method is not None:
             missing, unexpected = model._check_adoption(missing, unexpected, saved_method, model_file)

@@ -127,3 +127,25 @@ def test_selecting_rows_of_the_context_equals_encoding_them_alone():
     torch.testing.assert_close(
         backbone.expert(context).rows(index)(x, t).velocity, backbone.expert(alone)(x, t).velocity
     )
+
+
+def test_imagenet_weights_are_fetched_for_a_fresh_model_only_not_when_a_checkpoint_loads(
+    tmp_path, monkeypatch
+):
+    import torchvision
+
+    from lerobot_policy_cfvla import CFVLAPolicy
+
+    asked = []
+    build = torchvision.models.resnet18
+
+    def recording_resnet18(weights=None):
+        asked.append(weights)
+        return build(weights=None)  # offline stand-in for the download
+
+    monkeypatch.setattr(torchvision.models, "resnet18", recording_resnet18)
+    config = tiny_config(lite_vision_encoder="resnet18", lite_pretrained_vision_weights=True)
+    CFVLAPolicy(config).save_pretrained(tmp_path)
+    assert asked == [torchvision.models.ResNet18_Weights.DEFAULT]  # a fresh run starts from ImageNet
+    CFVLAPolicy.from_pretrained(tmp_path)
+    assert asked[1:] == [None]  # reloading the checkpoint downloads nothing (offline evaluation works)

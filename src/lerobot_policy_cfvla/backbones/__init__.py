@@ -54,7 +54,10 @@ def loading_checkpoint() -> Iterator[None]:
 def _lite(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Backbone:
     from .lite import LiteBackbone
 
-    return LiteBackbone(config, action_dim=action_dim, spec=spec)
+    # ImageNet weights only for a fresh model: a checkpoint's weights replace them (and loading stays offline).
+    return LiteBackbone(
+        config, action_dim=action_dim, spec=spec, load_initial_weights=not _LOADING_CHECKPOINT.get()
+    )
 
 
 def _pi05(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Backbone:

@@ -132,7 +132,9 @@ class ExpertBlock(nn.Module):
 class LiteBackbone(Backbone):
     """Compact vision-language-state encoder + time-conditioned action-expert transformer."""
 
-    def __init__(self, config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> None:
+    def __init__(
+        self, config: CFVLAConfig, action_dim: int, spec: ExpertSpec, load_initial_weights: bool = True
+    ) -> None:
         super().__init__()
         dim = config.lite_dim
         self.spec = spec
@@ -146,7 +148,8 @@ class LiteBackbone(Backbone):
         for i, key in enumerate(self.image_keys):
             channels = config.image_features[key].shape[0]
             if config.lite_vision_encoder == "resnet18":
-                encoder = ResNetEncoder(channels, dim, config.lite_pretrained_vision_weights)
+                pretrained = config.lite_pretrained_vision_weights and load_initial_weights
+                encoder = ResNetEncoder(channels, dim, pretrained)
             else:
                 encoder = ConvEncoder(channels, dim)
             self.vision[str(i)] = encoder
