@@ -465,3 +465,15 @@ def test_a_run_that_ends_in_phase_one_is_warned_about_and_the_saved_config_names
     with caplog.at_level(logging.WARNING, logger="lerobot_policy_cfvla"):
         longer.train()
     assert "Phase I" not in caplog.text
+
+
+def test_an_override_of_a_setting_the_saved_processors_hold_is_refused_not_ignored(make_policy, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, _, _ = make_policy()
+    policy.save_pretrained(tmp_path)
+    assert CFVLAPolicy.from_pretrained(tmp_path, config=PreTrainedConfig.from_pretrained(tmp_path))
+    for override in ("--task_when_missing=Push the block", '--normalization_mapping={"ACTION": "MIN_MAX"}'):
+        config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=[override])
+        with pytest.raises(ValueError, match=r"saved processors.*policy_preprocessor\.json"):
+            CFVLAPolicy.from_pretrained(tmp_path, config=config)

@@ -21,7 +21,7 @@ from .backbones import Backbone, adopt_initialisation_checkpoint, loading_checkp
 from .backbones.pi05_checkpoint import checkpoint_config
 from .configuration_cfvla import CFVLAConfig
 from .methods import ExpertSpec, Method, make_method
-from .reload import TRAINED_FOR_FIELDS, changed_fields, check_structure, describe
+from .reload import TRAINED_FOR_FIELDS, changed_fields, check_processor_settings, check_structure, describe
 from .teacher import load_teacher, rows_of
 
 logger = logging.getLogger(__name__)
@@ -304,6 +304,7 @@ class CFVLAPolicy(PreTrainedPolicy):
             )
         if saved is not None:
             check_structure(saved, config, str(pretrained_name_or_path))
+            check_processor_settings(saved, config, str(pretrained_name_or_path))
         saved_method = (saved or {}).get("method")
         if saved and saved_method and saved_method != config.method:
             return cls._adopt(pretrained_name_or_path, saved_method, **kwargs)

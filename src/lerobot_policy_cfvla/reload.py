@@ -66,9 +66,23 @@ TRAINED_FOR_FIELDS = (
 )
 
 
+# Read by the saved processors (policy_preprocessor.json), which LeRobot reloads as saved: an override of one of
+# these on --policy would not be applied, so it is refused (with where to change it instead).
+PROCESSOR_FIELDS = (
+    "task_when_missing",
+    "normalization_mapping",
+    "pi05_tokenizer_name_or_path",
+    "pi05_tokenizer_max_length",
+)
+
+
 def _normal(value: Any) -> Any:
-    """Return the value as JSON stores it (tuples are lists)."""
-    return list(value) if isinstance(value, tuple) else value
+    """Return the value as JSON stores it (tuples are lists, enums their values)."""
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, dict):
+        return {k: _normal(v) for k, v in value.items()}
+    return getattr(value, "value", value)
 
 
 def changed_fields(saved: dict[str, Any], config: Any, fields: tuple[str, ...]) -> dict[str, tuple[Any, Any]]:
@@ -96,4 +110,25 @@ def check_structure(saved: dict[str, Any], config: Any, path: str) -> None:
         )
 
 
-__all__ = ["STRUCTURAL_FIELDS", "TRAINED_FOR_FIELDS", "changed_fields", "check_structure", "describe"]
+def check_processor_settings(saved: dict[str, Any], config: Any, path: str) -> None:
+    """Refuse an override of a setting the saved processors hold (it would be silently ignored)."""
+    changes = changed_fields(saved, config, PROCESSOR_FIELDS)
+    if changes:
+        raise ValueError(
+            f"{describe(changes)}: these settings live in the checkpoint's saved processors, which LeRobot "
+            f"reloads as saved, so a --policy.<field> override would be ignored. Drop the override and edit the "
+            f"field of that step in {path}/policy_preprocessor.json instead (task_when_missing: the "
+            "cfvla_byte_task_tokenizer or cfvla_fill_missing_task step; the tokenizer: tokenizer_name of the "
+            "tokenizer_processor step; normalisation: the normalizer_processor step)."
+        )
+
+
+__all__ = [
+    "PROCESSOR_FIELDS",
+    "STRUCTURAL_FIELDS",
+    "TRAINED_FOR_FIELDS",
+    "changed_fields",
+    "check_processor_settings",
+    "check_structure",
+    "describe",
+]
