@@ -29,6 +29,23 @@ EMPTY_CAMERA_TAG = (
 )
 LITE_VISION_ENCODERS = ("cnn", "resnet18")
 PI05_DTYPES = ("float32", "bfloat16")
+# The fields that size the pi05 network (each >= 1; a checkpoint's weights fit only its saved values).
+PI05_SIZE_FIELDS = (
+    "pi05_vlm_width",
+    "pi05_vlm_depth",
+    "pi05_vlm_mlp_dim",
+    "pi05_expert_width",
+    "pi05_expert_mlp_dim",
+    "pi05_head_dim",
+    "pi05_vision_width",
+    "pi05_vision_depth",
+    "pi05_vision_heads",
+    "pi05_vision_mlp_dim",
+    "pi05_vision_patch_size",
+    "pi05_vocab_size",
+    "pi05_image_size",
+    "pi05_max_state_dim",
+)
 PI05_COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 # Values the paper's public release uses where the paper leaves a choice open (see README, "Paper vs release").
@@ -347,23 +364,7 @@ class CFVLAConfig(PreTrainedConfig):
     def _validate_pi05(self) -> None:
         _choice("pi05_dtype", self.pi05_dtype, PI05_DTYPES)
         _choice("pi05_compile_mode", self.pi05_compile_mode, PI05_COMPILE_MODES)
-        for name in (
-            "pi05_vlm_width",
-            "pi05_vlm_depth",
-            "pi05_vlm_mlp_dim",
-            "pi05_expert_width",
-            "pi05_expert_mlp_dim",
-            "pi05_head_dim",
-            "pi05_vision_width",
-            "pi05_vision_depth",
-            "pi05_vision_heads",
-            "pi05_vision_mlp_dim",
-            "pi05_vision_patch_size",
-            "pi05_vocab_size",
-            "pi05_image_size",
-            "pi05_tokenizer_max_length",
-            "pi05_max_state_dim",
-        ):
+        for name in (*PI05_SIZE_FIELDS, "pi05_tokenizer_max_length"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
         if self.pi05_empty_cameras < 0:

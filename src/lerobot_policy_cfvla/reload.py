@@ -21,6 +21,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from .configuration_cfvla import PI05_SIZE_FIELDS
+
 STRUCTURAL_FIELDS = (
     "backbone",
     "chunk_size",
@@ -34,21 +36,8 @@ STRUCTURAL_FIELDS = (
     "lite_image_size",
     "lite_vision_encoder",
     "lite_max_task_tokens",
-    "pi05_vlm_width",
-    "pi05_vlm_depth",
-    "pi05_vlm_mlp_dim",
-    "pi05_expert_width",
-    "pi05_expert_mlp_dim",
-    "pi05_head_dim",
-    "pi05_vision_width",
-    "pi05_vision_depth",
-    "pi05_vision_heads",
-    "pi05_vision_mlp_dim",
-    "pi05_vision_patch_size",
-    "pi05_vocab_size",
-    "pi05_image_size",
+    *PI05_SIZE_FIELDS,
     "pi05_empty_cameras",
-    "pi05_max_state_dim",
 )
 
 TRAINED_FOR_FIELDS = (
