@@ -27,6 +27,7 @@ if str(ROOT) not in sys.path:
 
 from benchmarks.bypass.runner import PROFILES, ROW_IDS, run_bypass_benchmark, tier_row  # noqa: E402
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
+from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.common.stats import wilson_interval  # noqa: E402
 from benchmarks.sim.rows import cli_fields, policy_fields  # noqa: E402
 
@@ -74,6 +75,18 @@ def table(entries: list[dict]) -> str:
             f"{100 * e['timeout']:.0f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def training_summary(row, sim) -> str:
+    """How ``row`` is trained, as ``--policy.*`` arguments (a fine-tuning names its base row and steps)."""
+    if row.init_from:
+        fields = " ".join(
+            cli_fields(
+                {k: f"<{row.init_from} checkpoint>" if v == FLOW_TEACHER else v for k, v in row.train.items()}
+            )
+        )
+        return f"`--policy.path=<{row.init_from} checkpoint> {fields}`, {row.init_steps} more steps"
+    return f"`--policy.type={row.policy_type} {' '.join(cli_fields(policy_fields(row, sim)))}`"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -124,7 +137,9 @@ def main(argv: list[str] | None = None) -> None:
             r.id: {
                 "label": r.label,
                 "policy_type": r.policy_type,
-                "train": policy_fields(r, sim),
+                "train": dict(r.train) if r.init_from else policy_fields(r, sim),
+                "init_from": r.init_from,
+                "init_steps": r.init_steps,
                 "infer": r.infer,
             }
             for r in rows
@@ -158,7 +173,7 @@ def main(argv: list[str] | None = None) -> None:
         "Rows (`--policy.*` at training; evaluation-time overrides):",
         "",
         *[
-            f"- {r.label}: `--policy.type={r.policy_type} {' '.join(cli_fields(policy_fields(r, sim)))}`"
+            f"- {r.label}: {training_summary(r, sim)}"
             + (f"; evaluated with `{' '.join(cli_fields(r.infer))}`" if r.infer else "")
             for r in rows
         ],

@@ -27,11 +27,12 @@ from lerobot_policy_cfvla.bypass import OBSTACLE, BypassEnvConfig, BypassGeometr
 from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
 
 from ..common.results import ResultCache, RunSpec, config_key
+from ..common.rows import FLOW_TEACHER
 from ..sim.dataset import REPO_ID
 from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
 from ..sim.rows import SIM_ROWS_BY_ID, SimRow, policy_fields
-from ..sim.train import run_training
+from ..sim.train import finetune_command, run_training
 
 # 3: the expert branches at a line below the obstacle (BypassGeometry.branch_y) from a fixed start, with
 # balanced routes and, below the branch line, demo noise along the path only; version 1 branched at the start
@@ -64,6 +65,19 @@ BYPASS_ROWS = {
         {"num_inference_steps": 8},
     ),
 }
+# The plugin's flow -> shortcut recipe: the flow row's checkpoint fine-tuned as a shortcut model for
+# FINETUNE_STEPS more steps, distilled from that flow checkpoint as a frozen teacher.
+FINETUNE_STEPS = 500
+_FINETUNE = {"method": "shortcut", "num_inference_steps": 2, "shortcut_teacher_path": FLOW_TEACHER}
+for _k in (1, 2, 4):
+    BYPASS_ROWS[f"shortcut_ft{_k}"] = SimRow(
+        f"shortcut_ft{_k}",
+        f"shortcut fine-tuned from flow ({FINETUNE_STEPS} steps, flow teacher), NFE {_k}",
+        _FINETUNE,
+        {"num_inference_steps": _k},
+        init_from="flow10",
+        init_steps=FINETUNE_STEPS,
+    )
 ROW_IDS = (
     "cf",
     "flow10",
@@ -76,6 +90,9 @@ ROW_IDS = (
     "shortcut8",
     "shortcut_f25_2",
     "shortcut_f25_8",
+    "shortcut_ft1",
+    "shortcut_ft2",
+    "shortcut_ft4",
     "act",
     "diffusion",
 )
@@ -137,7 +154,7 @@ def tier_row(row_id: str) -> SimRow:
     row = BYPASS_ROWS.get(row_id) or SIM_ROWS_BY_ID[row_id]
     if row.policy_type == "diffusion":
         return replace(row, train={**row.train, "crop_shape": None})
-    if row.policy_type == "cfvla":
+    if row.policy_type == "cfvla" and not row.init_from:  # a fine-tuning keeps its base checkpoint's sizes
         return replace(row, train={**LITE_FIELDS, **row.train})
     return row
 
@@ -216,6 +233,10 @@ def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
         "fields": policy_fields(row, profile.sim_profile()),
         "geometry": asdict(BypassGeometry()),
     }
+    if row.init_from:  # a fine-tuning: the row's own fields on top of the base row's checkpoint
+        base = train_spec(tier_row(row.init_from), seed, profile)
+        config["fields"] = dict(row.train)
+        config["init_from"], config["init_steps"] = base.key, min(row.init_steps, profile.steps)
     return RunSpec(group="train", row=row.train_id, seed=seed, config=config)
 
 
@@ -259,9 +280,26 @@ def run_bypass_benchmark(
             if needed and (
                 trained is None or not Path(trained["result"]["checkpoint"], "config.json").is_file()
             ):
-                log(f"training {group[0].train_id} seed {seed} ({profile.steps} steps)")
                 out_dir = Path(work_dir) / "checkpoints" / f"bypass-{tspec.key}-seed{seed}"
-                result = train_fn(group[0], profile.sim_profile(), dataset_root, out_dir, seed)
+                extra = {}
+                if group[0].init_from:
+                    base = cache.get(train_spec(tier_row(group[0].init_from), seed, profile))
+                    if base is None:
+                        raise RuntimeError(
+                            f"row {group[0].id} fine-tunes the {group[0].init_from} checkpoint of seed {seed}, "
+                            f"which is not trained yet: put {group[0].init_from} before it in --rows."
+                        )
+                    extra["command"] = finetune_command(
+                        group[0],
+                        profile.sim_profile(),
+                        dataset_root,
+                        out_dir,
+                        seed,
+                        base["result"]["checkpoint"],
+                    )
+                steps = min(group[0].init_steps or profile.steps, profile.steps)
+                log(f"training {group[0].train_id} seed {seed} ({steps} steps)")
+                result = train_fn(group[0], profile.sim_profile(), dataset_root, out_dir, seed, **extra)
                 trained = cache.put(tspec, result, **provenance)
             if trained is not None:
                 trainings.append(trained)

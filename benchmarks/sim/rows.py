@@ -14,11 +14,16 @@ class SimRow(Row):
     """A ``Row`` of any LeRobot policy type (``cfvla`` for the plugin's rows)."""
 
     policy_type: str = "cfvla"
+    # Fine-tune this row's checkpoint (a row id of the same tier and seed) instead of training from scratch, for
+    # ``init_steps`` steps; FLOW_TEACHER in ``train`` then names that checkpoint too.
+    init_from: str | None = None
+    init_steps: int | None = None
 
     @property
     def train_id(self) -> str:
         """Rows with the same policy type and training fields share one trained checkpoint."""
-        return f"{self.policy_type}:{super().train_id}"
+        start = f"from={self.init_from}@{self.init_steps}:" if self.init_from else ""
+        return f"{self.policy_type}:{start}{super().train_id}"
 
 
 SIM_ROWS: tuple[SimRow, ...] = (

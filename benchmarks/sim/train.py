@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from .dataset import REPO_ID
@@ -44,13 +45,41 @@ def train_command(
     ]
 
 
+def finetune_command(
+    row: SimRow, profile: SimProfile, dataset_root: Path, out_dir: Path, seed: int, base: str
+) -> list[str]:
+    """``lerobot-train --policy.path=<base>`` plus the row's fields (FLOW_TEACHER -> base).
+
+    It runs ``init_steps`` steps, or the profile's steps when those are fewer (a smoke profile).
+    """
+    from ..common.rows import FLOW_TEACHER
+
+    profile = replace(profile, steps=min(row.init_steps or profile.steps, profile.steps))
+    run_args = [
+        a
+        for a in train_command(row, profile, dataset_root, out_dir, seed)[1:]
+        if not a.startswith("--policy.")
+    ]
+    fields = {k: (base if v == FLOW_TEACHER else v) for k, v in row.train.items()}
+    return [lerobot_train_bin(), f"--policy.path={base}", *cli_fields(fields), *run_args]
+
+
 def checkpoint_dir(out_dir: Path) -> Path:
     """The ``pretrained_model`` folder of the run's last checkpoint."""
     return Path(out_dir) / "checkpoints" / "last" / "pretrained_model"
 
 
-def run_training(row: SimRow, profile: SimProfile, dataset_root: Path, out_dir: Path, seed: int) -> dict:
+def run_training(
+    row: SimRow,
+    profile: SimProfile,
+    dataset_root: Path,
+    out_dir: Path,
+    seed: int,
+    command: list[str] | None = None,
+) -> dict:
     """Train (replacing an unfinished ``out_dir``); return the checkpoint, wall seconds and logged losses.
+
+    ``command`` replaces the row's ``train_command`` (e.g. a ``finetune_command``).
 
     Raises ``RuntimeError`` with the log's tail when lerobot-train fails.
     """
@@ -58,7 +87,7 @@ def run_training(row: SimRow, profile: SimProfile, dataset_root: Path, out_dir: 
     if out_dir.exists():
         shutil.rmtree(out_dir)  # lerobot-train refuses an existing output_dir without --resume
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    command = train_command(row, profile, dataset_root, out_dir, seed)
+    command = command or train_command(row, profile, dataset_root, out_dir, seed)
     log_path = out_dir.with_name(out_dir.name + ".log")
     start = time.perf_counter()
     with log_path.open("w") as log:

@@ -84,3 +84,23 @@ def test_report_only_collects_the_cache_and_runs_nothing(tmp_path):
     )
     assert [e["row"] for e in out["evaluations"]] == ["cf"] and out["trainings"] == []
     assert out["dataset"]["episodes"] == 2 and out["dataset"]["left"] + out["dataset"]["right"] == 2
+
+
+def test_the_flow_to_shortcut_fine_tuning_rows_start_from_the_flow_checkpoint(tmp_path):
+    from benchmarks.bypass.runner import FINETUNE_STEPS
+    from benchmarks.sim.train import finetune_command
+
+    profile = PROFILES["quick"]
+    ft = tier_row("shortcut_ft2")
+    assert ft.init_from == "flow10" and ft.init_steps == FINETUNE_STEPS
+    flow = train_spec(tier_row("flow10"), 0, profile)
+    spec = train_spec(ft, 0, profile)
+    assert spec.config["init_from"] == flow.key and spec.key != flow.key
+    assert spec.key == train_spec(tier_row("shortcut_ft4"), 0, profile).key  # one fine-tuning, NFE 1/2/4
+    assert train_spec(ft, 1, profile).config["init_from"] == train_spec(tier_row("flow10"), 1, profile).key
+    command = finetune_command(ft, PROFILES["full"].sim_profile(), tmp_path, tmp_path / "o", 0, "/ck")
+    assert command[1] == "--policy.path=/ck" and "--policy.shortcut_teacher_path=/ck" in command
+    assert "--policy.method=shortcut" in command and f"--steps={FINETUNE_STEPS}" in command
+    assert not any(a.startswith("--policy.type") or a.startswith("--policy.lite_dim") for a in command)
+    quick = finetune_command(ft, profile.sim_profile(), tmp_path, tmp_path / "o", 0, "/ck")
+    assert f"--steps={profile.steps}" in quick  # a smoke profile shorter than the fine-tuning runs its own steps
