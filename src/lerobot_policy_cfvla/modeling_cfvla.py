@@ -106,9 +106,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.__dict__["_dataset_stats"] = dataset_stats  # compared with a distillation teacher's
         self.__dict__["_untrained_adoption"] = None  # "<method> checkpoint <path>" until the first update()
         self.__dict__["_untrained_changes"] = None  # (path, {field: (saved, now)}) until the first update()
-        self.__dict__["_loaded_from"] = (
-            None  # the checkpoint this policy was loaded from, until training starts
-        )
+        self.__dict__["_loaded_from"] = None  # the checkpoint loaded, until training starts
 
     # --- Training progress ------------------------------------------------------------------------
     @property
@@ -143,9 +141,8 @@ class CFVLAPolicy(PreTrainedPolicy):
             self.__dict__["_warned_schedule"] = True
             run, phase1 = lerobot_train_run(), self.config.phase1_steps
             cf_schedule = self.config.method == "cf" and self.config.force_phase is None
-            if (
-                run is not None and cf_schedule and run["steps"] <= phase1
-            ):  # --steps: the step the run ends at
+            ends_in_phase1 = run is not None and run["steps"] <= phase1  # --steps: the step the run ends at
+            if cf_schedule and ends_in_phase1:
                 logger.warning(
                     f"CF-VLA: this run ends at step {run['steps']}, within CF's Phase I warm-up "
                     f"(phase1_steps={phase1}), so it never trains Phase II and yields the 'w/o Phase II' model. "
