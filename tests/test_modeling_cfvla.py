@@ -152,7 +152,7 @@ def test_loading_refuses_missing_or_mismatched_weights(make_policy, tmp_path):
 
 @pytest.mark.parametrize(
     "override",
-    ["--fine_time=0.3", "--coarse_input=zeros", "--phase1_steps=0", "--force_phase=1", "--recipe=release"],
+    ["--fine_time=0.3", "--coarse_input=zeros", "--phase1_steps=0", "--force_phase=1"],
 )
 def test_a_checkpoint_loaded_with_changed_training_settings_refuses_to_sample_until_trained(
     make_policy, tmp_path, override
@@ -169,6 +169,18 @@ def test_a_checkpoint_loaded_with_changed_training_settings_refuses_to_sample_un
         loaded.predict_action_chunk(batch)
     loaded.update()  # fine-tuning with the new value is allowed: after an optimizer step it samples
     assert loaded.predict_action_chunk(batch).shape == (2, CHUNK, 2)
+
+
+def test_a_recipe_change_at_load_is_refused_with_the_fields_to_set(make_policy, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, _, _ = make_policy()
+    policy.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--recipe=release"])
+    with pytest.raises(
+        ValueError, match=r"recipe='release' \(saved: 'paper'\).*--policy.coarse_inference=mean"
+    ):
+        CFVLAPolicy.from_pretrained(tmp_path, config=config)
 
 
 def test_inference_settings_may_change_at_load(make_policy, tmp_path):
@@ -417,6 +429,8 @@ def test_checkpoints_load_onto_this_processs_gpu_not_gpu_zero(monkeypatch):
         (["/venv/bin/lerobot-train", "--policy.path=ckpt", "--steps=50"], 0),  # fine-tuning: a new run
         (["/venv/bin/lerobot-train", "--config_path=ckpt/train_config.json", "--resume=true"], 3),
         (["python", "my_own_loop.py"], 3),  # the Python API keeps the saved counter
+        (["lerobot-train", "--config_path=@resumed"], 3),  # a train_config.json saying resume: true
+        (["lerobot-train", "--config_path=@resumed", "--resume=false"], 0),  # the command line wins
     ],
 )
 def test_fine_tuning_restarts_the_step_counter_and_resuming_keeps_it(
@@ -430,7 +444,9 @@ def test_fine_tuning_restarts_the_step_counter_and_resuming_keeps_it(
     policy.save_pretrained(tmp_path)
     loaded = CFVLAPolicy.from_pretrained(tmp_path)
     assert loaded.trained_steps == 3
-    monkeypatch.setattr(sys, "argv", argv)
+    resumed = tmp_path / "train_config.json"
+    resumed.write_text('{"resume": true, "steps": 10}')
+    monkeypatch.setattr(sys, "argv", [a.replace("@resumed", str(resumed)) for a in argv])
     loaded.train()
     assert loaded.trained_steps == steps_after
     loaded.train()  # only the first switch to training settles it
@@ -455,8 +471,12 @@ def test_a_run_that_ends_in_phase_one_is_warned_about_and_the_saved_config_names
     policy.update()
     policy.save_pretrained(tmp_path / "phase1")
     assert json.loads((tmp_path / "phase1" / "config.json").read_text())["trained_phase"] == 1
-    for _ in range(5):
+    for _ in range(4):  # exactly phase1_steps steps: every one of them in Phase I
         policy.update()
+    assert policy.trained_steps == 5 and policy.trained_phase == 1
+    policy.save_pretrained(tmp_path / "boundary")
+    assert json.loads((tmp_path / "boundary" / "config.json").read_text())["trained_phase"] == 1
+    policy.update()
     policy.save_pretrained(tmp_path / "phase2")
     assert json.loads((tmp_path / "phase2" / "config.json").read_text())["trained_phase"] == 2
     caplog.clear()
@@ -467,13 +487,39 @@ def test_a_run_that_ends_in_phase_one_is_warned_about_and_the_saved_config_names
     assert "Phase I" not in caplog.text
 
 
-def test_an_override_of_a_setting_the_saved_processors_hold_is_refused_not_ignored(make_policy, tmp_path):
+def test_an_override_of_a_setting_the_saved_processors_hold_is_refused_not_ignored(
+    make_policy, tmp_path, monkeypatch
+):
+    import sys
+
     from lerobot.configs.policies import PreTrainedConfig
 
     policy, _, _ = make_policy()
     policy.save_pretrained(tmp_path)
     assert CFVLAPolicy.from_pretrained(tmp_path, config=PreTrainedConfig.from_pretrained(tmp_path))
-    for override in ("--task_when_missing=Push the block", '--normalization_mapping={"ACTION": "MIN_MAX"}'):
+    mapping = '--normalization_mapping={"ACTION": "MIN_MAX"}'
+    for override in ("--task_when_missing=Push the block", mapping):
         config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=[override])
         with pytest.raises(ValueError, match=r"saved processors.*policy_preprocessor\.json"):
             CFVLAPolicy.from_pretrained(tmp_path, config=config)
+    # lerobot-train applies normalization_mapping to reloaded processors (their norm_map): allowed there
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", f"--policy.path={tmp_path}"])
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=[mapping])
+    assert (
+        CFVLAPolicy.from_pretrained(tmp_path, config=config).config.normalization_mapping["ACTION"].value
+        == "MIN_MAX"
+    )
+
+
+def test_a_checkpoint_of_exactly_phase1_steps_samples_as_the_phase_one_model_it_is(make_policy):
+    policy, pre, _ = make_policy(phase1_steps=2)
+    for _ in range(2):
+        policy.update()
+    policy.eval()
+    batch = pre(raw_batch(2, with_actions=False))
+    noise = torch.randn(2, CHUNK, 2)
+    expert = policy.model.backbone.expert(policy.model.backbone.encode(batch))
+    as_phase1 = policy.method.sample(expert, noise, 1)
+    assert not torch.allclose(as_phase1, policy.method.sample(expert, noise, 2))
+    torch.testing.assert_close(policy.predict_action_chunk(batch, noise=noise), as_phase1)
+    assert policy.trained_phase == 1 and policy.phase == 2  # trained in Phase I; the next step would be Phase II

@@ -42,7 +42,7 @@ def test_pi05_defaults_to_pi05_quantile_normalisation_and_an_explicit_mapping_wi
     assert pi05.normalization_mapping == {
         "VISUAL": NormalizationMode.IDENTITY,
         "STATE": NormalizationMode.QUANTILES,
-        "ENV": NormalizationMode.QUANTILES,
+        "ENV": NormalizationMode.IDENTITY,
         "ACTION": NormalizationMode.QUANTILES,
     }
     assert pi05_sizes(pi05) == FULL_SIZES  # the defaults are pi0.5's sizes

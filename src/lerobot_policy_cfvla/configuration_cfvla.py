@@ -5,17 +5,20 @@ Time convention (shared with pi0 / pi0.5): ``x_t = t * noise + (1 - t) * action`
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
-from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from .methods import METHODS as METHOD_REGISTRY
 from .methods import CFSettings, FlowSettings, MIPSettings, ShortcutSettings
 from .methods.shortcut import SHORTCUT_TARGETS
+
+logger = logging.getLogger(__name__)
 
 METHODS = tuple(METHOD_REGISTRY)
 # The method defaults are written once, in each method's settings dataclass; the config fields take them.
@@ -75,7 +78,7 @@ def _default_normalization() -> DefaultNormalization:
 PI05_NORMALIZATION = {
     "VISUAL": NormalizationMode.IDENTITY,
     "STATE": NormalizationMode.QUANTILES,
-    "ENV": NormalizationMode.QUANTILES,
+    "ENV": NormalizationMode.IDENTITY,  # pi0.5 does not read observation.environment_state
     "ACTION": NormalizationMode.QUANTILES,
 }
 
@@ -441,6 +444,11 @@ class CFVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"backbone=pi05 needs '{OBS_STATE}': pi0.5 writes the discretised state into the prompt. "
                 f"Got inputs {list(self.input_features)}."
+            )
+        if OBS_ENV_STATE in self.input_features:
+            logger.warning(
+                f"backbone=pi05 does not read '{OBS_ENV_STATE}' (pi0.5 sees the cameras, the state and the task); "
+                "it is ignored. backbone=lite reads it."
             )
         real = [key for key in self.image_features if EMPTY_CAMERA_TAG not in key]
         if not real:

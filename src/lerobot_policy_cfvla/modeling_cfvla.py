@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
 from collections import deque
 from contextlib import contextmanager
 from contextvars import ContextVar
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -53,22 +55,33 @@ def lerobot_train_run(argv: list[str] | None = None) -> dict[str, Any] | None:
     argv = sys.argv if argv is None else argv
     if not argv or "lerobot_train" not in argv[0].replace("-", "_"):
         return None
-    steps = parse_arg("steps", argv[1:])
-    resume = (parse_arg("resume", argv[1:]) or "false").lower() in ("true", "1", "yes")
+    saved: dict[
+        str, Any
+    ] = {}  # --config_path=<train_config.json>: its values, unless the command line overrides
+    config_path = parse_arg("config_path", argv[1:])
+    if config_path and Path(config_path).is_file():
+        try:
+            saved = json.loads(Path(config_path).read_text())
+        except (OSError, json.JSONDecodeError):
+            saved = {}
+    steps = parse_arg("steps", argv[1:]) or saved.get("steps")
+    resume = parse_arg("resume", argv[1:]) or saved.get("resume") or False
+    resume = resume if isinstance(resume, bool) else str(resume).lower() in ("true", "1", "yes")
     return {"steps": int(steps) if steps else TrainPipelineConfig.steps, "resume": resume}
 
 
 def load_device(map_location: str | None) -> str:
-    """Where checkpoint tensors are read to: this process's own GPU for a bare ``cuda``, never GPU 0 for all.
+    """Where checkpoint tensors are read to: this rank's own GPU for a bare ``cuda`` (LeRobot's resolution).
 
-    Under ``accelerate launch`` every rank loads with ``device=cuda``; accelerate has set each rank's current
-    CUDA device, so ``cuda`` resolves to ``cuda:<that index>``. ``mps`` and unset read to the CPU first.
+    safetensors maps ``cuda`` to GPU 0; under ``accelerate launch`` every rank would load onto it, so ``cuda``
+    becomes ``cuda:<current device>`` (``lerobot.utils.device_utils.resolve_safetensors_device``). ``mps`` and
+    unset read to the CPU first.
     """
+    from lerobot.utils.device_utils import resolve_safetensors_device
+
     if map_location in (None, "mps"):
         return "cpu"
-    if str(map_location) == "cuda" and torch.cuda.is_available():
-        return f"cuda:{torch.cuda.current_device()}"
-    return str(map_location)
+    return resolve_safetensors_device(map_location)
 
 
 class CFVLAModel(nn.Module):
@@ -115,6 +128,12 @@ class CFVLAPolicy(PreTrainedPolicy):
         return int(self.model.trained_steps.item())
 
     @property
+    def trained_phase(self) -> int | None:
+        """CF's phase of the last optimizer step taken (what the weights were trained in); None before any step."""
+        phase = getattr(self.method, "phase", None)
+        return None if phase is None or not self.trained_steps else phase(self.trained_steps - 1)
+
+    @property
     def phase(self) -> int | None:
         """CF's phase at the current step (1 warm-up, 2 joint; ``force_phase`` overrides); None for other methods."""
         phase = getattr(self.method, "phase", None)
@@ -152,9 +171,11 @@ class CFVLAPolicy(PreTrainedPolicy):
 
     def _save_pretrained(self, save_directory: Any, state_dict: Any = None) -> None:
         """Save as LeRobot does, with the phase reached written into the config (``trained_phase``) and the log."""
-        self.config.trained_phase = self.phase
-        if self.phase is not None:
-            logger.info(f"CF-VLA: saving a checkpoint at step {self.trained_steps}, CF phase {self.phase}.")
+        self.config.trained_phase = self.trained_phase
+        if self.trained_phase is not None:
+            logger.info(
+                f"CF-VLA: saving a checkpoint at step {self.trained_steps}, trained in CF phase {self.trained_phase}."
+            )
         super()._save_pretrained(save_directory, state_dict=state_dict)
 
     def update(self) -> None:
@@ -204,8 +225,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         terms = [name for name, value in logs.items() if not math.isfinite(value)]
         weights = [name for name, p in self.named_parameters() if not torch.isfinite(p).all()]
         raise FloatingPointError(
-            f"CF-VLA training step {self.trained_steps}: the loss is NaN or inf (stopped before it reaches the "
-            f"weights or a checkpoint). Loss terms not finite: {terms or 'none logged'}; batch entries with NaN/inf: "
+            f"CF-VLA step {self.trained_steps}: the loss is NaN or inf (stopped before this step's update and "
+            f"checkpoint). Loss terms not finite: {terms or 'none logged'}; batch entries with NaN/inf: "
             f"{inputs or 'none'}; parameters with NaN/inf: {weights[:5] or 'none'}. Clean the dataset entries "
             "named, or lower --policy.optimizer_lr if the parameters diverged."
         )
@@ -261,7 +282,8 @@ class CFVLAPolicy(PreTrainedPolicy):
             shape = (batch_size, self.config.chunk_size, dim)
             noise = torch.randn(shape, device=self.model.trained_steps.device, dtype=torch.float32)
         noise = F.pad(noise, (0, dim - noise.shape[-1]))
-        chunk = self.method.sample(self.model.backbone.expert(context), noise, self.trained_steps)
+        # sampled as trained: with the phase of the last step taken (a run of exactly phase1_steps is Phase I)
+        chunk = self.method.sample(self.model.backbone.expert(context), noise, max(self.trained_steps - 1, 0))
         return chunk[..., : self.action_dim]
 
     @torch.no_grad()
@@ -292,7 +314,8 @@ class CFVLAPolicy(PreTrainedPolicy):
             if policy.model.backbone.spec_parameters():
                 policy.__dict__["_untrained_adoption"] = f"pi0.5 checkpoint {pretrained_name_or_path}"
             return policy.eval()
-        saved = checkpoint_config(pretrained_name_or_path) if config is not None else None
+        revision = kwargs.get("revision")
+        saved = checkpoint_config(pretrained_name_or_path, revision) if config is not None else None
         if saved is not None and saved.get("type") not in (None, cls.name):
             raise ValueError(
                 f"{pretrained_name_or_path} is a checkpoint of LeRobot policy type {saved.get('type')!r}, not a "
@@ -301,7 +324,9 @@ class CFVLAPolicy(PreTrainedPolicy):
             )
         if saved is not None:
             check_structure(saved, config, str(pretrained_name_or_path))
-            check_processor_settings(saved, config, str(pretrained_name_or_path))
+            check_processor_settings(
+                saved, config, str(pretrained_name_or_path), lerobot_train_run() is not None
+            )
         saved_method = (saved or {}).get("method")
         if saved and saved_method and saved_method != config.method:
             return cls._adopt(pretrained_name_or_path, saved_method, **kwargs)

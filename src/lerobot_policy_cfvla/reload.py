@@ -41,7 +41,6 @@ STRUCTURAL_FIELDS = (
 )
 
 TRAINED_FOR_FIELDS = (
-    "recipe",
     "coarse_input",
     "noise_variance",
     "log_var_min",
@@ -89,19 +88,33 @@ def describe(changes: dict[str, tuple[Any, Any]]) -> str:
 
 
 def check_structure(saved: dict[str, Any], config: Any, path: str) -> None:
-    """Refuse a change of a field that shapes the network (the saved weights could not load)."""
+    """Refuse a change of a field that shapes the network (the saved weights could not load), or of ``recipe``."""
     changes = changed_fields(saved, config, STRUCTURAL_FIELDS)
     if changes:
         raise ValueError(
             f"The checkpoint {path} was saved with other network sizes than this config asks for: "
-            f"{describe(changes)}. Its weights fit only the saved values: drop these --policy.<field> overrides "
-            "(--policy.path reuses the sizes saved in its config.json)."
+            f"{describe(changes)}. Its weights fit only the saved values: drop these overrides "
+            "(--policy.path reuses the sizes saved in its config.json; from Python, load without a config)."
+        )
+    recipe = changed_fields(saved, config, ("recipe",))
+    if recipe:
+        raise ValueError(
+            f"{describe(recipe)}: a recipe only fills the fields left unset when a config is created, and the "
+            f"checkpoint's config.json already holds them (coarse_input={saved.get('coarse_input')!r}, "
+            f"coarse_inference={saved.get('coarse_inference')!r}, fine_step_size={saved.get('fine_step_size')!r}), "
+            "so it would change nothing. Set the fields instead: the release's inference is "
+            f"--policy.coarse_inference=mean --policy.fine_step_size={saved.get('fine_time')}."
         )
 
 
-def check_processor_settings(saved: dict[str, Any], config: Any, path: str) -> None:
-    """Refuse an override of a setting the saved processors hold (it would be silently ignored)."""
-    changes = changed_fields(saved, config, PROCESSOR_FIELDS)
+def check_processor_settings(saved: dict[str, Any], config: Any, path: str, training: bool = False) -> None:
+    """Refuse an override of a setting the saved processors hold (it would be silently ignored).
+
+    ``lerobot-train`` does apply ``normalization_mapping`` to reloaded processors (it overrides their ``norm_map``),
+    so it may change there; ``lerobot-eval`` and the Python API reload the saved processors as they are.
+    """
+    fields = tuple(f for f in PROCESSOR_FIELDS if not (training and f == "normalization_mapping"))
+    changes = changed_fields(saved, config, fields)
     if changes:
         raise ValueError(
             f"{describe(changes)}: these settings live in the checkpoint's saved processors, which LeRobot "

@@ -103,4 +103,6 @@ def test_the_flow_to_shortcut_fine_tuning_rows_start_from_the_flow_checkpoint(tm
     assert "--policy.method=shortcut" in command and f"--steps={FINETUNE_STEPS}" in command
     assert not any(a.startswith("--policy.type") or a.startswith("--policy.lite_dim") for a in command)
     quick = finetune_command(ft, profile.sim_profile(), tmp_path, tmp_path / "o", 0, "/ck")
-    assert f"--steps={profile.steps}" in quick  # a smoke profile shorter than the fine-tuning runs its own steps
+    assert (
+        f"--steps={profile.steps}" in quick
+    )  # a smoke profile shorter than the fine-tuning runs its own steps

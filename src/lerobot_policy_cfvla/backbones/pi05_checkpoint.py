@@ -23,7 +23,7 @@ WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 
 
-def _fetch(source: str | os.PathLike, filename: str) -> Path:
+def _fetch(source: str | os.PathLike, filename: str, revision: str | None = None) -> Path:
     """``filename`` from a local checkpoint directory or a hub repo id (downloaded through the hub cache)."""
     path = Path(source)
     if path.is_dir():
@@ -38,7 +38,7 @@ def _fetch(source: str | os.PathLike, filename: str) -> Path:
     from huggingface_hub import hf_hub_download
 
     try:
-        return Path(hf_hub_download(repo_id=str(source), filename=filename))
+        return Path(hf_hub_download(repo_id=str(source), filename=filename, revision=revision))
     except Exception as e:  # offline, unknown repo, gated repo, invalid id: all end the same way
         raise FileNotFoundError(
             f"Could not get {filename} of the pi0.5 checkpoint {str(source)!r}: it is not a local directory and "
@@ -46,10 +46,10 @@ def _fetch(source: str | os.PathLike, filename: str) -> Path:
         ) from e
 
 
-def checkpoint_config(source: str | os.PathLike) -> dict | None:
-    """Read a checkpoint's config.json (a directory or hub repo); None when it has no readable config."""
+def checkpoint_config(source: str | os.PathLike, revision: str | None = None) -> dict | None:
+    """Read a checkpoint's config.json (a directory, or a hub repo at ``revision``); None when it has none."""
     try:
-        config = json.loads(_fetch(source, CONFIG_FILE).read_text())
+        config = json.loads(_fetch(source, CONFIG_FILE, revision).read_text())
     except (FileNotFoundError, OSError, json.JSONDecodeError):
         return None
     return config if isinstance(config, dict) else None
