@@ -519,7 +519,16 @@ def test_a_checkpoint_of_exactly_phase1_steps_samples_as_the_phase_one_model_it_
     batch = pre(raw_batch(2, with_actions=False))
     noise = torch.randn(2, CHUNK, 2)
     expert = policy.model.backbone.expert(policy.model.backbone.encode(batch))
-    as_phase1 = policy.method.sample(expert, noise, 1)
-    assert not torch.allclose(as_phase1, policy.method.sample(expert, noise, 2))
-    torch.testing.assert_close(policy.predict_action_chunk(batch, noise=noise), as_phase1)
-    assert policy.trained_phase == 1 and policy.phase == 2  # trained in Phase I; the next step would be Phase II
+
+    def seeded(sample, *args):
+        torch.manual_seed(3)  # the coarse posterior sample draws its own noise
+        return sample(*args)
+
+    as_phase1 = seeded(policy.method.sample, expert, noise, 1)
+    assert not torch.allclose(as_phase1, seeded(policy.method.sample, expert, noise, 2))
+    torch.testing.assert_close(
+        seeded(lambda b: policy.predict_action_chunk(b, noise=noise), batch), as_phase1
+    )
+    assert (
+        policy.trained_phase == 1 and policy.phase == 2
+    )  # trained in Phase I; the next step would be Phase II
