@@ -85,7 +85,9 @@ def training_summary(row, sim) -> str:
                 {k: f"<{row.init_from} checkpoint>" if v == FLOW_TEACHER else v for k, v in row.train.items()}
             )
         )
-        return f"`--policy.path=<{row.init_from} checkpoint> {fields}`, {min(row.init_steps, sim.steps)} more steps"
+        return (
+            f"`--policy.path=<{row.init_from} checkpoint> {fields}`, {row.train_steps(sim.steps)} more steps"
+        )
     return f"`--policy.type={row.policy_type} {' '.join(cli_fields(policy_fields(row, sim)))}`"
 
 

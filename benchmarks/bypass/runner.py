@@ -236,7 +236,7 @@ def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
     if row.init_from:  # a fine-tuning: the row's own fields on top of the base row's checkpoint
         base = train_spec(tier_row(row.init_from), seed, profile)
         config["fields"] = dict(row.train)
-        config["init_from"], config["init_steps"] = base.key, min(row.init_steps, profile.steps)
+        config["init_from"], config["init_steps"] = base.key, row.train_steps(profile.steps)
     return RunSpec(group="train", row=row.train_id, seed=seed, config=config)
 
 
@@ -297,8 +297,7 @@ def run_bypass_benchmark(
                         seed,
                         base["result"]["checkpoint"],
                     )
-                steps = min(group[0].init_steps or profile.steps, profile.steps)
-                log(f"training {group[0].train_id} seed {seed} ({steps} steps)")
+                log(f"training {group[0].train_id} seed {seed} ({group[0].train_steps(profile.steps)} steps)")
                 result = train_fn(group[0], profile.sim_profile(), dataset_root, out_dir, seed, **extra)
                 trained = cache.put(tspec, result, **provenance)
             if trained is not None:

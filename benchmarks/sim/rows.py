@@ -19,6 +19,10 @@ class SimRow(Row):
     init_from: str | None = None
     init_steps: int | None = None
 
+    def train_steps(self, profile_steps: int) -> int:
+        """Steps this row trains: the profile's, or ``init_steps`` of a fine-tuning when fewer (smoke profiles)."""
+        return min(self.init_steps or profile_steps, profile_steps)
+
     @property
     def train_id(self) -> str:
         """Rows with the same policy type and training fields share one trained checkpoint."""

@@ -54,7 +54,7 @@ def finetune_command(
     """
     from ..common.rows import FLOW_TEACHER
 
-    profile = replace(profile, steps=min(row.init_steps or profile.steps, profile.steps))
+    profile = replace(profile, steps=row.train_steps(profile.steps))
     run_args = [
         a
         for a in train_command(row, profile, dataset_root, out_dir, seed)[1:]

@@ -117,9 +117,10 @@ class CFVLAPolicy(PreTrainedPolicy):
         # Not submodules: the teacher is never saved with the policy, and is read only when training starts.
         self.__dict__["_teacher"] = None
         self.__dict__["_dataset_stats"] = dataset_stats  # compared with a distillation teacher's
-        self.__dict__["_untrained_adoption"] = None  # "<method> checkpoint <path>" until the first update()
-        self.__dict__["_untrained_changes"] = None  # (path, {field: (saved, now)}) until the first update()
-        self.__dict__["_loaded_from"] = None  # the checkpoint loaded, until training starts
+        # Why sampling is refused until the first update() (an untrained adoption, changed settings), or None.
+        self.__dict__["_untrained_refusal"] = None
+        self.__dict__["_loaded_from"] = None  # the checkpoint this policy was loaded from, if any
+        self.__dict__["_run_settled"] = False  # the first switch to training mode has read the run
 
     # --- Training progress ------------------------------------------------------------------------
     @property
@@ -147,27 +148,37 @@ class CFVLAPolicy(PreTrainedPolicy):
         (``--resume=true``) keeps it. A run too short to reach CF's Phase II is warned about here.
         """
         super().train(mode)
-        if mode and self.__dict__.get("_loaded_from") is not None:
-            run = lerobot_train_run()
-            if run is not None and not run["resume"] and self.trained_steps:
-                logger.info(
-                    f"CF-VLA: fine-tuning {self._loaded_from} (trained {self.trained_steps} steps); this run's "
-                    "step counter starts at 0 (--resume=true continues a run instead)."
-                )
-                self.model.trained_steps.zero_()
-            self.__dict__["_loaded_from"] = None
-        if mode and not self.__dict__.get("_warned_schedule"):
-            self.__dict__["_warned_schedule"] = True
-            run, phase1 = lerobot_train_run(), self.config.phase1_steps
-            cf_schedule = self.config.method == "cf" and self.config.force_phase is None
-            ends_in_phase1 = run is not None and run["steps"] <= phase1  # --steps: the step the run ends at
-            if cf_schedule and ends_in_phase1:
-                logger.warning(
-                    f"CF-VLA: this run ends at step {run['steps']}, within CF's Phase I warm-up "
-                    f"(phase1_steps={phase1}), so it never trains Phase II and yields the 'w/o Phase II' model. "
-                    "Raise --steps or lower --policy.phase1_steps (0 skips the warm-up)."
-                )
+        if not mode or self.__dict__.get("_run_settled", True):
+            return self
+        self.__dict__["_run_settled"] = True
+        run = lerobot_train_run()
+        if run is None:
+            return self
+        if self._loaded_from is not None and not run["resume"] and self.trained_steps:
+            logger.info(
+                f"CF-VLA: fine-tuning {self._loaded_from} (trained {self.trained_steps} steps); this run's "
+                "step counter starts at 0 (--resume=true continues a run instead)."
+            )
+            self.model.trained_steps.zero_()
+        phase1 = self.config.phase1_steps
+        cf_schedule = self.config.method == "cf" and self.config.force_phase is None
+        if cf_schedule and run["steps"] <= phase1:  # --steps: the step the run ends at
+            logger.warning(
+                f"CF-VLA: this run ends at step {run['steps']}, within CF's Phase I warm-up "
+                f"(phase1_steps={phase1}), so it never trains Phase II and yields the 'w/o Phase II' model. "
+                "Raise --steps or lower --policy.phase1_steps (0 skips the warm-up)."
+            )
         return self
+
+    def _refuse_sampling_untrained_adoption(self, source: str) -> None:
+        """Refuse sampling until trained: the weights come from ``source``, with fresh method parameters."""
+        method = self.config.method
+        self.__dict__["_untrained_refusal"] = (
+            f"This method={method} policy was initialised from the {source} and has not been trained yet, so it "
+            f"would sample with the other method's weights and freshly initialised {method} parameters. Train "
+            f"it first (lerobot-train --policy.path=... --policy.method={method}), or evaluate the checkpoint "
+            "with the method it was trained with (leave --policy.method unset)."
+        )
 
     def _save_pretrained(self, save_directory: Any, state_dict: Any = None) -> None:
         """Save as LeRobot does, with the phase reached written into the config (``trained_phase``) and the log."""
@@ -182,8 +193,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         """Advance the step counter (lerobot-train calls this after every optimizer step)."""
         before = self.method.stage(self.trained_steps)
         self.model.trained_steps += 1
-        self.__dict__["_untrained_adoption"] = None
-        self.__dict__["_untrained_changes"] = None
+        self.__dict__["_untrained_refusal"] = None
         after = self.method.stage(self.trained_steps)
         if after != before:
             logger.info(f"CF-VLA: {before} done after {self.trained_steps} steps; {after} starts.")
@@ -257,23 +267,8 @@ class CFVLAPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Encode the observation once, then run the method's sampler: (B, chunk_size, action_dim)."""
-        if self._untrained_adoption is not None:
-            raise RuntimeError(
-                f"This method={self.config.method} policy was initialised from the {self._untrained_adoption} "
-                "and has not been trained yet, so it would sample with the other method's weights and freshly "
-                f"initialised {self.config.method} parameters. Train it first (lerobot-train --policy.path=... "
-                f"--policy.method={self.config.method}), or evaluate the checkpoint with the method it was "
-                "trained with (leave --policy.method unset)."
-            )
-        if self._untrained_changes is not None:
-            path, changes = self._untrained_changes
-            raise RuntimeError(
-                f"The checkpoint {path} was trained with other values of settings its network's outputs depend "
-                f"on: {describe(changes)}. Sampling it with the new values would give wrong actions. Drop these "
-                "--policy.<field> overrides to evaluate it (inference settings such as num_inference_steps, "
-                "coarse_inference, fine_step_size and refinement may change), or train it with the new values "
-                "first (lerobot-train --policy.path=...)."
-            )
+        if self._untrained_refusal is not None:
+            raise RuntimeError(self._untrained_refusal)
         context = self.model.backbone.encode(batch)
         noise = kwargs.get("noise")  # (B, H, A) or (B, H, chunk_dim); missing dims are zero
         dim = self.model.backbone.chunk_dim
@@ -312,7 +307,7 @@ class CFVLAPolicy(PreTrainedPolicy):
             policy = cls(**kwargs)
             policy.to(config.device)
             if policy.model.backbone.spec_parameters():
-                policy.__dict__["_untrained_adoption"] = f"pi0.5 checkpoint {pretrained_name_or_path}"
+                policy._refuse_sampling_untrained_adoption(f"pi0.5 checkpoint {pretrained_name_or_path}")
             return policy.eval()
         revision = kwargs.get("revision")
         saved = checkpoint_config(pretrained_name_or_path, revision) if config is not None else None
@@ -338,7 +333,13 @@ class CFVLAPolicy(PreTrainedPolicy):
             logger.warning(
                 f"{pretrained_name_or_path}: loaded with changed training settings {describe(changes)}."
             )
-            policy.__dict__["_untrained_changes"] = (str(pretrained_name_or_path), changes)
+            policy.__dict__["_untrained_refusal"] = (
+                f"The checkpoint {pretrained_name_or_path} was trained with other values of settings its "
+                f"network's outputs depend on: {describe(changes)}. Sampling it with the new values would give "
+                "wrong actions. Drop these --policy.<field> overrides to evaluate it (inference settings such as "
+                "num_inference_steps, coarse_inference, fine_step_size and refinement may change), or train it "
+                "with the new values first (lerobot-train --policy.path=...)."
+            )
         return policy
 
     @classmethod
@@ -353,7 +354,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         with loading_checkpoint(), _adopting(saved_method):
             policy = super().from_pretrained(path, **kwargs)
         policy.model.trained_steps.zero_()
-        policy.__dict__["_untrained_adoption"] = f"method={saved_method} checkpoint {path}"
+        policy._refuse_sampling_untrained_adoption(f"method={saved_method} checkpoint {path}")
         return policy
 
     @classmethod
