@@ -1,6 +1,11 @@
 #!/usr/bin/env bash
 # One command, fresh machine: set up the venv, record MetaWorld scripted-expert demos as a LeRobotDataset,
 # train CF-VLA (lite backbone) with lerobot-train, evaluate it with lerobot-eval, print the success rate.
+# Demos and evaluation render with metaworld_fast (96x96, no shadows: ~10x cheaper on a CPU, identical frames
+# for both); demos are stored as videos (LeRobot's default), because LeRobot 0.6.1 decodes every image column
+# of the 20 action rows it reads per sample when frames are stored as PNG (2x the data-loading time here);
+# --num_workers=0 because on 2 cores loader workers compete with the training step (measured: 0.39 s/step
+# with 0 workers, 0.42 with 1, 0.8 with 2).
 # Knobs (environment variables): QUICKSTART_TASK, QUICKSTART_EPISODES, QUICKSTART_STEPS, QUICKSTART_EVAL_EPISODES,
 # QUICKSTART_OUT (output folder; a finished stage is skipped when its output exists), CFVLA_VENV.
 set -euo pipefail
@@ -8,7 +13,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${CFVLA_VENV:-$ROOT/.venv}"
 TASK="${QUICKSTART_TASK:-button-press-topdown-v3}"
 EPISODES="${QUICKSTART_EPISODES:-20}"
-STEPS="${QUICKSTART_STEPS:-1500}"
+STEPS="${QUICKSTART_STEPS:-1000}"
 EVAL_EPISODES="${QUICKSTART_EVAL_EPISODES:-10}"
 OUT="${QUICKSTART_OUT:-$ROOT/outputs/quickstart}"
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled MUJOCO_GL="${MUJOCO_GL:-egl}"
@@ -21,7 +26,8 @@ if [ ! -f "$OUT/dataset/meta/info.json" ]; then
     rm -rf "$OUT/dataset"
     echo "[quickstart] 1/3 recording $EPISODES scripted-expert episodes of $TASK"
     "$BIN/python" -m lerobot_policy_cfvla.data.metaworld_demos --tasks "$TASK" \
-        --episodes-per-task "$EPISODES" --root "$OUT/dataset" --repo-id local/cfvla_quickstart --image-size 96
+        --episodes-per-task "$EPISODES" --root "$OUT/dataset" --repo-id local/cfvla_quickstart --image-size 96 \
+        --fast-render --use-videos
 fi
 
 CKPT="$OUT/train/checkpoints/last/pretrained_model"
@@ -33,12 +39,12 @@ if [ ! -f "$CKPT/model.safetensors" ]; then
         --policy.phase1_steps=$((STEPS / 3)) \
         --dataset.repo_id=local/cfvla_quickstart --dataset.root="$OUT/dataset" \
         --output_dir="$OUT/train" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
-        --batch_size=32 --num_workers=2 --seed=0
+        --batch_size=32 --num_workers=0 --seed=0
 fi
 
 echo "[quickstart] 3/3 evaluating on $EVAL_EPISODES MetaWorld episodes"
 rm -rf "$OUT/eval"
-"$BIN/lerobot-eval" --policy.path="$CKPT" --policy.device=cpu --env.type=metaworld --env.task="$TASK" \
+"$BIN/lerobot-eval" --policy.path="$CKPT" --policy.device=cpu --env.type=metaworld_fast --env.task="$TASK" \
     --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size=1 --eval.use_async_envs=false \
     --output_dir="$OUT/eval" --seed=1000
 

@@ -52,6 +52,29 @@ def test_task_padding_does_not_leak_into_context():
     )
 
 
+def test_padding_past_the_longest_task_is_dropped_and_changes_no_prediction(monkeypatch):
+    """The tokenizer pads to lite_max_task_tokens; the encoder runs only up to the batch's longest task."""
+    from lerobot_policy_cfvla.backbones import lite
+
+    config = tiny_config(lite_max_task_tokens=128)
+    backbone = make_backbone(config, action_dim=2, spec=config.expert_spec).eval()
+    pre, _ = make_cfvla_pre_post_processors(config, tiny_stats())
+    raw = raw_batch(2, with_actions=False)
+    raw["task"] = ["press", "open the top drawer"]  # 5 and 19 bytes
+    batch = pre(raw)
+    assert batch["observation.language.tokens"].shape[1] == 128
+    trimmed = backbone.encode(batch)
+    assert trimmed.tokens.shape[1] == 4 + 1 + 19
+    monkeypatch.setattr(lite, "trim_trailing_padding", lambda ids, mask: (ids, mask))
+    full = backbone.encode(batch)
+    assert full.tokens.shape[1] == 4 + 1 + 128
+    x = torch.randn(2, CHUNK, 2)
+    t = torch.full((2,), 0.4)
+    torch.testing.assert_close(
+        backbone.predict(trimmed, x, t).velocity, backbone.predict(full, x, t).velocity, atol=1e-5, rtol=1e-5
+    )
+
+
 def test_resnet_encoder_builds_offline_and_resizes_non_square_images():
     inputs = {
         "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 48, 64)),

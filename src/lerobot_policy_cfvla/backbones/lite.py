@@ -87,6 +87,20 @@ class ResNetEncoder(nn.Module):
         return self.proj(self.trunk((images - self.mean) / self.std))
 
 
+def trim_trailing_padding(token_ids: Tensor, token_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Drop the token columns that are padding in every row of the batch, past the last real token.
+
+    The tokenizer pads every task to ``lite_max_task_tokens`` (128) bytes; a 27-byte task would otherwise
+    run the encoder over 101 padded positions. Padded positions are masked as attention keys and never
+    read, so the real tokens' encodings are unchanged (up to float rounding).
+    """
+    used = token_mask.any(dim=0)  # (L,)
+    if bool(used.all()):
+        return token_ids, token_mask
+    length = int(used.nonzero().max()) + 1 if bool(used.any()) else 1
+    return token_ids[:, :length], token_mask[:, :length]
+
+
 def time_embedding(t: Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> Tensor:
     """Sinusoidal embedding of t in [0, 1]: (B,) -> (B, dim), periods spaced geometrically."""
     half = dim // 2
@@ -236,6 +250,7 @@ class LiteBackbone(Backbone):
         """Images + state + task tokens -> (B, N, D) context and its padding mask."""
         token_ids = _require(batch, OBS_LANGUAGE_TOKENS)  # (B, L)
         token_mask = _require(batch, OBS_LANGUAGE_ATTENTION_MASK).bool()  # (B, L)
+        token_ids, token_mask = trim_trailing_padding(token_ids, token_mask)
         parts = self._image_tokens(batch)
         for i, key in enumerate(self.state_keys):
             state = _require(batch, key)  # (B, S)
