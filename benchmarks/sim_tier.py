@@ -37,12 +37,16 @@ from benchmarks.sim.latency import measure_latency  # noqa: E402
 from benchmarks.sim.profile import PROFILES, SimProfile  # noqa: E402
 from benchmarks.sim.report import (  # noqa: E402
     aggregate_sim,
+    curve_table,
+    learning_curves,
     markdown_table,
+    plot_learning_curves,
     plot_success_per_task,
     plot_success_vs_latency,
 )
 from benchmarks.sim.rows import SIM_ROWS, SIM_ROWS_BY_ID, SimRow, cli_fields, policy_fields  # noqa: E402
 from benchmarks.sim.runner import latency_checkpoints, run_sim_benchmark  # noqa: E402
+from lerobot_policy_cfvla.envs import STATE_OBS  # noqa: E402
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -119,6 +123,8 @@ def write_report(
         [e for e in outcome["evaluations"] if e["seed"] in complete] if complete else outcome["evaluations"]
     )
     entries = aggregate_sim(compared, rows, profile.tasks, latency)
+    curve_records = [c for c in outcome.get("curve", []) if not complete or c["seed"] in complete]
+    curves = learning_curves(compared, curve_records, rows, profile.tasks, profile.steps)
     example = outcome["evaluations"][0]["result"]["checkpoint"] if outcome["evaluations"] else "<checkpoint>"
     results = {
         "tier": "metaworld",
@@ -144,10 +150,30 @@ def write_report(
         "aggregate": entries,
         "trainings": outcome["trainings"],
         "evaluations": outcome["evaluations"],
+        "learning_curves": curves,
+        "curve_evaluations": outcome.get("curve", []),
     }
     (out / "sim_results.json").write_text(json.dumps(results, indent=1))
     train_minutes = sum(t["result"]["train_seconds"] for t in outcome["trainings"]) / 60
     eval_minutes = sum(e["result"]["eval_seconds"] for e in outcome["evaluations"]) / 60
+    eval_minutes += sum(c["result"]["eval_seconds"] for c in outcome.get("curve", [])) / 60
+    curve_lines = []
+    if profile.curve_points > 1:
+        curve_lines = [
+            f"Learning curve (success %, all tasks, Wilson 95%; checkpoints every {profile.save_freq} steps of "
+            f"the same runs, {profile.curve_eval_episodes or profile.eval_episodes} episodes per task and seed "
+            f"before the last, {profile.eval_episodes} at the last):",
+            "",
+            curve_table(curves, {r.id: r.label for r in rows}, profile.curve_steps),
+        ]
+    observations = (
+        f"Rendering, identical for demos and evaluation: `--env.type=metaworld_fast` at "
+        f"{profile.image_size}x{profile.image_size}, no shadows, multisampling or reflections."
+        if profile.obs_type != STATE_OBS
+        else "Observations, identical for demos and evaluation: `--env.type=metaworld_fast "
+        f"--env.obs_type={STATE_OBS}` (no image; MetaWorld's 39-dim observation as "
+        "observation.environment_state and the 4-dim observation.state)."
+    )
     every_run_table = []
     if len(compared) < len(outcome["evaluations"]):
         every_run = aggregate_sim(outcome["evaluations"], rows, profile.tasks, latency)
@@ -173,9 +199,7 @@ def write_report(
         f"({profile.demos_per_task} per task, action noise std {profile.demo_noise_std}, "
         f"{outcome['dataset']['frames']} frames); every row trains {profile.steps} steps at batch "
         f"{profile.batch_size} and is evaluated on {profile.eval_episodes} episodes per task and seed (env "
-        f"seeds from {profile.eval_start_seed}, at most {profile.max_episode_steps} steps). Rendering, identical "
-        f"for demos and evaluation: `--env.type=metaworld_fast` at {profile.image_size}x{profile.image_size}, no "
-        "shadows, multisampling or reflections.",
+        f"seeds from {profile.eval_start_seed}, at most {profile.max_episode_steps} steps). {observations}",
         "",
         "Cells: success % over the episodes pooled across seeds, with the Wilson 95% interval; the per-seed "
         "column is the mean of the seeds' overall rates with a t 95% interval (between-seed spread). Latency: "
@@ -185,6 +209,7 @@ def write_report(
         "",
         markdown_table(entries, profile.tasks),
         *every_run_table,
+        *curve_lines,
         "Rows (`--policy.*` at training; evaluation-time overrides):",
         "",
         *[
@@ -201,6 +226,8 @@ def write_report(
     try:
         plot_success_vs_latency(entries, out / "sim_success_vs_latency.png")
         plot_success_per_task(entries, profile.tasks, out / "sim_success_per_task.png")
+        if profile.curve_points > 1:
+            plot_learning_curves(curves, {r.id: r.label for r in rows}, out / "sim_learning_curves.png")
     except ImportError:
         print("matplotlib is not installed: no PNG (pip install matplotlib)")
     return entries

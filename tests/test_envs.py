@@ -74,3 +74,36 @@ def test_stock_settings_leave_the_scene_as_lerobot_renders_it():
         assert env._max_episode_steps == 500
     finally:
         env.close()
+
+
+def test_state_mode_returns_the_full_observation_and_renders_nothing():
+    from lerobot.envs.utils import preprocess_observation
+
+    from lerobot_policy_cfvla.envs import ENV_STATE_DIM, STATE_OBS
+
+    cfg = MetaworldFastEnv(task=TASK, obs_type=STATE_OBS, max_episode_steps=5)
+    assert set(cfg.features) == {"action", "agent_pos", "environment_state"}
+    assert tuple(cfg.features["environment_state"].shape) == (ENV_STATE_DIM,)
+    assert cfg.features_map["environment_state"] == "observation.environment_state"
+    assert cfg.features_map["agent_pos"] == "observation.state"
+    vec = cfg.create_envs(n_envs=2)[TASK][0]
+    try:
+        obs, _ = vec.reset(seed=[1000, 1001])
+        assert set(obs) == {"agent_pos", "environment_state"}
+        state = obs["environment_state"]
+        assert state.shape == (2, ENV_STATE_DIM)
+        np.testing.assert_array_equal(obs["agent_pos"], state[:, :4])
+        assert not np.allclose(state[0, 4:7], state[1, 4:7])  # the seeds place the object differently
+        assert np.abs(state[:, -3:]).sum() > 0  # the goal is observed, not zeroed
+        assert not vec.envs[0]._env.mujoco_renderer._viewers  # no frame was rendered
+        obs, *_ = vec.step(np.zeros((2, 4), dtype=np.float32))
+        policy_obs = preprocess_observation(obs)
+        assert set(policy_obs) == {"observation.state", "observation.environment_state"}
+        assert policy_obs["observation.environment_state"].shape == (2, ENV_STATE_DIM)
+    finally:
+        vec.close()
+
+
+def test_unknown_obs_type_is_rejected_with_the_choices():
+    with pytest.raises(ValueError, match="environment_state_agent_pos"):
+        MetaworldFastEnv(task=TASK, obs_type="state")

@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 from lerobot_policy_cfvla.data.metaworld_demos import record_metaworld_demos
+from lerobot_policy_cfvla.envs import PIXELS_OBS
 
 from ..common.results import config_key
 from .profile import SimProfile
@@ -16,14 +17,14 @@ MARKER = "cfvla_bench_dataset.json"
 
 
 def dataset_settings(profile: SimProfile) -> dict:
-    """The settings a recording depends on (its cache identity)."""
+    """The settings a recording depends on (its cache identity; ``obs_type`` only when not the image)."""
     return {
         "tasks": list(profile.tasks),
         "demos_per_task": profile.demos_per_task,
         "demo_seed": profile.demo_seed,
         "demo_noise_std": profile.demo_noise_std,
         "render": profile.render.as_dict(),
-    }
+    } | ({"obs_type": profile.obs_type} if profile.obs_type != PIXELS_OBS else {})
 
 
 def ensure_dataset(profile: SimProfile, work_dir: Path, progress: bool = True) -> tuple[Path, dict]:
@@ -48,6 +49,7 @@ def ensure_dataset(profile: SimProfile, work_dir: Path, progress: bool = True) -
         action_noise_std=profile.demo_noise_std,
         progress=progress,
         render=profile.render,
+        obs_type=profile.obs_type,
     )
     summary = {
         "episodes": dataset.meta.total_episodes,

@@ -33,7 +33,9 @@ from .rows import cli_fields
 
 def env_config(profile: SimProfile, tasks: tuple[str, ...] | None = None) -> MetaworldFastEnv:
     """The eval env: LeRobot's MetaWorld with the profile's render settings and episode cap."""
-    return MetaworldFastEnv.from_render_settings(",".join(tasks or profile.tasks), profile.render)
+    return MetaworldFastEnv.from_render_settings(
+        ",".join(tasks or profile.tasks), profile.render, profile.obs_type
+    )
 
 
 def load_policy(checkpoint: str | Path, overrides: dict[str, Any], env_cfg: Any) -> tuple[Any, Any, Any]:
@@ -67,6 +69,7 @@ def eval_command(checkpoint: str | Path, overrides: dict[str, Any], profile: Sim
         f"--env.task={env.task}",
         f"--env.image_size={env.image_size}",
         f"--env.max_episode_steps={env.max_episode_steps}",
+        f"--env.obs_type={env.obs_type}",
         f"--eval.n_episodes={profile.eval_episodes}",
         f"--eval.batch_size={profile.eval_n_envs}",
         f"--eval.use_async_envs={str(profile.eval_async_envs).lower()}",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import multiprocessing
 from dataclasses import asdict, dataclass, replace
 
-from lerobot_policy_cfvla.envs import FAST_RENDER, RenderSettings
+from lerobot_policy_cfvla.envs import FAST_RENDER, PIXELS_OBS, STATE_OBS, RenderSettings
 
 
 @dataclass(frozen=True)
@@ -28,6 +28,13 @@ class SimProfile:
     max_episode_steps: int = 200  # the longest expert demo of these tasks is ~100 steps
     num_workers: int = 1
     latency_repeats: int = 30
+    # PIXELS_OBS: the corner2 image + 4-dim state; STATE_OBS: no image, MetaWorld's full observation as
+    # observation.environment_state (nothing rendered: the budget to train to convergence on a CPU).
+    obs_type: str = PIXELS_OBS
+    # Learning curve: checkpoints saved every steps / curve_points steps, each evaluated with
+    # curve_eval_episodes per task and seed (the last one is the final evaluation, with eval_episodes).
+    curve_points: int = 1
+    curve_eval_episodes: int | None = None
     # How the work runs, not what it gives (so not in the cache keys; tests check both claims):
     # lerobot-train's DataLoader workers are forked instead of LeRobot's default "spawn", which re-imports
     # LeRobot in each worker (~17 s per training here). The dataset holds images, not videos, so no
@@ -51,6 +58,25 @@ class SimProfile:
             )
         if not 1 <= self.n_action_steps <= self.chunk_size:
             raise ValueError(f"n_action_steps must lie in [1, chunk_size], got {self.n_action_steps}")
+        if self.obs_type not in (PIXELS_OBS, STATE_OBS):
+            raise ValueError(f"obs_type must be {PIXELS_OBS!r} or {STATE_OBS!r}, got {self.obs_type!r}")
+        if not 1 <= self.curve_points <= self.steps or self.steps % self.curve_points:
+            raise ValueError(
+                f"curve_points must divide steps ({self.steps}) and be >= 1, got {self.curve_points}"
+            )
+        if self.curve_eval_episodes is not None and self.curve_eval_episodes < 1:
+            raise ValueError(f"curve_eval_episodes must be >= 1 or None, got {self.curve_eval_episodes}")
+
+    @property
+    def curve_steps(self) -> tuple[int, ...]:
+        """Training steps whose checkpoints are evaluated: every ``steps / curve_points``, ``steps`` last."""
+        every = self.steps // self.curve_points
+        return tuple(every * k for k in range(1, self.curve_points + 1))
+
+    @property
+    def save_freq(self) -> int:
+        """``lerobot-train --save_freq``: the learning curve's spacing."""
+        return self.steps // self.curve_points
 
     @property
     def eval_n_envs(self) -> int:
@@ -75,6 +101,25 @@ class SimProfile:
 # One easy, one medium and one hard MetaWorld task (LeRobot's difficulty groups); the expert solves all three.
 TASKS = ("drawer-open-v3", "sweep-into-v3", "push-v3")
 
+# State-mode candidates (MetaWorld's medium, hard and very hard groups) whose noisy expert succeeds (10/10 to
+# 10/13 attempts at noise std 0.1, measured): the calibration run picks the converged tier's tasks among them.
+STATE_CANDIDATE_TASKS = (
+    "push-v3",
+    "pick-place-v3",
+    "assembly-v3",
+    "bin-picking-v3",
+    "hammer-v3",
+    "basketball-v3",
+    "shelf-place-v3",
+    "peg-insert-side-v3",
+)
+_STATE = {
+    "obs_type": STATE_OBS,
+    "max_episode_steps": 300,  # the longest expert demos of these tasks average ~120 steps
+    "num_workers": 0,  # no images to decode: loader workers only compete with the step for the 2 cores
+    "eval_async_envs": False,  # nothing is rendered: a worker process per env costs more than the physics
+}
+
 PROFILES: dict[str, SimProfile] = {
     # About 15 minutes on 2 CPU cores (9 trainings, each ~40 s of lerobot-train start-up plus ~0.5-0.8 s per
     # step): a smoke run of the whole pipeline on the easy task, not a result.
@@ -83,4 +128,17 @@ PROFILES: dict[str, SimProfile] = {
     # 300 steps and 33 evaluations of 3 tasks x 10 episodes, i.e. 90 episodes per row (30 per task) over the
     # 3 seeds.
     "full": SimProfile(tasks=TASKS, seeds=(0, 1, 2), demos_per_task=25, steps=300, eval_episodes=10),
+    # Which tasks and how many steps the converged state tier needs: flow's learning curve on every candidate
+    # (one seed), read for the steps where flow NFE 10 stops improving and the tasks where it lands clearly
+    # between 0 and 100%.
+    "state_calibration": SimProfile(
+        tasks=STATE_CANDIDATE_TASKS,
+        seeds=(0,),
+        demos_per_task=25,
+        steps=6000,
+        eval_episodes=20,
+        curve_points=6,
+        curve_eval_episodes=10,
+        **_STATE,
+    ),
 }

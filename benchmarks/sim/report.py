@@ -186,3 +186,87 @@ def plot_success_per_task(entries: Sequence[dict[str, Any]], tasks: Sequence[str
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return Path(path)
+
+
+def learning_curves(
+    evaluations: Sequence[dict],
+    curve: Sequence[dict],
+    rows: Sequence[SimRow],
+    tasks: Sequence[str],
+    final_step: int,
+) -> dict[str, list[dict[str, Any]]]:
+    """``{row: [{"step", "seeds", "tasks", "overall"}, ...]}``: success per saved checkpoint, pooled over seeds.
+
+    The intermediate points come from the learning-curve evaluations (``curve_step`` in their config), the
+    last from the final evaluations at ``final_step``; each pools its tasks' episodes over the seeds present.
+    """
+    out: dict[str, list[dict[str, Any]]] = {}
+    for row in rows:
+        by_step: dict[int, list[dict]] = {}
+        for record in curve:
+            if record["row"] == row.id:
+                by_step.setdefault(int(record["config"]["curve_step"]), []).append(record)
+        finals = [r for r in evaluations if r["row"] == row.id]
+        if finals:
+            by_step[final_step] = finals
+        points = []
+        for step in sorted(by_step):
+            records = sorted(by_step[step], key=lambda r: r["seed"])
+            outcomes = {t: [o for r in records for o in r["result"]["tasks"][t]] for t in tasks}
+            points.append(
+                {
+                    "step": step,
+                    "seeds": [r["seed"] for r in records],
+                    "tasks": {t: success_interval(o) for t, o in outcomes.items()},
+                    "overall": success_interval([o for t in tasks for o in outcomes[t]]),
+                }
+            )
+        if points:
+            out[row.id] = points
+    return out
+
+
+def plot_learning_curves(
+    curves: dict[str, list[dict[str, Any]]], labels: dict[str, str], path: str | Path
+) -> Path | None:
+    """Success % (all tasks, Wilson 95% band) against training steps, one line per row."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not curves:
+        return None
+    fig, ax = plt.subplots(figsize=(9, 5))
+    colors = plt.get_cmap("tab10")(range(len(curves)))
+    for color, (row, points) in zip(colors, curves.items(), strict=True):
+        steps = [p["step"] for p in points]
+        rate = [100 * p["overall"]["rate"] for p in points]
+        ax.plot(steps, rate, "o-", color=color, label=labels.get(row, row))
+        ax.fill_between(
+            steps,
+            [100 * p["overall"]["low"] for p in points],
+            [100 * p["overall"]["high"] for p in points],
+            color=color,
+            alpha=0.12,
+        )
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("success %, all tasks (Wilson 95%)")
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def curve_table(curves: dict[str, list[dict[str, Any]]], labels: dict[str, str], steps: Sequence[int]) -> str:
+    """Markdown: one row per policy row, one column per checkpoint step (success % [Wilson 95%])."""
+    header = ["row", *[f"step {s}" for s in steps]]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for row, points in curves.items():
+        at = {p["step"]: p for p in points}
+        cells = [_pct(at[s]["overall"]) if s in at else "-" for s in steps]
+        lines.append("| " + " | ".join([labels.get(row, row), *cells]) + " |")
+    return "\n".join(lines) + "\n"

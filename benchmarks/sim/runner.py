@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +18,7 @@ from .dataset import dataset_settings, ensure_dataset
 from .evaluate import evaluate
 from .profile import SimProfile
 from .rows import SimRow, policy_fields
-from .train import run_training
+from .train import checkpoint_dir, run_training
 
 BENCH_VERSION = 1  # bump when a code change changes what a training gives (retrains and re-evaluates all)
 EVAL_VERSION = 2  # bump when a code change changes what an evaluation gives (re-evaluates, keeps trainings)
@@ -33,10 +34,13 @@ EVAL_SETTINGS = ("eval_episodes", "eval_batch_size", "eval_start_seed", "max_epi
 
 def train_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
     """Cache identity of one training (shared by the rows with the same ``train_id``): data and budget."""
+    training = {k: getattr(profile, k) for k in TRAIN_SETTINGS}
+    if profile.curve_points > 1:  # the same weights at the end, plus the learning curve's checkpoints
+        training["save_freq"] = profile.save_freq
     config = {
         "bench_version": BENCH_VERSION,
         "dataset": dataset_settings(profile),
-        "training": {k: getattr(profile, k) for k in TRAIN_SETTINGS},
+        "training": training,
         "policy_type": row.policy_type,
         "fields": policy_fields(row, profile),
     }
@@ -52,6 +56,20 @@ def eval_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
         "infer": row.infer,
     }
     return RunSpec(group="eval", row=row.id, seed=seed, config=config)
+
+
+def curve_spec(row: SimRow, seed: int, profile: SimProfile, step: int) -> RunSpec:
+    """Cache identity of one learning-curve evaluation: the checkpoint saved at ``step`` of the training."""
+    config = eval_spec(row, seed, profile).config | {
+        "curve_step": step,
+        "curve_eval_episodes": profile.curve_eval_episodes or profile.eval_episodes,
+    }
+    return RunSpec(group="curve", row=row.id, seed=seed, config=config)
+
+
+def curve_profile(profile: SimProfile) -> SimProfile:
+    """The profile an intermediate checkpoint is evaluated with (``curve_eval_episodes`` per task)."""
+    return replace(profile, eval_episodes=profile.curve_eval_episodes or profile.eval_episodes)
 
 
 def checkpoint_root(work_dir: Path, spec: RunSpec) -> Path:
@@ -82,7 +100,13 @@ def run_sim_benchmark(
     for row in rows:
         groups.setdefault(row.train_id, []).append(row)
     jobs = [(seed, group) for seed in profile.seeds for group in groups.values()]
-    todo = [(s, g) for s, g in jobs if any(cache.get(eval_spec(r, s, profile)) is None for r in g)]
+
+    def missing(seed: int, group: list[SimRow]) -> bool:
+        specs = [eval_spec(r, seed, profile) for r in group]
+        specs += [curve_spec(r, seed, profile, step) for r in group for step in profile.curve_steps[:-1]]
+        return any(cache.get(spec) is None for spec in specs)
+
+    todo = [(s, g) for s, g in jobs if missing(s, g)]
     log(f"{len(jobs)} trainings, {len(jobs) - len(todo)} with every evaluation cached, {len(todo)} to run")
     if not run_missing:
         todo = []
@@ -103,15 +127,34 @@ def run_sim_benchmark(
             cache.put(espec, result, **provenance)
             rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
             log(f"  {row.id:15s} seed {seed}: {rates} ({result['eval_seconds']:.0f} s)")
+        run_dir = Path(trained["result"]["checkpoint"]).parents[2]
+        for step in profile.curve_steps[:-1]:
+            for row in group:
+                cspec = curve_spec(row, seed, profile, step)
+                if cache.get(cspec) is not None:
+                    continue
+                checkpoint = checkpoint_dir(run_dir, step, profile.steps)
+                result = eval_fn(str(checkpoint), row.infer, curve_profile(profile))
+                result["checkpoint"] = str(checkpoint)
+                cache.put(cspec, result, **provenance)
+                rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
+                log(f"  {row.id:15s} seed {seed} at step {step}: {rates} ({result['eval_seconds']:.0f} s)")
         elapsed = time.perf_counter() - start
         eta = elapsed / done * (len(todo) - done)
         log(f"[{done}/{len(todo)}] elapsed {elapsed / 60:.1f} min, ETA {eta / 60:.1f} min")
     trainings = [cache.get(train_spec(g[0], s, profile)) for s, g in jobs]
     evaluations = [cache.get(eval_spec(r, s, profile)) for s in profile.seeds for r in rows]
+    curve = [
+        cache.get(curve_spec(r, s, profile, step))
+        for s in profile.seeds
+        for r in rows
+        for step in profile.curve_steps[:-1]
+    ]
     return {
         "dataset": {"root": str(dataset_root), **dataset_summary},
         "trainings": [t for t in trainings if t is not None],
         "evaluations": [e for e in evaluations if e is not None],
+        "curve": [c for c in curve if c is not None],
     }
 
 

@@ -35,7 +35,7 @@ def train_command(
         f"--dataset.root={dataset_root}",
         f"--output_dir={out_dir}",
         f"--steps={profile.steps}",
-        f"--save_freq={profile.steps}",
+        f"--save_freq={profile.save_freq}",
         f"--log_freq={max(profile.steps // 10, 1)}",
         f"--batch_size={profile.batch_size}",
         f"--num_workers={profile.num_workers}",
@@ -64,9 +64,13 @@ def finetune_command(
     return [lerobot_train_bin(), f"--policy.path={base}", *cli_fields(fields), *run_args]
 
 
-def checkpoint_dir(out_dir: Path) -> Path:
-    """The ``pretrained_model`` folder of the run's last checkpoint."""
-    return Path(out_dir) / "checkpoints" / "last" / "pretrained_model"
+def checkpoint_dir(out_dir: Path, step: int | None = None, total_steps: int | None = None) -> Path:
+    """The ``pretrained_model`` folder of the run's last checkpoint, or of the one saved at ``step``."""
+    if step is None:
+        return Path(out_dir) / "checkpoints" / "last" / "pretrained_model"
+    from lerobot.common.train_utils import get_step_identifier
+
+    return Path(out_dir) / "checkpoints" / get_step_identifier(step, total_steps or step) / "pretrained_model"
 
 
 def run_training(

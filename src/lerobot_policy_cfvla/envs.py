@@ -11,6 +11,11 @@ its first render:
   material reflectance (default all off: ~15 ms per step at 96x96 instead of ~170 ms; the scene still shows
   every object, only shadows and mirror effects go).
 - ``max_episode_steps``: the rollout's step limit (LeRobot's wrapper fixes 500).
+- ``obs_type``: LeRobot's ``pixels_agent_pos`` (default), or ``environment_state_agent_pos`` (the name LeRobot's
+  PushT env uses for the same idea): no image at all, the 4-dim ``agent_pos`` as ``observation.state`` and
+  MetaWorld's full 39-dim observation (hand, gripper, object poses, the previous frame's, goal) as
+  ``observation.environment_state``. Nothing is rendered, so a step costs the physics only (~1 ms): the mode
+  for training to convergence on a CPU. ``render()`` (lerobot-eval's videos) still draws the scene.
 
 With ``use_async_envs`` (``lerobot-eval``'s default) the envs step in worker processes started by a forkserver
 that has imported this module and LeRobot's MetaWorld wrapper, as LeRobot starts its own MetaWorld workers
@@ -34,9 +39,14 @@ from typing import Any
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
+from lerobot.utils.constants import OBS_ENV_STATE
 
 METAWORLD_FAST = "metaworld_fast"
 MAX_EPISODE_STEPS = 500  # MetaWorld's own max_path_length, which LeRobot's wrapper uses
+PIXELS_OBS = "pixels_agent_pos"  # LeRobot's MetaWorld default: the corner2 image + 4-dim agent_pos
+STATE_OBS = "environment_state_agent_pos"  # no image: agent_pos + MetaWorld's full observation
+OBS_TYPES = ("pixels", PIXELS_OBS, STATE_OBS)
+ENV_STATE_DIM = 39  # MetaWorld v3's observation: hand 3, gripper 1, two object poses 14, previous 18, goal 3
 
 
 @dataclass(frozen=True)
@@ -110,9 +120,38 @@ def configured_env_class() -> type:
             if size is not None:
                 kwargs.setdefault("observation_width", size)
                 kwargs.setdefault("observation_height", size)
+            obs_type = kwargs.get("obs_type", PIXELS_OBS)
+            if obs_type == STATE_OBS:
+                kwargs["obs_type"] = PIXELS_OBS  # LeRobot's wrapper knows no state mode; set it after
             super().__init__(*args, **kwargs)
             self.render_settings = render_settings
             self._max_episode_steps = render_settings.max_episode_steps
+            if obs_type == STATE_OBS:
+                import numpy as np
+                from gymnasium import spaces
+
+                self.obs_type = STATE_OBS
+                self.observation_space = spaces.Dict(
+                    {
+                        "agent_pos": spaces.Box(-1000.0, 1000.0, shape=(4,), dtype=np.float64),
+                        "environment_state": spaces.Box(
+                            -1000.0, 1000.0, shape=(ENV_STATE_DIM,), dtype=np.float64
+                        ),
+                    }
+                )
+
+        def _format_raw_obs(self, raw_obs: Any) -> dict[str, Any]:
+            if self.obs_type != STATE_OBS:
+                return super()._format_raw_obs(raw_obs)
+            import numpy as np
+
+            raw = np.asarray(raw_obs, dtype=np.float64)
+            if raw.shape != (ENV_STATE_DIM,):
+                raise RuntimeError(
+                    f"MetaWorld returned a {raw.shape} observation, the state mode expects ({ENV_STATE_DIM},): "
+                    "this MetaWorld version is not the one the plugin was built for (metaworld 3.0.0)."
+                )
+            return {"agent_pos": raw[:4].copy(), "environment_state": raw.copy()}
 
         def _ensure_env(self) -> None:
             fresh = self._env is None
@@ -135,20 +174,32 @@ class MetaworldFastEnv(MetaworldEnvConfig):
     max_episode_steps: int = MAX_EPISODE_STEPS
 
     def __post_init__(self) -> None:
-        """Validate the knobs and declare the rendered image size as the pixel feature's shape."""
-        super().__post_init__()
+        """Validate the knobs and declare the observation features (the rendered size, or the state mode's)."""
+        if self.obs_type not in OBS_TYPES:
+            raise ValueError(
+                f"metaworld_fast obs_type must be one of {list(OBS_TYPES)}, got {self.obs_type!r}: "
+                f"{PIXELS_OBS} is LeRobot's image + agent_pos, {STATE_OBS} the image-free state mode."
+            )
         settings = self.render_settings  # validates
+        if self.obs_type == STATE_OBS:
+            self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(4,))
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIM,))
+            self.features_map["environment_state"] = OBS_ENV_STATE
+            return
+        super().__post_init__()
         shape = (settings.image_size, settings.image_size, 3)
         for key in ("top", "pixels/top"):
             if key in self.features:
                 self.features[key] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
 
     @classmethod
-    def from_render_settings(cls, task: str, settings: RenderSettings) -> MetaworldFastEnv:
+    def from_render_settings(
+        cls, task: str, settings: RenderSettings, obs_type: str = PIXELS_OBS
+    ) -> MetaworldFastEnv:
         """Build the env config for ``task`` (as ``--env.task`` takes it) that renders with ``settings``."""
         if settings.image_size is None:
             raise ValueError("metaworld_fast needs an image_size; STOCK_RENDER is --env.type=metaworld")
-        return cls(task=task, **settings.as_dict())
+        return cls(task=task, obs_type=obs_type, **settings.as_dict())
 
     @property
     def render_settings(self) -> RenderSettings:

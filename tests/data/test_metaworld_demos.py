@@ -232,3 +232,40 @@ def test_cli_fast_render_flag(tmp_path, capsys):
     ds = LeRobotDataset("local/metaworld_demos", root=root)
     assert tuple(ds.meta.features["observation.image"]["shape"]) == (48, 48, 3)
     assert ds.meta.total_frames == 5
+
+
+def test_state_mode_recording_matches_metaworld_fast_state_eval(tmp_path):
+    from lerobot_policy_cfvla.envs import ENV_STATE_DIM, STATE_OBS, MetaworldFastEnv
+
+    root = tmp_path / "state"
+    main(
+        [
+            "--tasks",
+            TASK,
+            "--episodes-per-task",
+            "1",
+            "--root",
+            str(root),
+            "--obs-type",
+            STATE_OBS,
+            "--no-progress",
+            "--seed",
+            str(SEED),
+        ]
+    )
+    ds = LeRobotDataset("local/metaworld_demos", root=root)
+    assert "observation.image" not in ds.meta.features and not ds.meta.camera_keys
+    assert tuple(ds.meta.features["observation.environment_state"]["shape"]) == (ENV_STATE_DIM,)
+    assert len(ds.meta.features["observation.environment_state"]["names"]) == ENV_STATE_DIM
+    assert bool(ds[ds.meta.total_frames - 1]["next.success"])  # the expert still solves it
+    cfg = MetaworldFastEnv(task=TASK, obs_type=STATE_OBS)
+    vec = cfg.create_envs(n_envs=1)[TASK][0]
+    try:
+        obs, _ = vec.reset(seed=[SEED])
+    finally:
+        vec.close()
+    policy_obs = preprocess_observation(obs)
+    for key in ("observation.environment_state", "observation.state"):
+        torch.testing.assert_close(ds[0][key], policy_obs[key][0].float())
+    stats = ds.meta.stats["observation.environment_state"]
+    assert np.asarray(stats["std"]).shape == (ENV_STATE_DIM,)

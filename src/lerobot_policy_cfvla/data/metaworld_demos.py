@@ -11,6 +11,10 @@ frame has exactly the format a policy sees at evaluation:
 - ``task``: the wrapper's ``task_description``, the string ``lerobot-eval`` passes via
   ``env.call("task_description")``.
 
+With ``obs_type="environment_state_agent_pos"`` (``envs.STATE_OBS``, ``--obs-type`` on the CLI) nothing is
+rendered: ``observation.image`` is replaced by ``observation.environment_state``, MetaWorld's full 39-dim
+observation, exactly what ``--env.type=metaworld_fast --env.obs_type=environment_state_agent_pos`` returns.
+
 The scripted experts (``metaworld.policies``, exposed as ``env.expert_policy``) need the raw 39-dim MetaWorld
 observation, which the wrapper does not return. It is captured from the inner env's own ``reset``/``step``
 output; calling ``_get_obs()`` again would overwrite MetaWorld's stored previous observation and corrupt the
@@ -38,13 +42,22 @@ from typing import Any
 
 import numpy as np
 
-from ..envs import FAST_RENDER, STOCK_RENDER, RenderSettings, configured_env_class
+from ..envs import (
+    ENV_STATE_DIM,
+    FAST_RENDER,
+    PIXELS_OBS,
+    STATE_OBS,
+    STOCK_RENDER,
+    RenderSettings,
+    configured_env_class,
+)
 from ..images import resize_uint8_hwc
 
 logger = logging.getLogger(__name__)
 
 OBS_IMAGE_KEY = "observation.image"
 OBS_STATE_KEY = "observation.state"
+OBS_ENV_STATE_KEY = "observation.environment_state"
 ACTION_KEY = "action"
 ROBOT_TYPE = "sawyer"
 TASK_PREFIX = "metaworld-"
@@ -52,6 +65,10 @@ TASK_PREFIX = "metaworld-"
 MAX_ATTEMPTS_WITHOUT_SUCCESS = 20
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_distance"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "gripper_effort"]
+_POSE = ["x", "y", "z", "qw", "qx", "qy", "qz"]
+_FRAME = [*STATE_NAMES, *(f"obj1_{n}" for n in _POSE), *(f"obj2_{n}" for n in _POSE)]
+ENV_STATE_NAMES = [*_FRAME, *(f"prev_{n}" for n in _FRAME), "goal_x", "goal_y", "goal_z"]
+assert len(ENV_STATE_NAMES) == ENV_STATE_DIM
 
 
 @dataclass
@@ -176,12 +193,15 @@ def resolve_tasks(tasks: Sequence[str]) -> list[str]:
     return resolved
 
 
-def dataset_features(use_videos: bool = False, image_size: int | None = None) -> dict[str, dict[str, Any]]:
+def dataset_features(
+    use_videos: bool = False, image_size: int | None = None, obs_type: str = PIXELS_OBS
+) -> dict[str, dict[str, Any]]:
     """Return the LeRobotDataset feature dict, derived from LeRobot's ``MetaworldEnv`` env config.
 
     Shapes come from ``lerobot.envs.configs.MetaworldEnv().features`` (image HxWxC, 4-dim state and action),
     keys from its ``features_map`` (the names a policy sees at eval). ``next.*`` mirror lerobot-eval's own
-    recordings; policies ignore them.
+    recordings; policies ignore them. ``obs_type=STATE_OBS`` has ``observation.environment_state`` (39)
+    instead of the image.
     """
     from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 
@@ -193,14 +213,22 @@ def dataset_features(use_videos: bool = False, image_size: int | None = None) ->
             f"LeRobot's MetaworldEnv features_map {cfg.features_map} no longer maps {expected_map}: "
             "update this recorder to the installed LeRobot version."
         )
-    return {
+    _check_obs_type(obs_type)
+    observation: dict[str, dict[str, Any]] = {
         OBS_IMAGE_KEY: {
             "dtype": "video" if use_videos else "image",
             "shape": tuple(env_features["pixels/top"].shape)
             if image_size is None
             else (image_size, image_size, env_features["pixels/top"].shape[-1]),
             "names": ["height", "width", "channels"],
-        },
+        }
+    }
+    if obs_type == STATE_OBS:
+        observation = {
+            OBS_ENV_STATE_KEY: {"dtype": "float32", "shape": (ENV_STATE_DIM,), "names": ENV_STATE_NAMES}
+        }
+    return {
+        **observation,
         OBS_STATE_KEY: {
             "dtype": "float32",
             "shape": tuple(env_features["agent_pos"].shape),
@@ -213,19 +241,29 @@ def dataset_features(use_videos: bool = False, image_size: int | None = None) ->
     }
 
 
-def make_recording_env(task: str, render: RenderSettings = STOCK_RENDER) -> Any:
+def _check_obs_type(obs_type: str) -> None:
+    if obs_type not in (PIXELS_OBS, STATE_OBS):
+        raise ValueError(
+            f"obs_type must be {PIXELS_OBS!r} (image + agent_pos) or {STATE_OBS!r} (MetaWorld's full "
+            f"observation + agent_pos, no image), got {obs_type!r}"
+        )
+
+
+def make_recording_env(task: str, render: RenderSettings = STOCK_RENDER, obs_type: str = PIXELS_OBS) -> Any:
     """Build LeRobot's MetaWorld env for ``task`` as lerobot-eval does, exposing ``last_raw_obs``.
 
     ``render`` = ``STOCK_RENDER`` is ``--env.type=metaworld``'s env; other settings are the env that
-    ``--env.type=metaworld_fast`` with the same fields builds.
+    ``--env.type=metaworld_fast`` with the same fields (and ``obs_type``) builds.
     """
+    _check_obs_type(obs_type)
     from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 
     resolved = resolve_tasks([task])
     if len(resolved) != 1:
         raise ValueError(f"make_recording_env takes one task, {task!r} names {len(resolved)}")
     cfg = MetaworldEnvConfig(task=resolved[0])
-    return _recording_env_class()(task=resolved[0], render_settings=render, **cfg.gym_kwargs)
+    kwargs = cfg.gym_kwargs | {"obs_type": obs_type}
+    return _recording_env_class()(task=resolved[0], render_settings=render, **kwargs)
 
 
 def _reset(env: Any, seed: int) -> dict[str, Any]:
@@ -272,11 +310,16 @@ def _rollout_into_buffer(
         next_obs, reward, terminated, truncated, info = env.step(action)
         success = bool(info.get("is_success", False))
         done = bool(terminated or truncated or step + 1 >= max_steps)
+        if "pixels" in obs:
+            pixels = obs["pixels"]
+            if image_size is not None and pixels.shape[:2] != (image_size, image_size):
+                pixels = resize_uint8_hwc(pixels, image_size)
+            observation = {OBS_IMAGE_KEY: pixels}
+        else:
+            observation = {OBS_ENV_STATE_KEY: np.asarray(obs["environment_state"], dtype=np.float32)}
         dataset.add_frame(
             {
-                OBS_IMAGE_KEY: obs["pixels"]
-                if image_size is None or obs["pixels"].shape[:2] == (image_size, image_size)
-                else resize_uint8_hwc(obs["pixels"], image_size),
+                **observation,
                 OBS_STATE_KEY: np.asarray(obs["agent_pos"], dtype=np.float32),
                 ACTION_KEY: action,
                 "next.reward": np.array([reward], dtype=np.float32),
@@ -328,6 +371,7 @@ def _record(
     progress: bool,
     image_size: int | None = None,
     render: RenderSettings = STOCK_RENDER,
+    obs_type: str = PIXELS_OBS,
 ) -> RecordingSummary:
     """Record the demos (see ``record_metaworld_demos``) and return what was recorded."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -336,6 +380,7 @@ def _record(
 
     root = Path(root).expanduser().resolve()
     _validate_args(episodes_per_task, root, repo_id, action_noise_std, max_steps, image_size)
+    _check_obs_type(obs_type)
     task_names = resolve_tasks(tasks)
     if image_size is None:
         image_size = render.image_size
@@ -346,17 +391,17 @@ def _record(
     dataset = LeRobotDataset.create(
         repo_id=repo_id,
         fps=MetaworldEnvConfig().fps,
-        features=dataset_features(use_videos, image_size),
+        features=dataset_features(use_videos, image_size, obs_type),
         root=root,
         robot_type=ROBOT_TYPE,
-        use_videos=use_videos,
-        image_writer_threads=0 if use_videos else 4,
+        use_videos=use_videos and obs_type != STATE_OBS,
+        image_writer_threads=0 if use_videos or obs_type == STATE_OBS else 4,
     )
     summary = RecordingSummary(root=root, repo_id=repo_id)
     bar = tqdm(total=len(task_names) * episodes_per_task, unit="ep", disable=not progress, desc="demos")
     try:
         for task in task_names:
-            env = make_recording_env(task, render)
+            env = make_recording_env(task, render, obs_type)
             stats = TaskSummary(task=task, task_description=env.task_description)
             summary.tasks.append(stats)
             limit = min(max_steps or env._max_episode_steps, env._max_episode_steps)
@@ -423,6 +468,7 @@ def record_metaworld_demos(
     progress: bool = True,
     image_size: int | None = None,
     render: RenderSettings = STOCK_RENDER,
+    obs_type: str = PIXELS_OBS,
 ) -> Any:
     """Record scripted-expert MetaWorld demos through LeRobot's MetaWorld env into a new LeRobotDataset.
 
@@ -452,6 +498,9 @@ def record_metaworld_demos(
         render: How the env renders (``envs.RenderSettings``). ``STOCK_RENDER`` is ``--env.type=metaworld``;
             ``envs.FAST_RENDER`` (or any other settings) is ``--env.type=metaworld_fast`` with the same fields:
             evaluate with exactly those settings so training and evaluation frames match.
+        obs_type: ``envs.PIXELS_OBS`` (default, the image) or ``envs.STATE_OBS`` (no image:
+            ``observation.environment_state``, MetaWorld's 39-dim observation; evaluate with
+            ``--env.type=metaworld_fast --env.obs_type=environment_state_agent_pos``).
 
     Returns:
         The finalized dataset, reloaded read-only from ``root`` as ``LeRobotDataset(repo_id, root=root)``.
@@ -477,6 +526,7 @@ def record_metaworld_demos(
         progress,
         image_size,
         render,
+        obs_type,
     )
     logger.info("%s", summary.format())
     return LeRobotDataset(repo_id, root=summary.root)
@@ -554,6 +604,14 @@ def build_parser() -> argparse.ArgumentParser:
         "without shadows, multisampling or reflections (~10x faster on a CPU). Evaluate with "
         "lerobot-eval --env.type=metaworld_fast --env.image_size=<same size> so frames match.",
     )
+    parser.add_argument(
+        "--obs-type",
+        choices=[PIXELS_OBS, STATE_OBS],
+        default=PIXELS_OBS,
+        help=f"{PIXELS_OBS} (default): the image + 4-dim state; {STATE_OBS}: no image, MetaWorld's full "
+        "39-dim observation as observation.environment_state (nothing rendered; evaluate with "
+        f"lerobot-eval --env.type=metaworld_fast --env.obs_type={STATE_OBS}).",
+    )
     parser.add_argument("--no-progress", action="store_true", help="Disable the tqdm progress bar.")
     return parser
 
@@ -578,6 +636,7 @@ def main(argv: Sequence[str] | None = None) -> RecordingSummary:
         render=replace(FAST_RENDER, image_size=args.image_size or FAST_RENDER.image_size)
         if args.fast_render
         else STOCK_RENDER,
+        obs_type=args.obs_type,
     )
     print(summary.format())
     return summary
