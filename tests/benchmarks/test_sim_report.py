@@ -127,3 +127,24 @@ def test_report_compares_rows_on_the_seeds_every_row_finished(tmp_path):
     assert results["seeds_complete"] == [0] and len(results["evaluations"]) == len(EVALUATIONS)
     table = (tmp_path / "sim_table.md").read_text()
     assert "Every finished run" in table  # the second table shows seed 1 of cf and flow10 too
+
+
+def test_learning_curve_pools_seeds_per_checkpoint_and_ends_at_the_final_evaluation(tmp_path):
+    from benchmarks.sim.report import curve_table, learning_curves, plot_learning_curves
+
+    def at(step, rec):
+        return rec | {"config": {"curve_step": step}}
+
+    curve = [
+        at(50, record("cf", 0, [False] * 4, [False] * 4)),
+        at(50, record("cf", 1, [True, False, False, False], [False] * 4)),
+    ]
+    curves = learning_curves(EVALUATIONS, curve, ROWS, TASKS, final_step=100)
+    cf = curves["cf"]
+    assert [p["step"] for p in cf] == [50, 100] and cf[0]["seeds"] == [0, 1]
+    assert (cf[0]["overall"]["successes"], cf[0]["overall"]["episodes"]) == (1, 16)
+    assert (cf[1]["overall"]["successes"], cf[1]["overall"]["episodes"]) == (6, 16)
+    assert [p["step"] for p in curves["flow10"]] == [100]  # no curve records: the final point only
+    table = curve_table(curves, {"cf": "cf (full, NFE 2)"}, (50, 100))
+    assert "| cf (full, NFE 2) | 6 [1, 28] | 38 [18, 61] |" in table
+    assert plot_learning_curves(curves, {}, tmp_path / "curve.png").is_file()

@@ -199,3 +199,41 @@ def test_forked_dataloader_workers_train_the_same_weights_as_spawned(run, tmp_pa
     assert a.keys() == b.keys() and len(a) > 0
     assert all(torch.equal(a[k], b[k]) for k in a), [k for k in a if not torch.equal(a[k], b[k])][:5]
     assert [list(x) for x in spawned["logged_losses"]] == forked["result"]["logged_losses"]
+
+
+def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
+    """State observations (no image) train lite, ACT and diffusion; each saved checkpoint is evaluated once."""
+    from benchmarks.sim.report import learning_curves
+    from benchmarks.sim.runner import curve_spec
+    from lerobot_policy_cfvla.envs import STATE_OBS
+
+    profile = replace(
+        PROFILE,
+        obs_type=STATE_OBS,
+        steps=2,
+        curve_points=2,
+        curve_eval_episodes=1,
+        num_workers=0,
+        eval_async_envs=False,
+    )
+    rows = [SIM_ROWS_BY_ID[r] for r in ("flow10", "act", "diffusion")]
+    cache = ResultCache(tmp_path / "out" / "runs")
+    outcome, trainings, evaluations = counted_run(profile, rows, cache, tmp_path)
+    assert (trainings, evaluations) == (3, 6)  # 3 final evaluations + one at step 1 per row
+    dataset = outcome["dataset"]["root"]
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata("local/cfvla_bench_metaworld", root=dataset)
+    assert "observation.environment_state" in meta.features and not meta.camera_keys
+    assert [c["config"]["curve_step"] for c in outcome["curve"]] == [1, 1, 1]
+    for record in outcome["curve"]:
+        assert "/checkpoints/000001/pretrained_model" in record["result"]["checkpoint"]
+        assert len(record["result"]["tasks"][TASK]) == 1  # curve_eval_episodes
+    assert cache.get(curve_spec(rows[0], 0, profile, 1)) is not None
+    curves = learning_curves(outcome["evaluations"], outcome["curve"], rows, profile.tasks, profile.steps)
+    assert {r: [p["step"] for p in pts] for r, pts in curves.items()} == {r.id: [1, 2] for r in rows}
+    command = eval_command(outcome["evaluations"][0]["result"]["checkpoint"], {}, profile, "<out>")
+    assert f"--env.obs_type={STATE_OBS}" in command
+    again, trainings, evaluations = counted_run(profile, rows, cache, tmp_path)
+    assert (trainings, evaluations) == (0, 0)
+    assert again["curve"] == outcome["curve"]
