@@ -50,3 +50,39 @@ def test_push_model_to_hub_uploads_a_loadable_checkpoint(make_policy, tmp_path, 
     expected = policy.predict_action_chunk(batch)
     torch.manual_seed(3)
     torch.testing.assert_close(loaded.predict_action_chunk(batch), expected, rtol=0, atol=0)
+
+
+def _card(policy):
+    return policy.generate_model_card("local/cfvla_tiny", "cfvla", None, None)
+
+
+def test_card_says_what_loading_needs_and_the_method_and_nfe(make_policy, monkeypatch):
+    from lerobot_policy_cfvla import __version__
+
+    monkeypatch.setattr(ModelCard, "validate", lambda self, repo_type=None: None)
+    policy, _, _ = make_policy(repo_id="someone/cfvla_test")
+    card = _card(policy)
+    text = str(card)
+    assert f"pip install lerobot_policy_cfvla=={__version__}" in text
+    assert "# cfvla (cf, NFE 2)" in text and "| Method | `cf` (recipe `paper`) |" in text
+    assert card.data.library_name == "lerobot" and card.data.base_model is None
+    assert {"cfvla", "cfvla-cf", "lerobot", "robotics"} <= set(card.data.tags)
+    assert "random initialisation" in text and "--policy.path=someone/cfvla_test" in text
+    flow, _, _ = make_policy(method="flow", num_inference_steps=10)
+    assert "# cfvla (flow, NFE 10)" in str(_card(flow))
+
+
+def test_card_names_the_pi05_checkpoint_it_started_from(tmp_path, monkeypatch):
+    from helpers import save_tiny_lerobot_pi05, tiny_pi05_config
+
+    monkeypatch.setattr(ModelCard, "validate", lambda self, repo_type=None: None)
+    base = save_tiny_lerobot_pi05(tmp_path / "my_pi05_base")
+    policy = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(base)))
+    card = _card(policy)
+    assert card.data.base_model is None  # a local directory is not a hub repo
+    assert "a local pi0.5 checkpoint (`my_pi05_base`)" in str(card)
+    policy.config.pi05_weights = "lerobot/pi05_base"  # as saved by a run that started from the hub
+    card = _card(policy)
+    assert card.data.base_model == "lerobot/pi05_base"
+    assert "[lerobot/pi05_base](https://huggingface.co/lerobot/pi05_base) (pi0.5)" in str(card)
+    assert "--policy.backbone=pi05 --policy.pi05_weights=lerobot/pi05_base" in str(card)

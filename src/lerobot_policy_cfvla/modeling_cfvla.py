@@ -122,6 +122,20 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.__dict__["_loaded_from"] = None  # the checkpoint this policy was loaded from, if any
         self.__dict__["_run_settled"] = False  # the first switch to training mode has read the run
 
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg: Any = None,
+        dataset_meta: Any = None,
+    ) -> Any:
+        """Build the hub card ``push_model_to_hub`` writes: method, NFE, base checkpoint, the plugin to install."""
+        from .hub_card import make_model_card
+
+        return make_model_card(self, dataset_repo_id, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+
     # --- Training progress ------------------------------------------------------------------------
     @property
     def trained_steps(self) -> int:
