@@ -12,6 +12,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from .methods import METHODS as METHOD_REGISTRY
@@ -133,6 +134,9 @@ class CFVLAConfig(PreTrainedConfig):
     method: str = "cf"
     num_inference_steps: int | None = None  # flow: 10, shortcut: 2 when unset
     recipe: str = "paper"
+    # Real-time chunking (LeRobot's RTC guidance of the Euler sampler), method=flow only; set by lerobot-rollout's
+    # RTC inference (policy.config.rtc_config = ...; policy.init_rtc_processor()) or by hand. None: off.
+    rtc_config: RTCConfig | None = None
 
     # CF coarse stage (t = 1)
     coarse_input: str | None = None
@@ -256,6 +260,12 @@ class CFVLAConfig(PreTrainedConfig):
         self._validate()
 
     def _validate(self) -> None:
+        if self.rtc_config is not None and self.rtc_config.enabled and self.method != "flow":
+            raise ValueError(
+                f"rtc_config (real-time chunking) works with method=flow only, got method={self.method!r}: RTC "
+                "guides the steps of an Euler sampler; CF and MIP take two fixed passes and the shortcut's "
+                "flow-map steps are not what RTC's guidance assumes. Set rtc_config=null, or use a flow checkpoint."
+            )
         _choice("coarse_input", self.coarse_input, COARSE_INPUTS)
         _choice("coarse_inference", self.coarse_inference, COARSE_INFERENCE)
         _choice("lite_vision_encoder", self.lite_vision_encoder, LITE_VISION_ENCODERS)

@@ -121,6 +121,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.__dict__["_untrained_refusal"] = None
         self.__dict__["_loaded_from"] = None  # the checkpoint this policy was loaded from, if any
         self.__dict__["_run_settled"] = False  # the first switch to training mode has read the run
+        self.__dict__["rtc_processor"] = None
+        self.init_rtc_processor()
 
     def generate_model_card(
         self,
@@ -278,11 +280,52 @@ class CFVLAPolicy(PreTrainedPolicy):
         """Clear the action queue (call at every episode start)."""
         self._queue.clear()
 
+    def supports_rtc(self) -> bool:
+        """Real-time chunking (LeRobot's RTC guidance of Euler sampling): the flow baseline only."""
+        return self.config.method == "flow"
+
+    def init_rtc_processor(self) -> None:
+        """Build LeRobot's ``RTCProcessor`` from ``config.rtc_config`` (as LeRobot's rollout does after setting it)."""
+        rtc = self.config.rtc_config
+        if rtc is None or not rtc.enabled:
+            self.__dict__["rtc_processor"] = None
+            return
+        if not self.supports_rtc():
+            raise ValueError(
+                f"Real-time chunking needs method=flow; this checkpoint samples with method={self.config.method!r} "
+                "(CF and MIP take two fixed passes, the shortcut takes flow-map steps). Run it without RTC "
+                "(lerobot-rollout --inference.type=sync), or use a method=flow checkpoint."
+            )
+        from lerobot.policies.rtc.modeling_rtc import RTCProcessor
+
+        self.__dict__["rtc_processor"] = RTCProcessor(rtc)
+
+    def _rtc_guidance(self, kwargs: dict[str, Any]) -> Any:
+        """Collect the RTC inputs of a ``predict_action_chunk`` call (None without RTC; RTC inputs then error)."""
+        from .methods.flow import RealTimeChunking
+
+        given = {k: kwargs.get(k) for k in ("inference_delay", "prev_chunk_left_over", "execution_horizon")}
+        if self.rtc_processor is None:
+            if given["prev_chunk_left_over"] is not None:
+                raise ValueError(
+                    "predict_action_chunk got prev_chunk_left_over, but real-time chunking is off: set "
+                    "policy.config.rtc_config = RTCConfig(...) and call policy.init_rtc_processor() (method=flow "
+                    "only), or drop the argument."
+                )
+            return None
+        return RealTimeChunking(processor=self.rtc_processor, **given)
+
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
-        """Encode the observation once, then run the method's sampler: (B, chunk_size, action_dim)."""
+        """Encode the observation once, then run the method's sampler: (B, chunk_size, action_dim).
+
+        ``noise`` (B, H, A) replaces the sampled starting noise. With real-time chunking on (method=flow,
+        ``init_rtc_processor``), ``inference_delay``, ``prev_chunk_left_over`` and ``execution_horizon`` guide the
+        sampler as LeRobot's RTC does for pi0.5.
+        """
         if self._untrained_refusal is not None:
             raise RuntimeError(self._untrained_refusal)
+        guidance = self._rtc_guidance(kwargs)
         context = self.model.backbone.encode(batch)
         noise = kwargs.get("noise")  # (B, H, A) or (B, H, chunk_dim); missing dims are zero
         dim = self.model.backbone.chunk_dim
@@ -292,7 +335,12 @@ class CFVLAPolicy(PreTrainedPolicy):
             noise = torch.randn(shape, device=self.model.trained_steps.device, dtype=torch.float32)
         noise = F.pad(noise, (0, dim - noise.shape[-1]))
         # sampled as trained: with the phase of the last step taken (a run of exactly phase1_steps is Phase I)
-        chunk = self.method.sample(self.model.backbone.expert(context), noise, max(self.trained_steps - 1, 0))
+        step = max(self.trained_steps - 1, 0)
+        expert = self.model.backbone.expert(context)
+        if guidance is None:
+            chunk = self.method.sample(expert, noise, step)
+        else:
+            chunk = self.method.sample(expert, noise, step, guidance=guidance)
         return chunk[..., : self.action_dim]
 
     @torch.no_grad()

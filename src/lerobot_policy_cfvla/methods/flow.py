@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from lerobot.policies.common.flow_matching import euler_integrate, sample_time_beta
 from torch import Tensor
 
 from .base import Expert, ExpertSpec, LossOutput, TeacherFactory, masked_mean
+
+
+@dataclass
+class RealTimeChunking:
+    """LeRobot's RTC guidance inputs for one chunk (``processor`` None: plain Euler)."""
+
+    processor: Any = None  # lerobot.policies.rtc.modeling_rtc.RTCProcessor
+    inference_delay: int | None = None
+    prev_chunk_left_over: Tensor | None = None
+    execution_horizon: int | None = None
 
 
 @dataclass
@@ -61,9 +72,25 @@ class FlowMethod:
         return LossOutput(per_sample=loss, logs={"loss_flow": loss.mean().item()})
 
     @torch.no_grad()
-    def sample(self, predict: Expert, noise: Tensor, step: int = 0) -> Tensor:
-        """Euler: ``x <- x - (1/N) pi_u(o, x, t)`` for t = 1, 1 - 1/N, ..., 1/N."""
-        return euler_integrate(lambda x, t: predict(x, t).velocity, noise, self.s.num_inference_steps)
+    def sample(
+        self, predict: Expert, noise: Tensor, step: int = 0, guidance: RealTimeChunking | None = None
+    ) -> Tensor:
+        """Euler: ``x <- x - (1/N) pi_u(o, x, t)`` for t = 1, 1 - 1/N, ..., 1/N.
+
+        With ``guidance``, each velocity goes through LeRobot's RTC processor, which pulls the first
+        ``inference_delay`` actions towards the previous chunk's unexecuted ones (Black et al., real-time chunking).
+        """
+        rtc = guidance or RealTimeChunking()
+        return euler_integrate(
+            lambda x, t: predict(x, t).velocity,
+            noise,
+            self.s.num_inference_steps,
+            rtc_processor=rtc.processor,
+            rtc_enabled=rtc.processor is not None,
+            inference_delay=rtc.inference_delay,
+            prev_chunk_left_over=rtc.prev_chunk_left_over,
+            execution_horizon=rtc.execution_horizon,
+        )
 
     def num_evaluations(self, step: int = 0) -> int:
         return self.s.num_inference_steps
