@@ -124,7 +124,8 @@ def write_report(
     )
     entries = aggregate_sim(compared, rows, profile.tasks, latency)
     curve_records = [c for c in outcome.get("curve", []) if not complete or c["seed"] in complete]
-    curves = learning_curves(compared, curve_records, rows, profile.tasks, profile.steps)
+    final_steps = {r.id: profile.steps + (r.train_steps(profile.steps) if r.init_from else 0) for r in rows}
+    curves = learning_curves(compared, curve_records, rows, profile.tasks, final_steps)
     example = outcome["evaluations"][0]["result"]["checkpoint"] if outcome["evaluations"] else "<checkpoint>"
     results = {
         "tier": "metaworld",
@@ -164,7 +165,9 @@ def write_report(
             f"the same runs, {profile.curve_eval_episodes or profile.eval_episodes} episodes per task and seed "
             f"before the last, {profile.eval_episodes} at the last):",
             "",
-            curve_table(curves, {r.id: r.label for r in rows}, profile.curve_steps),
+            curve_table(
+                curves, {r.id: r.label for r in rows}, sorted({p["step"] for c in curves.values() for p in c})
+            ),
         ]
     observations = (
         f"Rendering, identical for demos and evaluation: `--env.type=metaworld_fast` at "

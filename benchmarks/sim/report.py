@@ -193,12 +193,13 @@ def learning_curves(
     curve: Sequence[dict],
     rows: Sequence[SimRow],
     tasks: Sequence[str],
-    final_step: int,
+    final_step: int | dict[str, int],
 ) -> dict[str, list[dict[str, Any]]]:
     """``{row: [{"step", "seeds", "tasks", "overall"}, ...]}``: success per saved checkpoint, pooled over seeds.
 
     The intermediate points come from the learning-curve evaluations (``curve_step`` in their config), the
-    last from the final evaluations at ``final_step``; each pools its tasks' episodes over the seeds present.
+    last from the final evaluations at ``final_step`` (or ``final_step[row]``: a fine-tuning ends later); each
+    pools its tasks' episodes over the seeds present.
     """
     out: dict[str, list[dict[str, Any]]] = {}
     for row in rows:
@@ -208,7 +209,7 @@ def learning_curves(
                 by_step.setdefault(int(record["config"]["curve_step"]), []).append(record)
         finals = [r for r in evaluations if r["row"] == row.id]
         if finals:
-            by_step[final_step] = finals
+            by_step[final_step if isinstance(final_step, int) else final_step[row.id]] = finals
         points = []
         for step in sorted(by_step):
             records = sorted(by_step[step], key=lambda r: r["seed"])

@@ -17,14 +17,14 @@ from ..common.results import ResultCache, RunSpec
 from .dataset import dataset_settings, ensure_dataset
 from .evaluate import evaluate
 from .profile import SimProfile
-from .rows import SimRow, policy_fields
-from .train import checkpoint_dir, run_training
+from .rows import SIM_ROWS_BY_ID, SimRow, policy_fields
+from .train import checkpoint_dir, finetune_command, run_training
 
 BENCH_VERSION = 1  # bump when a code change changes what a training gives (retrains and re-evaluates all)
 EVAL_VERSION = 2  # bump when a code change changes what an evaluation gives (re-evaluates, keeps trainings)
 # 2: the policy's sampling noise is seeded as lerobot-eval seeds it (set_seed(--seed) before make_env)
 
-TrainFn = Callable[[SimRow, SimProfile, Path, Path, int], dict]
+TrainFn = Callable[..., dict]  # (row, profile, dataset_root, out_dir, seed[, command]) -> training record
 EvalFn = Callable[[str, dict, SimProfile], dict]
 
 
@@ -44,7 +44,17 @@ def train_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
         "policy_type": row.policy_type,
         "fields": policy_fields(row, profile),
     }
+    if row.init_from:  # a fine-tuning: the row's own fields on top of the base row's checkpoint
+        base = train_spec(SIM_ROWS_BY_ID[row.init_from], seed, profile)
+        config["fields"] = dict(row.train)
+        config["init_from"], config["init_steps"] = base.key, row.train_steps(profile.steps)
+        config["training"].pop("save_freq", None)  # a fine-tuning saves its last checkpoint only
     return RunSpec(group="train", row=row.train_id, seed=seed, config=config)
+
+
+def curve_steps(row: SimRow, profile: SimProfile) -> tuple[int, ...]:
+    """The learning-curve steps evaluated before the last (none for a fine-tuning: its base row has them)."""
+    return () if row.init_from else profile.curve_steps[:-1]
 
 
 def eval_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
@@ -103,7 +113,7 @@ def run_sim_benchmark(
 
     def missing(seed: int, group: list[SimRow]) -> bool:
         specs = [eval_spec(r, seed, profile) for r in group]
-        specs += [curve_spec(r, seed, profile, step) for r in group for step in profile.curve_steps[:-1]]
+        specs += [curve_spec(r, seed, profile, step) for r in group for step in curve_steps(r, profile)]
         return any(cache.get(spec) is None for spec in specs)
 
     todo = [(s, g) for s, g in jobs if missing(s, g)]
@@ -115,9 +125,18 @@ def run_sim_benchmark(
         tspec = train_spec(group[0], seed, profile)
         trained = cache.get(tspec)
         if trained is None or not Path(trained["result"]["checkpoint"], "config.json").is_file():
-            log(f"training {group[0].train_id} seed {seed} ({profile.steps} steps)")
-            result = train_fn(group[0], profile, dataset_root, checkpoint_root(work_dir, tspec), seed)
-            trained = cache.put(tspec, result, **provenance)
+            row = group[0]
+            args = [row, profile, dataset_root, checkpoint_root(work_dir, tspec), seed]
+            if row.init_from:
+                base = cache.get(train_spec(SIM_ROWS_BY_ID[row.init_from], seed, profile))
+                if base is None:
+                    raise RuntimeError(
+                        f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not "
+                        f"trained yet: put {row.init_from} before it in --rows."
+                    )
+                args.append(finetune_command(*args, base["result"]["checkpoint"]))
+            log(f"training {row.train_id} seed {seed} ({row.train_steps(profile.steps)} steps)")
+            trained = cache.put(tspec, train_fn(*args), **provenance)
         for row in group:
             espec = eval_spec(row, seed, profile)
             if cache.get(espec) is not None:
@@ -128,7 +147,7 @@ def run_sim_benchmark(
             rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
             log(f"  {row.id:15s} seed {seed}: {rates} ({result['eval_seconds']:.0f} s)")
         run_dir = Path(trained["result"]["checkpoint"]).parents[2]
-        for step in profile.curve_steps[:-1]:
+        for step in curve_steps(group[0], profile):
             for row in group:
                 cspec = curve_spec(row, seed, profile, step)
                 if cache.get(cspec) is not None:
@@ -148,7 +167,7 @@ def run_sim_benchmark(
         cache.get(curve_spec(r, s, profile, step))
         for s in profile.seeds
         for r in rows
-        for step in profile.curve_steps[:-1]
+        for step in curve_steps(r, profile)
     ]
     return {
         "dataset": {"root": str(dataset_root), **dataset_summary},

@@ -54,7 +54,7 @@ def finetune_command(
     """
     from ..common.rows import FLOW_TEACHER
 
-    profile = replace(profile, steps=row.train_steps(profile.steps))
+    profile = replace(profile, steps=row.train_steps(profile.steps), curve_points=1)
     run_args = [
         a
         for a in train_command(row, profile, dataset_root, out_dir, seed)[1:]
