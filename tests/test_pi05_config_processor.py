@@ -199,3 +199,46 @@ def test_full_size_pi05_without_weights_is_refused_unless_from_scratch_is_asked_
     with torch.device("meta"):  # the 3.6B network is built (on the meta device: no memory)
         policy = CFVLAPolicy(config)
     assert sum(p.numel() for p in policy.parameters()) > 3e9
+
+
+class _AcceleratorMadeError(Exception):
+    pass
+
+
+def _lerobot_train_mixed_precision(monkeypatch, policy_config) -> str | None:
+    """The ``mixed_precision`` lerobot-train gives Accelerate for this policy config (the run stops there)."""
+    import accelerate
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.scripts import lerobot_train
+
+    def stop(**kwargs):
+        raise _AcceleratorMadeError(kwargs.get("mixed_precision"))
+
+    monkeypatch.setattr(accelerate, "Accelerator", stop)
+    cfg = TrainPipelineConfig(dataset=DatasetConfig(repo_id="local/none"), policy=policy_config)
+    with pytest.raises(_AcceleratorMadeError) as made:
+        lerobot_train.train(cfg)
+    return made.value.args[0]
+
+
+def test_lerobot_train_autocasts_from_pi05_dtype_as_for_lerobots_pi05(monkeypatch):
+    from helpers import tiny_config, tiny_pi05_config
+
+    bf16 = tiny_pi05_config(pi05_dtype="bfloat16", pi05_from_scratch=True)
+    assert bf16.dtype == "bfloat16"
+    assert _lerobot_train_mixed_precision(monkeypatch, bf16) == "bf16"
+    fp32 = tiny_pi05_config(pi05_from_scratch=True)
+    assert _lerobot_train_mixed_precision(monkeypatch, fp32) == "no"
+    lite = tiny_config(use_amp=True)
+    assert not hasattr(lite, "dtype")  # lite keeps LeRobot's use_amp meaning
+    assert _lerobot_train_mixed_precision(monkeypatch, lite) == "bf16"
+    assert _lerobot_train_mixed_precision(monkeypatch, tiny_config()) is None
+
+
+def test_use_amp_with_pi05_warns_that_lerobot_train_uses_pi05_dtype(caplog):
+    from helpers import tiny_pi05_config
+
+    with caplog.at_level("WARNING"):
+        tiny_pi05_config(use_amp=True, pi05_from_scratch=True)
+    assert "autocasts from pi05_dtype" in caplog.text

@@ -376,6 +376,12 @@ class CFVLAConfig(PreTrainedConfig):
 
     def _validate_pi05(self) -> None:
         _choice("pi05_dtype", self.pi05_dtype, PI05_DTYPES)
+        if self.use_amp:
+            logger.warning(
+                "use_amp=true with backbone=pi05: lerobot-train ignores use_amp for a policy with a precision "
+                "setting (as for LeRobot's pi05) and autocasts from pi05_dtype instead; lerobot-eval does honour "
+                "use_amp. For bf16 set --policy.pi05_dtype=bfloat16."
+            )
         _choice("pi05_compile_mode", self.pi05_compile_mode, PI05_COMPILE_MODES)
         for name in (*PI05_SIZE_FIELDS, "pi05_tokenizer_max_length"):
             if getattr(self, name) < 1:
@@ -412,6 +418,22 @@ class CFVLAConfig(PreTrainedConfig):
         )
 
     # --- Derived ----------------------------------------------------------------------------------
+    @property
+    def dtype(self) -> str:
+        """pi05's precision under the name LeRobot's pi05 uses: ``lerobot-train`` drives autocast from it.
+
+        ``lerobot-train`` reads a policy's ``dtype`` (bfloat16 -> Accelerate's bf16 autocast, float32 -> none)
+        and falls back to ``use_amp`` only for policies without one. For ``backbone=pi05`` this is
+        ``pi05_dtype``, so ``--policy.pi05_dtype=bfloat16`` trains as LeRobot's ``--policy.dtype=bfloat16`` does
+        (bf16 weights, fp32 vision tower and norms, bf16 autocast). The lite backbone has none (AttributeError),
+        so there ``--policy.use_amp=true`` keeps its meaning.
+        """
+        if self.backbone != "pi05":
+            raise AttributeError(
+                "dtype: only backbone=pi05 has a precision setting (pi05_dtype); lite uses use_amp"
+            )
+        return self.pi05_dtype
+
     @property
     def expert_spec(self):
         """What the configured method needs from the action expert (``methods.ExpertSpec``)."""
