@@ -242,3 +242,19 @@ def test_use_amp_with_pi05_warns_that_lerobot_train_uses_pi05_dtype(caplog):
     with caplog.at_level("WARNING"):
         tiny_pi05_config(use_amp=True, pi05_from_scratch=True)
     assert "autocasts from pi05_dtype" in caplog.text
+
+
+def test_a_bf16_pi05_trains_under_lerobot_trains_bf16_autocast():
+    from helpers import pi05_batch, tiny_pi05_config
+
+    from lerobot_policy_cfvla import CFVLAPolicy
+
+    policy = CFVLAPolicy(tiny_pi05_config(pi05_dtype="bfloat16", pi05_from_scratch=True))
+    with torch.autocast(
+        "cpu", dtype=torch.bfloat16
+    ):  # what Accelerate's mixed_precision="bf16" wraps forward in
+        loss, _ = policy.forward(pi05_batch(2))
+    loss.backward()
+    assert torch.isfinite(loss)
+    grads = [p.grad for p in policy.parameters() if p.requires_grad]
+    assert any(g is not None for g in grads) and all(g is None or torch.isfinite(g).all() for g in grads)
