@@ -1,8 +1,9 @@
-"""The whole CF-VLA benchmark in one resumable command: the synthetic tier, the MetaWorld tier, the bypass tier.
+"""The whole CF-VLA benchmark in one resumable command: synthetic, MetaWorld (pixels and state), bypass.
 
     python benchmarks/run_benchmark.py --profile quick   # every tier's quick profile
     python benchmarks/run_benchmark.py --profile full    # every tier's full profile (not timed from scratch)
 
+The MetaWorld state tier runs ``sim_tier.py --profile state`` (``state_quick`` for the quick profile).
 Each tier caches every finished run under its results folder (``benchmarks/results/synthetic_<profile>``,
 ``benchmarks/results/sim_<profile>``, ``benchmarks/results/bypass_<profile>``), so rerunning the command after
 an interruption continues where it stopped. Extra arguments after ``--`` go to the MetaWorld tier
@@ -27,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", choices=("quick", "full"), default="quick")
     parser.add_argument("--skip-synthetic", action="store_true", help="do not run the synthetic tier")
     parser.add_argument("--skip-bypass", action="store_true", help="do not run the bypass tier")
+    parser.add_argument("--skip-state", action="store_true", help="do not run the MetaWorld state tier")
     parser.add_argument("sim_args", nargs=argparse.REMAINDER, help="-- then arguments for sim_tier.py")
     args = parser.parse_args(argv)
     sim_args = [a for a in args.sim_args if a != "--"]
@@ -37,6 +39,9 @@ def main(argv: list[str] | None = None) -> int:
             [str(HERE / "synthetic_tier.py"), "--profile", args.profile, "--out", str(synthetic_out)]
         )
     steps.append([str(HERE / "sim_tier.py"), "--profile", args.profile, "--no-progress", *sim_args])
+    if not args.skip_state:
+        state = "state" if args.profile == "full" else "state_quick"
+        steps.append([str(HERE / "sim_tier.py"), "--profile", state, "--no-progress", *sim_args])
     if not args.skip_bypass:
         steps.append([str(HERE / "bypass_tier.py"), "--profile", args.profile])
     for command in steps:

@@ -44,7 +44,14 @@ from benchmarks.sim.report import (  # noqa: E402
     plot_success_per_task,
     plot_success_vs_latency,
 )
-from benchmarks.sim.rows import SIM_ROWS, SIM_ROWS_BY_ID, SimRow, cli_fields, policy_fields  # noqa: E402
+from benchmarks.sim.rows import (  # noqa: E402
+    PROFILE_ROWS,
+    SIM_ROWS,
+    SIM_ROWS_BY_ID,
+    SimRow,
+    cli_fields,
+    policy_fields,
+)
 from benchmarks.sim.runner import latency_checkpoints, run_sim_benchmark  # noqa: E402
 from lerobot_policy_cfvla.envs import STATE_OBS  # noqa: E402
 
@@ -95,7 +102,8 @@ def select(args: argparse.Namespace) -> tuple[SimProfile, list[SimRow]]:
     if args.eval_episodes:
         overrides["eval_episodes"] = args.eval_episodes
     profile = replace(profile, **overrides)
-    ids = [row.id for row in SIM_ROWS] if not args.rows else [r.strip() for r in args.rows.split(",")]
+    default = PROFILE_ROWS.get(args.profile, [row.id for row in SIM_ROWS])
+    ids = list(default) if not args.rows else [r.strip() for r in args.rows.split(",")]
     unknown = [r for r in ids if r not in SIM_ROWS_BY_ID]
     if unknown:
         raise SystemExit(f"unknown rows {unknown}; choose from {list(SIM_ROWS_BY_ID)}")
@@ -122,10 +130,10 @@ def write_report(
     compared = (
         [e for e in outcome["evaluations"] if e["seed"] in complete] if complete else outcome["evaluations"]
     )
-    entries = aggregate_sim(compared, rows, profile.tasks, latency)
+    entries = aggregate_sim(compared, rows, profile.evaluated_tasks, latency)
     curve_records = [c for c in outcome.get("curve", []) if not complete or c["seed"] in complete]
     final_steps = {r.id: profile.steps + (r.train_steps(profile.steps) if r.init_from else 0) for r in rows}
-    curves = learning_curves(compared, curve_records, rows, profile.tasks, final_steps)
+    curves = learning_curves(compared, curve_records, rows, profile.evaluated_tasks, final_steps)
     example = outcome["evaluations"][0]["result"]["checkpoint"] if outcome["evaluations"] else "<checkpoint>"
     results = {
         "tier": "metaworld",
@@ -179,11 +187,11 @@ def write_report(
     )
     every_run_table = []
     if len(compared) < len(outcome["evaluations"]):
-        every_run = aggregate_sim(outcome["evaluations"], rows, profile.tasks, latency)
+        every_run = aggregate_sim(outcome["evaluations"], rows, profile.evaluated_tasks, latency)
         every_run_table = [
             "Every finished run, including seeds not every row has finished (rows may differ in seeds):",
             "",
-            markdown_table(every_run, profile.tasks),
+            markdown_table(every_run, profile.evaluated_tasks),
         ]
     lines = [
         f"# MetaWorld tier ({name} profile)",
@@ -198,7 +206,8 @@ def write_report(
         f"{'those seeds' if complete else 'every finished run'} ({len(outcome['evaluations']) - len(compared)} "
         "finished evaluations of other seeds are in sim_results.json).",
         "",
-        f"Tasks {list(profile.tasks)}; {outcome['dataset']['episodes']} expert demos "
+        f"Tasks {list(profile.tasks)} (evaluated: {list(profile.evaluated_tasks)}); "
+        f"{outcome['dataset']['episodes']} expert demos "
         f"({profile.demos_per_task} per task, action noise std {profile.demo_noise_std}, "
         f"{outcome['dataset']['frames']} frames); every row trains {profile.steps} steps at batch "
         f"{profile.batch_size} and is evaluated on {profile.eval_episodes} episodes per task and seed (env "
@@ -210,7 +219,7 @@ def write_report(
         "checkpoint; action sampling = the cfvla sampler alone; whole chunk = `select_action` after `reset` "
         "(encoding plus sampling) for every policy; ratios to flow NFE 10.",
         "",
-        markdown_table(entries, profile.tasks),
+        markdown_table(entries, profile.evaluated_tasks),
         *every_run_table,
         *curve_lines,
         "Rows (`--policy.*` at training; evaluation-time overrides):",
@@ -228,7 +237,7 @@ def write_report(
     (out / "sim_table.md").write_text("\n".join(lines))
     try:
         plot_success_vs_latency(entries, out / "sim_success_vs_latency.png")
-        plot_success_per_task(entries, profile.tasks, out / "sim_success_per_task.png")
+        plot_success_per_task(entries, profile.evaluated_tasks, out / "sim_success_per_task.png")
         if profile.curve_points > 1:
             plot_learning_curves(curves, {r.id: r.label for r in rows}, out / "sim_learning_curves.png")
     except ImportError:

@@ -34,7 +34,7 @@ from .rows import cli_fields
 def env_config(profile: SimProfile, tasks: tuple[str, ...] | None = None) -> MetaworldFastEnv:
     """The eval env: LeRobot's MetaWorld with the profile's render settings and episode cap."""
     return MetaworldFastEnv.from_render_settings(
-        ",".join(tasks or profile.tasks), profile.render, profile.obs_type
+        ",".join(tasks or profile.evaluated_tasks), profile.render, profile.obs_type
     )
 
 
@@ -119,11 +119,11 @@ def evaluate(checkpoint: str | Path, overrides: dict[str, Any], profile: SimProf
     finally:
         close_envs(envs)
     metrics = {entry["task_group"]: entry["metrics"] for entry in info["per_task"]}
-    missing = [t for t in profile.tasks if t not in metrics]
+    missing = [t for t in profile.evaluated_tasks if t not in metrics]
     if missing:
         raise RuntimeError(f"eval_policy_all returned no episodes for tasks {missing}")
     return {
-        "tasks": {t: [bool(s) for s in metrics[t]["successes"]] for t in profile.tasks},
-        "sum_rewards": {t: [float(r) for r in metrics[t]["sum_rewards"]] for t in profile.tasks},
+        "tasks": {t: [bool(s) for s in metrics[t]["successes"]] for t in profile.evaluated_tasks},
+        "sum_rewards": {t: [float(r) for r in metrics[t]["sum_rewards"]] for t in profile.evaluated_tasks},
         "eval_seconds": time.perf_counter() - start,
     }

@@ -35,6 +35,9 @@ class SimProfile:
     # curve_eval_episodes per task and seed (the last one is the final evaluation, with eval_episodes).
     curve_points: int = 1
     curve_eval_episodes: int | None = None
+    # The tasks evaluated, when not all of the trained ones (chosen by measurement, e.g. where flow NFE 10 is
+    # neither at 0 nor at 100%); None: every task. Training is multi-task on ``tasks`` either way.
+    eval_tasks: tuple[str, ...] | None = None
     # How the work runs, not what it gives (so not in the cache keys; tests check both claims):
     # lerobot-train's DataLoader workers are forked instead of LeRobot's default "spawn", which re-imports
     # LeRobot in each worker (~17 s per training here). The dataset holds images, not videos, so no
@@ -64,8 +67,17 @@ class SimProfile:
             raise ValueError(
                 f"curve_points must divide steps ({self.steps}) and be >= 1, got {self.curve_points}"
             )
+        if self.eval_tasks is not None and (not self.eval_tasks or set(self.eval_tasks) - set(self.tasks)):
+            raise ValueError(
+                f"eval_tasks must be a non-empty subset of tasks {self.tasks}, got {self.eval_tasks}"
+            )
         if self.curve_eval_episodes is not None and self.curve_eval_episodes < 1:
             raise ValueError(f"curve_eval_episodes must be >= 1 or None, got {self.curve_eval_episodes}")
+
+    @property
+    def evaluated_tasks(self) -> tuple[str, ...]:
+        """The tasks every evaluation runs: ``eval_tasks``, else every trained task."""
+        return self.eval_tasks or self.tasks
 
     @property
     def curve_steps(self) -> tuple[int, ...]:
@@ -139,6 +151,29 @@ PROFILES: dict[str, SimProfile] = {
         eval_episodes=20,
         curve_points=6,
         curve_eval_episodes=10,
+        **_STATE,
+    ),
+    # The converged state tier: the calibration's data and budget (so its flow training is this tier's seed 0
+    # flow), every row of PROFILE_ROWS["state"], 3 seeds, 20 episodes per task and seed at the end (60 per row
+    # and task), 10 at each earlier checkpoint of the learning curve.
+    "state": SimProfile(
+        tasks=STATE_CANDIDATE_TASKS,
+        seeds=(0, 1, 2),
+        demos_per_task=25,
+        steps=6000,
+        eval_episodes=20,
+        curve_points=6,
+        curve_eval_episodes=10,
+        **_STATE,
+    ),
+    # A smoke run of the state pipeline (2 tasks, 100 steps): not a result.
+    "state_quick": SimProfile(
+        tasks=STATE_CANDIDATE_TASKS[:2],
+        seeds=(0,),
+        demos_per_task=5,
+        steps=100,
+        eval_episodes=5,
+        curve_points=2,
         **_STATE,
     ),
 }

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from ..common.rows import ROWS, Row
+from ..common.rows import FLOW_TEACHER, ROWS, Row
 from .profile import SimProfile
 
 
@@ -30,13 +30,50 @@ class SimRow(Row):
         return f"{self.policy_type}:{start}{super().train_id}"
 
 
+# The plugin's flow -> shortcut recipe (README, Shortcut): the flow row's checkpoint fine-tuned as a shortcut model
+# for FINETUNE_STEPS more steps, distilled from that flow checkpoint as a frozen teacher.
+FINETUNE_STEPS = 1000
+_FINETUNE = {"method": "shortcut", "num_inference_steps": 2, "shortcut_teacher_path": FLOW_TEACHER}
+FINETUNE_ROWS = tuple(
+    SimRow(
+        f"shortcut_ft{k}",
+        f"shortcut fine-tuned from flow ({FINETUNE_STEPS} steps, flow teacher), NFE {k}",
+        _FINETUNE,
+        {"num_inference_steps": k},
+        init_from="flow10",
+        init_steps=FINETUNE_STEPS,
+    )
+    for k in (1, 2, 4)
+)
 SIM_ROWS: tuple[SimRow, ...] = (
     *(SimRow(r.id, r.label, r.train, r.infer) for r in ROWS),
     SimRow("act", "LeRobot ACT", {}, policy_type="act"),
     SimRow("diffusion", "LeRobot diffusion (DDIM, 10 steps)", {}, policy_type="diffusion"),
+    *FINETUNE_ROWS,
 )
 SIM_ROWS_BY_ID = {row.id: row for row in SIM_ROWS}
 REFERENCE_ROW = "flow10"
+# The rows a profile runs when --rows is not given (every row otherwise), in the order they train: the rows the
+# issue's comparison needs first, so that a partial run holds them.
+PROFILE_ROWS = {
+    "state": (
+        "flow10",
+        "flow2",
+        "cf",
+        "shortcut_ft1",
+        "shortcut_ft2",
+        "shortcut_ft4",
+        "mip",
+        "act",
+        "diffusion",
+        "cf_release",
+        "cf_no_phase1",
+        "shortcut1",
+        "shortcut2",
+        "shortcut4",
+    ),
+    "state_quick": ("flow10", "cf", "act"),
+}
 
 
 def policy_fields(row: SimRow, profile: SimProfile) -> dict[str, Any]:

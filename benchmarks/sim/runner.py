@@ -59,7 +59,7 @@ def curve_steps(row: SimRow, profile: SimProfile) -> tuple[int, ...]:
 
 def eval_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
     """Cache identity of one evaluation: its training, the evaluation settings and the overrides."""
-    settings = {k: getattr(profile, k) for k in EVAL_SETTINGS} | {"tasks": list(profile.tasks)}
+    settings = {k: getattr(profile, k) for k in EVAL_SETTINGS} | {"tasks": list(profile.evaluated_tasks)}
     config = train_spec(row, seed, profile).config | {
         "eval_version": EVAL_VERSION,
         "evaluation": settings,

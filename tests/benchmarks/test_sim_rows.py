@@ -27,7 +27,12 @@ def test_inference_only_rows_share_their_training_and_nothing_else_does():
     for row in SIM_ROWS:
         by_training.setdefault(row.train_id, set()).add(row.id)
     shared = sorted(sorted(ids) for ids in by_training.values() if len(ids) > 1)
-    assert shared == [["cf", "cf_nfe1"], ["flow10", "flow2"], ["shortcut1", "shortcut2", "shortcut4"]]
+    assert shared == [
+        ["cf", "cf_nfe1"],
+        ["flow10", "flow2"],
+        ["shortcut1", "shortcut2", "shortcut4"],
+        ["shortcut_ft1", "shortcut_ft2", "shortcut_ft4"],
+    ]
 
 
 def test_cli_values_are_what_draccus_parses():
@@ -50,7 +55,7 @@ def test_budget_is_shared_and_row_fields_win():
     assert diffusion["horizon"] % 2 ** len(diffusion["down_dims"]) == 0  # the U-Net's downsampling needs it
 
 
-@pytest.mark.parametrize("row_id", [row.id for row in SIM_ROWS])
+@pytest.mark.parametrize("row_id", [row.id for row in SIM_ROWS if not row.init_from])
 def test_train_command_parses_into_lerobot_train_config(row_id, tmp_path):
     row = SIM_ROWS_BY_ID[row_id]
     command = train_command(row, PROFILE, tmp_path / "data", tmp_path / "out", seed=2)
@@ -92,3 +97,14 @@ def test_eval_envs_are_clamped_to_the_episodes():
     base = dict(tasks=("push-v3",), seeds=(0,), demos_per_task=1, steps=1, eval_batch_size=10)
     assert SimProfile(**base, eval_episodes=4).eval_n_envs == 4
     assert SimProfile(**base, eval_episodes=25).eval_n_envs == 10
+
+
+def test_a_fine_tuning_command_parses_with_the_base_checkpoint_as_path_and_teacher(tmp_path):
+    from benchmarks.sim.train import finetune_command
+
+    row = SIM_ROWS_BY_ID["shortcut_ft2"]
+    base = str(tmp_path / "flow" / "pretrained_model")
+    command = finetune_command(row, PROFILE, tmp_path / "data", tmp_path / "out", 1, base)
+    assert f"--policy.path={base}" in command and f"--policy.shortcut_teacher_path={base}" in command
+    assert f"--steps={row.train_steps(PROFILE.steps)}" in command
+    assert not any(a.startswith("--policy.type") or a.startswith("--policy.backbone") for a in command)

@@ -241,19 +241,12 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
 
 def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed(tmp_path):
     """``init_from`` rows train with ``--policy.path=<base checkpoint>`` and have no learning curve of their own."""
-    from benchmarks.sim.rows import SimRow
     from benchmarks.sim.runner import train_spec
     from lerobot_policy_cfvla.envs import STATE_OBS
 
     profile = replace(PROFILE, obs_type=STATE_OBS, steps=4, curve_points=2, seeds=(0, 1))
-    finetune = SimRow(
-        "shortcut_ft2",
-        "shortcut fine-tuned from flow",
-        {"method": "shortcut", "shortcut_teacher_path": "@flow"},
-        {"num_inference_steps": 2},
-        init_from="flow10",
-        init_steps=3,
-    )
+    finetune = SIM_ROWS_BY_ID["shortcut_ft2"]
+    assert finetune.init_from == "flow10"
     commands, evaluated = [], []
 
     def fake_train(row, prof, dataset_root, out_dir, seed, command=None):
@@ -265,25 +258,18 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
         evaluated.append((checkpoint, prof.eval_episodes))
         return {"tasks": {TASK: [True]}, "sum_rewards": {TASK: [1.0]}, "eval_seconds": 0.1}
 
-    import benchmarks.sim.rows as rows_module
-
-    rows_module.SIM_ROWS_BY_ID.setdefault("shortcut_ft2", finetune)
-    try:
-        outcome = run_sim_benchmark(
-            profile,
-            [SIM_ROWS_BY_ID["flow10"], finetune],
-            ResultCache(tmp_path / "runs"),
-            tmp_path / "work",
-            train_fn=fake_train,
-            eval_fn=fake_eval,
-            log=lambda _: None,
-            progress=False,
-        )
-        base_key = train_spec(SIM_ROWS_BY_ID["flow10"], 1, profile).key
-        assert train_spec(finetune, 1, profile).config["init_from"] == base_key
-    finally:
-        if rows_module.SIM_ROWS_BY_ID.get("shortcut_ft2") is finetune:
-            del rows_module.SIM_ROWS_BY_ID["shortcut_ft2"]
+    outcome = run_sim_benchmark(
+        profile,
+        [SIM_ROWS_BY_ID["flow10"], finetune],
+        ResultCache(tmp_path / "runs"),
+        tmp_path / "work",
+        train_fn=fake_train,
+        eval_fn=fake_eval,
+        log=lambda _: None,
+        progress=False,
+    )
+    base_key = train_spec(SIM_ROWS_BY_ID["flow10"], 1, profile).key
+    assert train_spec(finetune, 1, profile).config["init_from"] == base_key
     assert [(r, s) for r, s, _ in commands] == [
         ("flow10", 0),
         ("shortcut_ft2", 0),
@@ -298,5 +284,5 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
         )
         assert f"--policy.path={base_ckpt['result']['checkpoint']}" in command
         assert f"--policy.shortcut_teacher_path={base_ckpt['result']['checkpoint']}" in command
-        assert "--steps=3" in command and "--save_freq=3" in command
+        assert "--steps=4" in command and "--save_freq=4" in command  # init_steps, at most the profile's
     assert [c["row"] for c in outcome["curve"]] == ["flow10", "flow10"]  # one curve point per seed, flow only
