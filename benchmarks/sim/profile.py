@@ -125,6 +125,12 @@ STATE_CANDIDATE_TASKS = (
     "shelf-place-v3",
     "peg-insert-side-v3",
 )
+# Chosen by the calibration (benchmarks/results/sim_state_calibration, 2026-12-16): the candidates where flow
+# NFE 10 after 6000 steps (seed 0, 20 episodes each) lay between 25% and 85% success: push 80%, hammer 50%,
+# basketball 30%, shelf-place 45%, peg-insert-side 75%. Dropped near the ceiling: pick-place 90%, bin-picking
+# 90%, assembly 95% (flow NFE 2 reached 95-100% on them): no row could be shown above flow there. The policies
+# still train on all eight.
+STATE_EVAL_TASKS = ("push-v3", "hammer-v3", "basketball-v3", "shelf-place-v3", "peg-insert-side-v3")
 _STATE = {
     "obs_type": STATE_OBS,
     "max_episode_steps": 300,  # the longest expert demos of these tasks average ~120 steps
@@ -155,7 +161,7 @@ PROFILES: dict[str, SimProfile] = {
     ),
     # The converged state tier: the calibration's data and budget (so its flow training is this tier's seed 0
     # flow), every row of PROFILE_ROWS["state"], 3 seeds, 20 episodes per task and seed at the end (60 per row
-    # and task), 10 at each earlier checkpoint of the learning curve.
+    # and task), 10 at each earlier checkpoint of the learning curve. Evaluated on STATE_EVAL_TASKS.
     "state": SimProfile(
         tasks=STATE_CANDIDATE_TASKS,
         seeds=(0, 1, 2),
@@ -164,6 +170,7 @@ PROFILES: dict[str, SimProfile] = {
         eval_episodes=20,
         curve_points=6,
         curve_eval_episodes=10,
+        eval_tasks=STATE_EVAL_TASKS,
         **_STATE,
     ),
     # A smoke run of the state pipeline (2 tasks, 100 steps): not a result.
