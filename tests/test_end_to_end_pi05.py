@@ -83,7 +83,7 @@ def test_train_from_a_pi05_checkpoint_checkpoints_and_resumes_across_the_phase_s
             s["registry_name"]
             for s in json.loads((pretrained / "policy_preprocessor.json").read_text())["steps"]
         ]
-        assert "pi05_prepare_state_tokenizer_processor_step" in steps and "tokenizer_processor" in steps
+        assert "pi05_prepare_state_tokenizer_processor_step" in steps and "cfvla_pi05_tokenizer" in steps
     # Phase I for steps 0..2, Phase II from step 3 (phase1_steps=3), split across the resume.
     assert "loss_endpoint" in first and "loss_fine" not in first
     assert "loss_fine" in resumed and "loss_kl" in resumed

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import draccus
 import pytest
 import torch
@@ -19,6 +21,7 @@ from helpers import (
 )
 from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
 from lerobot.policies.factory import make_pre_post_processors
+from lerobot.processor import TokenizerProcessorStep
 
 from lerobot_policy_cfvla import CFVLAConfig, CFVLAPolicy, make_cfvla_pre_post_processors
 from lerobot_policy_cfvla.backbones.pi05 import pi05_sizes
@@ -114,9 +117,10 @@ def test_pi05_pipeline_is_pi05s(tokenizer_dir):
         "NormalizerProcessorStep",
         "FillMissingTaskStep",
         "Pi05PrepareStateTokenizerProcessorStep",
-        "TokenizerProcessorStep",
+        "EmbeddedTokenizerStep",  # LeRobot's TokenizerProcessorStep, saving its tokenizer in the checkpoint
         "DeviceProcessorStep",
     ]
+    assert isinstance(pre.steps[5], TokenizerProcessorStep)
     assert [type(step).__name__ for step in post.steps] == [
         "UnnormalizerProcessorStep",
         "DeviceProcessorStep",
@@ -185,6 +189,29 @@ def test_saved_pi05_pipeline_reloads(tokenizer_dir, tmp_path):
     a, b = pre(batch), pre2(batch)
     assert torch.equal(a["observation.language.tokens"], b["observation.language.tokens"])
     assert a["observation.state"].shape == (2, STATE_DIM)
+
+
+def test_a_checkpoint_loads_its_tokenizer_where_the_training_path_does_not_exist(tmp_path):
+    """The tokenizer travels in the checkpoint: a saved local path missing on another machine does not matter."""
+    import shutil
+
+    from helpers import write_tiny_paligemma_tokenizer
+
+    moved = write_tiny_paligemma_tokenizer(tmp_path / "only_on_the_training_machine")
+    config, pre, post = pi05_processors(moved, task_when_missing=TASK)
+    ckpt = tmp_path / "ckpt"
+    pre.save_pretrained(ckpt)
+    post.save_pretrained(ckpt)
+    batch = raw_batch(batch_size=2)
+    expected = pre(batch)["observation.language.tokens"]
+    shutil.rmtree(moved)
+    saved = json.loads((ckpt / "policy_preprocessor.json").read_text())
+    assert any(step["config"].get("tokenizer_name") == str(moved) for step in saved["steps"])
+    assert all(f.suffix in (".json", ".safetensors") for f in ckpt.iterdir())  # nothing to unpickle
+    loaded, _ = make_pre_post_processors(config, pretrained_path=str(ckpt))
+    assert torch.equal(loaded(batch)["observation.language.tokens"], expected)
+    with pytest.raises(OSError, match="pi05_tokenizer_name_or_path"):  # a fresh pipeline still needs the path
+        pi05_processors(moved)
 
 
 def test_full_size_pi05_without_weights_is_refused_unless_from_scratch_is_asked_for():

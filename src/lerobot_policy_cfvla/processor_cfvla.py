@@ -3,13 +3,16 @@
 ``lite``: rename -> add batch dim -> byte-level task tokenizer -> device -> normalize; post: unnormalize -> cpu.
 ``pi05`` (pi0.5's pipeline): rename -> add batch dim -> normalize (quantiles) -> fill empty tasks -> state
 discretised into the prompt (LeRobot's pi05 step) -> PaliGemma tokenizer (LeRobot's step, any hub id or local
-directory) -> device; post: unnormalize -> cpu.
+directory, with its JSON files saved in the checkpoint: ``EmbeddedTokenizerStep``) -> device; post: unnormalize
+-> cpu.
 """
 
 from __future__ import annotations
 
 import logging
+import tempfile
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -214,15 +217,74 @@ def lite_input_steps(config: CFVLAConfig, steps: Any) -> list:
 INPUT_STEPS = {"lite": lite_input_steps, "pi05": pi05_input_steps}
 
 
+TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json")
+
+
+@ProcessorStepRegistry.register(name="cfvla_pi05_tokenizer")
+@dataclass
+class EmbeddedTokenizerStep(TokenizerProcessorStep):
+    """LeRobot's tokenizer step that carries its tokenizer in the checkpoint, so loading needs no path or hub.
+
+    The tokenizer's JSON files (``tokenizer.json``, ``tokenizer_config.json``, ``special_tokens_map.json``) are
+    the step's state: saved as uint8 tensors in the step's safetensors file next to ``policy_preprocessor.json``.
+    Loading a checkpoint tokenizes with that saved copy, whether or not ``tokenizer_name`` (a directory of the
+    training machine, or a gated hub id) exists where it is loaded. Tokenization is the same as LeRobot's step
+    (the saved copy is the same fast tokenizer, reloaded with ``AutoTokenizer`` from JSON files only).
+    """
+
+    def __post_init__(self) -> None:
+        self._missing: Exception | None = None
+        try:
+            super().__post_init__()
+        except (OSError, ValueError) as err:  # no such path or hub id here: a checkpoint brings its copy
+            self._missing = err
+            self.input_tokenizer = None
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Return the tokenizer's JSON files as uint8 tensors (empty before a tokenizer is loaded)."""
+        if self.input_tokenizer is None:
+            return {}
+        with tempfile.TemporaryDirectory() as tmp:
+            self.input_tokenizer.save_pretrained(tmp)
+            return {
+                name: torch.frombuffer(bytearray(Path(tmp, name).read_bytes()), dtype=torch.uint8).clone()
+                for name in TOKENIZER_FILES
+                if Path(tmp, name).is_file()
+            }
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Tokenize with the checkpoint's copy of the tokenizer."""
+        from transformers import AutoTokenizer
+
+        if "tokenizer.json" not in state:
+            raise ValueError(f"The saved tokenizer state has no tokenizer.json (files: {sorted(state)}).")
+        with tempfile.TemporaryDirectory() as tmp:
+            for name, data in state.items():
+                Path(tmp, name).write_bytes(data.numpy().tobytes())
+            self.input_tokenizer = AutoTokenizer.from_pretrained(tmp)
+        self._missing = None
+
+    def __call__(self, transition: Any) -> Any:
+        if self.input_tokenizer is None:
+            raise OSError(
+                f"Could not load the PaliGemma tokenizer {self.tokenizer_name!r} ({self._missing}), and this "
+                "processor carries no saved copy. Point --policy.pi05_tokenizer_name_or_path at a local tokenizer "
+                "directory (google/paligemma-3b-pt-224 is gated: accept its licence and log in first)."
+            )
+        return super().__call__(transition)
+
+
 def pi05_tokenizer_step(config: CFVLAConfig) -> TokenizerProcessorStep:
     """LeRobot's tokenizer step with pi0.5's settings and ``pi05_tokenizer_name_or_path`` (hub id or directory)."""
     try:
-        step = TokenizerProcessorStep(
+        step = EmbeddedTokenizerStep(
             tokenizer_name=config.pi05_tokenizer_name_or_path,
             max_length=config.pi05_tokenizer_max_length,
             padding_side="right",
             padding="max_length",
         )
+        if step.input_tokenizer is None:
+            raise step._missing
     except (OSError, ValueError) as e:
         raise OSError(
             f"Could not load the PaliGemma tokenizer {config.pi05_tokenizer_name_or_path!r} ({e}). Point "

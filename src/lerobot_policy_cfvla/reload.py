@@ -120,8 +120,9 @@ def check_processor_settings(saved: dict[str, Any], config: Any, path: str, trai
             f"{describe(changes)}: these settings live in the checkpoint's saved processors, which LeRobot "
             f"reloads as saved, so a --policy.<field> override would be ignored. Drop the override and edit the "
             f"field of that step in {path}/policy_preprocessor.json instead (task_when_missing: the "
-            "cfvla_byte_task_tokenizer or cfvla_fill_missing_task step; the tokenizer: tokenizer_name of the "
-            "tokenizer_processor step; normalisation: the normalizer_processor step)."
+            "cfvla_byte_task_tokenizer or cfvla_fill_missing_task step; the tokenizer: a copy is saved in the "
+            "checkpoint (cfvla_pi05_tokenizer step; tokenizer_name of the tokenizer_processor step in checkpoints "
+            "written before it); normalisation: the normalizer_processor step)."
         )
 
 
