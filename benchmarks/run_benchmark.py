@@ -6,8 +6,9 @@
 The MetaWorld state tier runs ``sim_tier.py --profile state`` (``state_quick`` for the quick profile).
 Each tier caches every finished run under its results folder (``benchmarks/results/synthetic_<profile>``,
 ``benchmarks/results/sim_<profile>``, ``benchmarks/results/bypass_<profile>``), so rerunning the command after
-an interruption continues where it stopped. Extra arguments after ``--`` go to the MetaWorld tier
-(``benchmarks/sim_tier.py --help``).
+an interruption continues where it stopped. Extra arguments after ``--`` go to the MetaWorld pixel tier
+(``benchmarks/sim_tier.py --help``), not to the state tier. The state tier's full profile is several hours per
+training seed on 2 CPU cores (``--skip-state`` leaves it out).
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     steps.append([str(HERE / "sim_tier.py"), "--profile", args.profile, "--no-progress", *sim_args])
     if not args.skip_state:
         state = "state" if args.profile == "full" else "state_quick"
-        steps.append([str(HERE / "sim_tier.py"), "--profile", state, "--no-progress", *sim_args])
+        # The extra arguments are the pixel tier's: its tasks, steps or rows do not fit the state profile.
+        steps.append([str(HERE / "sim_tier.py"), "--profile", state, "--no-progress"])
     if not args.skip_bypass:
         steps.append([str(HERE / "bypass_tier.py"), "--profile", args.profile])
     for command in steps:

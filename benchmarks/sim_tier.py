@@ -32,6 +32,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
+from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.sim.evaluate import eval_command  # noqa: E402
 from benchmarks.sim.latency import measure_latency  # noqa: E402
 from benchmarks.sim.profile import PROFILES, SimProfile  # noqa: E402
@@ -102,12 +103,22 @@ def select(args: argparse.Namespace) -> tuple[SimProfile, list[SimRow]]:
     if args.eval_episodes:
         overrides["eval_episodes"] = args.eval_episodes
     profile = replace(profile, **overrides)
-    default = PROFILE_ROWS.get(args.profile, [row.id for row in SIM_ROWS])
+    # Profiles without a row list run every row but the fine-tunings (which the state tier added later).
+    default = PROFILE_ROWS.get(args.profile, [row.id for row in SIM_ROWS if not row.init_from])
     ids = list(default) if not args.rows else [r.strip() for r in args.rows.split(",")]
     unknown = [r for r in ids if r not in SIM_ROWS_BY_ID]
     if unknown:
         raise SystemExit(f"unknown rows {unknown}; choose from {list(SIM_ROWS_BY_ID)}")
     return profile, [SIM_ROWS_BY_ID[r] for r in ids]
+
+
+def row_training(row: SimRow, profile: SimProfile) -> str:
+    """How ``row`` trains: its ``--policy.*`` fields, or for a fine-tuning the ``--policy.path`` run on its base."""
+    if not row.init_from:
+        return f"--policy.type={row.policy_type} {' '.join(cli_fields(policy_fields(row, profile)))}"
+    base = f"<the {row.init_from} row's checkpoint of the same seed>"
+    fields = {k: (base if v == FLOW_TEACHER else v) for k, v in row.train.items()}
+    return f"--policy.path={base} {' '.join(cli_fields(fields))} --steps={row.train_steps(profile.steps)}"
 
 
 def write_report(
@@ -209,7 +220,8 @@ def write_report(
         f"Tasks {list(profile.tasks)} (evaluated: {list(profile.evaluated_tasks)}); "
         f"{outcome['dataset']['episodes']} expert demos "
         f"({profile.demos_per_task} per task, action noise std {profile.demo_noise_std}, "
-        f"{outcome['dataset']['frames']} frames); every row trains {profile.steps} steps at batch "
+        f"{outcome['dataset']['frames']} frames); every row trains {profile.steps} steps (a fine-tuning row: "
+        "that many more from its base row's checkpoint) at batch "
         f"{profile.batch_size} and is evaluated on {profile.eval_episodes} episodes per task and seed (env "
         f"seeds from {profile.eval_start_seed}, at most {profile.max_episode_steps} steps). {observations}",
         "",
@@ -225,7 +237,7 @@ def write_report(
         "Rows (`--policy.*` at training; evaluation-time overrides):",
         "",
         *[
-            f"- {r.label}: `--policy.type={r.policy_type} {' '.join(cli_fields(policy_fields(r, profile)))}`"
+            f"- {r.label}: `{row_training(r, profile)}`"
             + (f"; evaluated with `{' '.join(cli_fields(r.infer))}`" if r.infer else "")
             for r in rows
         ],

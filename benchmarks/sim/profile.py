@@ -161,7 +161,9 @@ PROFILES: dict[str, SimProfile] = {
     ),
     # The converged state tier: the calibration's data and budget (so its flow training is this tier's seed 0
     # flow), every row of PROFILE_ROWS["state"], 3 seeds, 20 episodes per task and seed at the end (60 per row
-    # and task), 10 at each earlier checkpoint of the learning curve. Evaluated on STATE_EVAL_TASKS.
+    # and task), 10 at each earlier checkpoint of the learning curve. Evaluated on STATE_EVAL_TASKS, from env seed
+    # 2000: not the calibration's seeds (1000-1019), on which the tasks were chosen, so that the seed-0 flow
+    # training, which the two share, is not scored on the episodes that selected the tasks.
     "state": SimProfile(
         tasks=STATE_CANDIDATE_TASKS,
         seeds=(0, 1, 2),
@@ -171,6 +173,7 @@ PROFILES: dict[str, SimProfile] = {
         curve_points=6,
         curve_eval_episodes=10,
         eval_tasks=STATE_EVAL_TASKS,
+        eval_start_seed=2000,
         **_STATE,
     ),
     # A smoke run of the state pipeline (2 tasks, 100 steps): not a result.

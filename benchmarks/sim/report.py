@@ -239,7 +239,7 @@ def plot_learning_curves(
     if not curves:
         return None
     fig, ax = plt.subplots(figsize=(9, 5))
-    colors = plt.get_cmap("tab10")(range(len(curves)))
+    colors = plt.get_cmap("tab20")(range(len(curves)))
     for color, (row, points) in zip(colors, curves.items(), strict=True):
         steps = [p["step"] for p in points]
         rate = [100 * p["overall"]["rate"] for p in points]

@@ -128,11 +128,18 @@ def run_sim_benchmark(
             row = group[0]
             args = [row, profile, dataset_root, checkpoint_root(work_dir, tspec), seed]
             if row.init_from:
-                base = cache.get(train_spec(SIM_ROWS_BY_ID[row.init_from], seed, profile))
+                base_spec = train_spec(SIM_ROWS_BY_ID[row.init_from], seed, profile)
+                base = cache.get(base_spec)
                 if base is None:
                     raise RuntimeError(
                         f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not "
                         f"trained yet: put {row.init_from} before it in --rows."
+                    )
+                if not Path(base["result"]["checkpoint"], "config.json").is_file():
+                    raise RuntimeError(
+                        f"row {row.id} fine-tunes {base['result']['checkpoint']}, the {row.init_from} checkpoint "
+                        f"of seed {seed}, which is no longer on disk (checkpoints live in the work dir, not in "
+                        f"the results): delete its training record {cache.path(base_spec)} to train it again."
                     )
                 args.append(finetune_command(*args, base["result"]["checkpoint"]))
             log(f"training {row.train_id} seed {seed} ({row.train_steps(profile.steps)} steps)")
