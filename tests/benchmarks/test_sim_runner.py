@@ -241,7 +241,7 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
 
 def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed(tmp_path):
     """``init_from`` rows train with ``--policy.path=<base checkpoint>`` and have no learning curve of their own."""
-    from benchmarks.sim.runner import train_spec
+    from benchmarks.sim.runner import eval_spec, train_spec
     from lerobot_policy_cfvla.envs import STATE_OBS
 
     profile = replace(PROFILE, obs_type=STATE_OBS, steps=4, curve_points=2, seeds=(0, 1))
@@ -252,6 +252,8 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
     def fake_train(row, prof, dataset_root, out_dir, seed, command=None):
         commands.append((row.id, seed, command))
         ckpt = checkpoint_dir(out_dir)
+        ckpt.mkdir(parents=True)
+        (ckpt / "config.json").write_text("{}")  # what the fine-tuning's base must have on disk
         return {"checkpoint": str(ckpt), "train_seconds": 1.0, "logged_losses": [], "command": command}
 
     def fake_eval(checkpoint, infer, prof):
@@ -286,3 +288,22 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
         assert f"--policy.shortcut_teacher_path={base_ckpt['result']['checkpoint']}" in command
         assert "--steps=4" in command and "--save_freq=4" in command  # init_steps, at most the profile's
     assert [c["row"] for c in outcome["curve"]] == ["flow10", "flow10"]  # one curve point per seed, flow only
+    # seed 1's flow checkpoint is gone and its fine-tuning is not cached: an error naming the record to delete
+    import shutil
+
+    cache = ResultCache(tmp_path / "runs")
+    flow1 = cache.get(train_spec(SIM_ROWS_BY_ID["flow10"], 1, profile))
+    shutil.rmtree(Path(flow1["result"]["checkpoint"]).parents[2])
+    cache.path(train_spec(finetune, 1, profile)).unlink()
+    cache.path(eval_spec(finetune, 1, profile)).unlink()
+    with pytest.raises(RuntimeError, match="no longer on disk"):
+        run_sim_benchmark(
+            profile,
+            [SIM_ROWS_BY_ID["flow10"], finetune],
+            cache,
+            tmp_path / "work",
+            train_fn=fake_train,
+            eval_fn=fake_eval,
+            log=lambda _: None,
+            progress=False,
+        )
