@@ -7,7 +7,8 @@
 # --num_workers=0 because on 2 cores loader workers compete with the training step (measured: 0.39 s/step
 # with 0 workers, 0.42 with 1, 0.8 with 2).
 # Knobs (environment variables): QUICKSTART_TASK, QUICKSTART_EPISODES, QUICKSTART_STEPS, QUICKSTART_EVAL_EPISODES,
-# QUICKSTART_OUT (output folder; a finished stage is skipped when its output exists), CFVLA_VENV.
+# QUICKSTART_OUT (output folder; a finished stage is skipped when its output exists and was made with the same
+# settings), CFVLA_VENV.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${CFVLA_VENV:-$ROOT/.venv}"
@@ -22,16 +23,24 @@ bash "$ROOT/scripts/setup_env.sh" "$VENV"
 BIN="$VENV/bin"
 mkdir -p "$OUT"
 
-if [ ! -f "$OUT/dataset/meta/info.json" ]; then
-    rm -rf "$OUT/dataset"
+# A finished stage is skipped only if it ran with the same settings (a stamp file next to its output).
+DATA_STAMP="task=$TASK episodes=$EPISODES render=fast96 storage=video"
+TRAIN_STAMP="$DATA_STAMP steps=$STEPS chunk=20 batch=32 seed=0"
+stale() {  # stale <output file> <stamp file> <settings>: the output is missing or made with other settings
+    [ ! -f "$1" ] || [ "$(cat "$2" 2>/dev/null)" != "$3" ]
+}
+
+if stale "$OUT/dataset/meta/info.json" "$OUT/dataset.stamp" "$DATA_STAMP"; then
+    rm -rf "$OUT/dataset" "$OUT/train" "$OUT/train.stamp"
     echo "[quickstart] 1/3 recording $EPISODES scripted-expert episodes of $TASK"
     "$BIN/python" -m lerobot_policy_cfvla.data.metaworld_demos --tasks "$TASK" \
         --episodes-per-task "$EPISODES" --root "$OUT/dataset" --repo-id local/cfvla_quickstart --image-size 96 \
         --fast-render --use-videos
+    echo "$DATA_STAMP" > "$OUT/dataset.stamp"
 fi
 
 CKPT="$OUT/train/checkpoints/last/pretrained_model"
-if [ ! -f "$CKPT/model.safetensors" ]; then
+if stale "$CKPT/model.safetensors" "$OUT/train.stamp" "$TRAIN_STAMP"; then
     rm -rf "$OUT/train"
     echo "[quickstart] 2/3 training cfvla (lite) for $STEPS steps"
     "$BIN/lerobot-train" --policy.type=cfvla --policy.backbone=lite --policy.device=cpu \
@@ -40,6 +49,7 @@ if [ ! -f "$CKPT/model.safetensors" ]; then
         --dataset.repo_id=local/cfvla_quickstart --dataset.root="$OUT/dataset" \
         --output_dir="$OUT/train" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
         --batch_size=32 --num_workers=0 --seed=0
+    echo "$TRAIN_STAMP" > "$OUT/train.stamp"
 fi
 
 echo "[quickstart] 3/3 evaluating on $EVAL_EPISODES MetaWorld episodes"

@@ -41,7 +41,7 @@ def test_push_model_to_hub_uploads_a_loadable_checkpoint(make_policy, tmp_path, 
         "README.md",
         "train_config.json",
     }
-    assert "cfvla" in (uploaded / "README.md").read_text()
+    assert "pip install lerobot_policy_cfvla==" in (uploaded / "README.md").read_text()  # the plugin's card
     loaded = CFVLAPolicy.from_pretrained(uploaded)
     assert loaded.trained_steps == 1
     policy.eval()
@@ -86,3 +86,15 @@ def test_card_names_the_pi05_checkpoint_it_started_from(tmp_path, monkeypatch):
     assert card.data.base_model == "lerobot/pi05_base"
     assert "[lerobot/pi05_base](https://huggingface.co/lerobot/pi05_base) (pi0.5)" in str(card)
     assert "--policy.backbone=pi05 --policy.pi05_weights=lerobot/pi05_base" in str(card)
+
+
+def test_card_of_a_fine_tuned_checkpoint_names_the_checkpoint_it_started_from(make_policy, monkeypatch):
+    monkeypatch.setattr(ModelCard, "validate", lambda self, repo_type=None: None)
+    policy, _, _ = make_policy(method="shortcut")
+    policy.config.pretrained_path = (
+        "someone/cfvla_flow"  # as lerobot-train --policy.path=someone/cfvla_flow sets it
+    )
+    card = _card(policy)
+    assert card.data.base_model == "someone/cfvla_flow"
+    assert "[someone/cfvla_flow](https://huggingface.co/someone/cfvla_flow) (cfvla)" in str(card)
+    assert "random initialisation" not in str(card)

@@ -106,6 +106,7 @@ def test_server_returns_the_policys_action_chunk_to_lerobots_client(checkpoint):
 
     port = free_port()
     server_bin = Path(sys.executable).with_name("cfvla-policy-server")
+    assert server_bin.is_file(), f"{server_bin} is missing: reinstall the plugin (pip install -e '.[test]')"
     server = subprocess.Popen(
         [str(server_bin), "--host=127.0.0.1", f"--port={port}", "--fps=10", "--inference_latency=0"],
         stdout=subprocess.PIPE,

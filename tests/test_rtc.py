@@ -58,3 +58,16 @@ def test_a_flow_checkpoint_saved_with_rtc_settings_reloads_them(make_policy, tmp
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = CFVLAPolicy.from_pretrained(tmp_path / "ckpt")
     assert loaded.config.rtc_config.execution_horizon == 4 and loaded.rtc_processor is not None
+
+
+def test_rtc_disabled_samples_as_without_rtc_and_takes_the_rollouts_inputs(make_policy):
+    """``--inference.rtc.enabled=false`` (the A/B baseline): LeRobot's RTC engine still passes the previous chunk."""
+    policy, batch = _ready(make_policy, method="flow", num_inference_steps=4)
+    noise = torch.randn(1, CHUNK, 2, generator=torch.Generator().manual_seed(2))
+    plain = policy.predict_action_chunk(batch, noise=noise)
+    policy.config.rtc_config = RTCConfig(enabled=False)
+    policy.init_rtc_processor()
+    out = policy.predict_action_chunk(
+        batch, noise=noise, inference_delay=2, prev_chunk_left_over=plain[0] + 3
+    )
+    torch.testing.assert_close(out, plain)

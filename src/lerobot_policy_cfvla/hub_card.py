@@ -125,13 +125,20 @@ def card_fields(policy: CFVLAPolicy) -> dict[str, Any]:
 
     config = policy.config
     weights = config.pi05_weights
-    base_model = weights if weights and _looks_like_hub_id(str(weights)) else None
-    if weights and base_model:
-        init_from = f"[{weights}](https://huggingface.co/{weights}) (pi0.5)"
-    elif weights:
-        init_from = f"a local pi0.5 checkpoint (`{Path(str(weights)).name}`)"
+    parent = (
+        str(config.pretrained_path) if config.pretrained_path else None
+    )  # fine-tuned from a cfvla checkpoint
+    source = parent or (str(weights) if weights else None)
+    base_model = source if source and _looks_like_hub_id(source) else None
+    kind = "cfvla" if parent else "pi0.5"
+    if base_model:
+        init_from = f"[{source}](https://huggingface.co/{source}) ({kind})"
+    elif source:
+        init_from = f"a local {kind} checkpoint (`{Path(source).name}`)"
     else:
         init_from = "random initialisation (trained from scratch)"
+    if parent:
+        init_from += "; the steps below are this fine-tuning's"
     if config.backbone == "pi05":
         size = "pi0.5's full size" if config.pi05_full_size else "reduced sizes"
         backbone = f"`pi05` (PaliGemma VLM + action expert, {size})"

@@ -287,7 +287,7 @@ class CFVLAPolicy(PreTrainedPolicy):
     def init_rtc_processor(self) -> None:
         """Build LeRobot's ``RTCProcessor`` from ``config.rtc_config`` (as LeRobot's rollout does after setting it)."""
         rtc = self.config.rtc_config
-        if rtc is None or not rtc.enabled:
+        if rtc is None or (not rtc.enabled and not self.supports_rtc()):
             self.__dict__["rtc_processor"] = None
             return
         if not self.supports_rtc():
@@ -306,14 +306,16 @@ class CFVLAPolicy(PreTrainedPolicy):
 
         given = {k: kwargs.get(k) for k in ("inference_delay", "prev_chunk_left_over", "execution_horizon")}
         if self.rtc_processor is None:
-            if given["prev_chunk_left_over"] is not None:
+            # rtc_config given with enabled=false (lerobot-rollout's RTC engine as an A/B baseline, as for pi0.5):
+            # its inputs are not used, as LeRobot's pi05 does not use them then.
+            if given["prev_chunk_left_over"] is not None and self.config.rtc_config is None:
                 raise ValueError(
                     "predict_action_chunk got prev_chunk_left_over, but real-time chunking is off: set "
                     "policy.config.rtc_config = RTCConfig(...) and call policy.init_rtc_processor() (method=flow "
                     "only), or drop the argument."
                 )
             return None
-        return RealTimeChunking(processor=self.rtc_processor, **given)
+        return RealTimeChunking(processor=self.rtc_processor, enabled=self.config.rtc_config.enabled, **given)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:

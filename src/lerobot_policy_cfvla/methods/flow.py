@@ -17,6 +17,7 @@ class RealTimeChunking:
     """LeRobot's RTC guidance inputs for one chunk (``processor`` None: plain Euler)."""
 
     processor: Any = None  # lerobot.policies.rtc.modeling_rtc.RTCProcessor
+    enabled: bool = True  # False: the processor only tracks (debug), as LeRobot's pi05 with rtc enabled=false
     inference_delay: int | None = None
     prev_chunk_left_over: Tensor | None = None
     execution_horizon: int | None = None
@@ -86,7 +87,7 @@ class FlowMethod:
             noise,
             self.s.num_inference_steps,
             rtc_processor=rtc.processor,
-            rtc_enabled=rtc.processor is not None,
+            rtc_enabled=rtc.processor is not None and rtc.enabled,
             inference_delay=rtc.inference_delay,
             prev_chunk_left_over=rtc.prev_chunk_left_over,
             execution_horizon=rtc.execution_horizon,
