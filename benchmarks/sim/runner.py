@@ -72,7 +72,7 @@ def curve_spec(row: SimRow, seed: int, profile: SimProfile, step: int) -> RunSpe
     """Cache identity of one learning-curve evaluation: the checkpoint saved at ``step`` of the training."""
     config = eval_spec(row, seed, profile).config | {
         "curve_step": step,
-        "curve_eval_episodes": profile.curve_eval_episodes or profile.eval_episodes,
+        "curve_eval_episodes": curve_profile(profile).eval_episodes,
     }
     return RunSpec(group="curve", row=row.id, seed=seed, config=config)
 
@@ -116,6 +116,16 @@ def run_sim_benchmark(
         specs += [curve_spec(r, seed, profile, step) for r in group for step in curve_steps(r, profile)]
         return any(cache.get(spec) is None for spec in specs)
 
+    def evaluate_once(spec: RunSpec, row: SimRow, checkpoint: str, prof: SimProfile, when: str) -> None:
+        """Evaluate ``checkpoint`` as ``row`` with ``prof`` and cache it under ``spec``, unless it is cached."""
+        if cache.get(spec) is not None:
+            return
+        result = eval_fn(checkpoint, row.infer, prof)
+        result["checkpoint"] = checkpoint
+        cache.put(spec, result, **provenance)
+        rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
+        log(f"  {row.id:15s} seed {spec.seed}{when}: {rates} ({result['eval_seconds']:.0f} s)")
+
     todo = [(s, g) for s, g in jobs if missing(s, g)]
     log(f"{len(jobs)} trainings, {len(jobs) - len(todo)} with every evaluation cached, {len(todo)} to run")
     if not run_missing:
@@ -144,27 +154,15 @@ def run_sim_benchmark(
                 args.append(finetune_command(*args, base["result"]["checkpoint"]))
             log(f"training {row.train_id} seed {seed} ({row.train_steps(profile.steps)} steps)")
             trained = cache.put(tspec, train_fn(*args), **provenance)
+        final = trained["result"]["checkpoint"]
         for row in group:
-            espec = eval_spec(row, seed, profile)
-            if cache.get(espec) is not None:
-                continue
-            result = eval_fn(trained["result"]["checkpoint"], row.infer, profile)
-            result["checkpoint"] = trained["result"]["checkpoint"]
-            cache.put(espec, result, **provenance)
-            rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
-            log(f"  {row.id:15s} seed {seed}: {rates} ({result['eval_seconds']:.0f} s)")
-        run_dir = Path(trained["result"]["checkpoint"]).parents[2]
+            evaluate_once(eval_spec(row, seed, profile), row, final, profile, "")
+        run_dir = Path(final).parents[2]
         for step in curve_steps(group[0], profile):
+            checkpoint = str(checkpoint_dir(run_dir, step, profile.steps))
             for row in group:
-                cspec = curve_spec(row, seed, profile, step)
-                if cache.get(cspec) is not None:
-                    continue
-                checkpoint = checkpoint_dir(run_dir, step, profile.steps)
-                result = eval_fn(str(checkpoint), row.infer, curve_profile(profile))
-                result["checkpoint"] = str(checkpoint)
-                cache.put(cspec, result, **provenance)
-                rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
-                log(f"  {row.id:15s} seed {seed} at step {step}: {rates} ({result['eval_seconds']:.0f} s)")
+                spec = curve_spec(row, seed, profile, step)
+                evaluate_once(spec, row, checkpoint, curve_profile(profile), f" at step {step}")
         elapsed = time.perf_counter() - start
         eta = elapsed / done * (len(todo) - done)
         log(f"[{done}/{len(todo)}] elapsed {elapsed / 60:.1f} min, ETA {eta / 60:.1f} min")

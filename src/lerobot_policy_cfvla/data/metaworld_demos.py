@@ -214,18 +214,18 @@ def dataset_features(
             "update this recorder to the installed LeRobot version."
         )
     _check_obs_type(obs_type)
-    observation: dict[str, dict[str, Any]] = {
-        OBS_IMAGE_KEY: {
-            "dtype": "video" if use_videos else "image",
-            "shape": tuple(env_features["pixels/top"].shape)
-            if image_size is None
-            else (image_size, image_size, env_features["pixels/top"].shape[-1]),
-            "names": ["height", "width", "channels"],
-        }
-    }
     if obs_type == STATE_OBS:
         observation = {
             OBS_ENV_STATE_KEY: {"dtype": "float32", "shape": (ENV_STATE_DIM,), "names": ENV_STATE_NAMES}
+        }
+    else:
+        pixels = env_features["pixels/top"].shape
+        observation = {
+            OBS_IMAGE_KEY: {
+                "dtype": "video" if use_videos else "image",
+                "shape": tuple(pixels) if image_size is None else (image_size, image_size, pixels[-1]),
+                "names": ["height", "width", "channels"],
+            }
         }
     return {
         **observation,
