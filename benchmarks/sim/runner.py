@@ -7,6 +7,7 @@ first unfinished item; seeds run one after another, so a partial run holds whole
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -126,6 +127,45 @@ def run_sim_benchmark(
         rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
         log(f"  {row.id:15s} seed {spec.seed}{when}: {rates} ({result['eval_seconds']:.0f} s)")
 
+    def base_training(row: SimRow, seed: int) -> dict:
+        """The training record of ``row``'s base, retrained into its checkpoint folder if that is gone.
+
+        The base's evaluations were made on the original checkpoint, so the retrained one must be the same
+        training: its logged losses must equal the record's. If they differ, the base's evaluations are dropped
+        (a rerun re-evaluates it) and an error says so, so nothing is fine-tuned from an unevaluated base.
+        """
+        base_row = SIM_ROWS_BY_ID[row.init_from]
+        base_spec = train_spec(base_row, seed, profile)
+        base = cache.get(base_spec)
+        if base is None:
+            raise RuntimeError(
+                f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not "
+                f"trained yet: put {row.init_from} before it in --rows."
+            )
+        if Path(base["result"]["checkpoint"], "config.json").is_file():
+            return base
+        log(f"the {row.init_from} checkpoint of seed {seed} is gone; retraining it for {row.id}")
+        out_dir = checkpoint_root(work_dir, base_spec)
+        again = train_fn(base_row, profile, dataset_root, out_dir, seed)
+        if json.loads(json.dumps(again["logged_losses"])) != base["result"]["logged_losses"]:
+            base_group = [r for r in SIM_ROWS_BY_ID.values() if r.train_id == base_row.train_id]
+            stale = [eval_spec(r, seed, profile) for r in base_group]
+            stale += [curve_spec(r, seed, profile, s) for r in base_group for s in curve_steps(r, profile)]
+            for spec in stale:
+                cache.path(spec).unlink(missing_ok=True)
+            cache.put(base_spec, again, **provenance)
+            raise RuntimeError(
+                f"retraining the {row.init_from} checkpoint of seed {seed} gave other losses than the recorded "
+                f"training, so its cached evaluations no longer describe it: they were deleted. Run again to "
+                f"re-evaluate {row.init_from} and then train {row.id} from the new checkpoint."
+            )
+        result = {
+            **base["result"],
+            "checkpoint": again["checkpoint"],
+            "retrain_seconds": again["train_seconds"],
+        }
+        return cache.put(base_spec, result, **provenance)
+
     todo = [(s, g) for s, g in jobs if missing(s, g)]
     log(f"{len(jobs)} trainings, {len(jobs) - len(todo)} with every evaluation cached, {len(todo)} to run")
     if not run_missing:
@@ -138,19 +178,7 @@ def run_sim_benchmark(
             row = group[0]
             args = [row, profile, dataset_root, checkpoint_root(work_dir, tspec), seed]
             if row.init_from:
-                base_spec = train_spec(SIM_ROWS_BY_ID[row.init_from], seed, profile)
-                base = cache.get(base_spec)
-                if base is None:
-                    raise RuntimeError(
-                        f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not "
-                        f"trained yet: put {row.init_from} before it in --rows."
-                    )
-                if not Path(base["result"]["checkpoint"], "config.json").is_file():
-                    raise RuntimeError(
-                        f"row {row.id} fine-tunes {base['result']['checkpoint']}, the {row.init_from} checkpoint "
-                        f"of seed {seed}, which is no longer on disk (checkpoints live in the work dir, not in "
-                        f"the results): delete its training record {cache.path(base_spec)} to train it again."
-                    )
+                base = base_training(row, seed)
                 args.append(finetune_command(*args, base["result"]["checkpoint"]))
             log(f"training {row.train_id} seed {seed} ({row.train_steps(profile.steps)} steps)")
             trained = cache.put(tspec, train_fn(*args), **provenance)

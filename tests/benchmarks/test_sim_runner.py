@@ -252,7 +252,7 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
     def fake_train(row, prof, dataset_root, out_dir, seed, command=None):
         commands.append((row.id, seed, command))
         ckpt = checkpoint_dir(out_dir)
-        ckpt.mkdir(parents=True)
+        ckpt.mkdir(parents=True, exist_ok=True)  # run_training replaces an unfinished output folder
         (ckpt / "config.json").write_text("{}")  # what the fine-tuning's base must have on disk
         return {"checkpoint": str(ckpt), "train_seconds": 1.0, "logged_losses": [], "command": command}
 
@@ -288,22 +288,48 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
         assert f"--policy.shortcut_teacher_path={base_ckpt['result']['checkpoint']}" in command
         assert "--steps=4" in command and "--save_freq=4" in command  # init_steps, at most the profile's
     assert [c["row"] for c in outcome["curve"]] == ["flow10", "flow10"]  # one curve point per seed, flow only
-    # seed 1's flow checkpoint is gone and its fine-tuning is not cached: an error naming the record to delete
+    # seed 1's flow checkpoint is gone and its fine-tuning is not cached: flow is retrained for it, and as the
+    # retraining logs the same losses, flow's evaluations stay and the fine-tuning starts from the new checkpoint
     import shutil
 
     cache = ResultCache(tmp_path / "runs")
-    flow1 = cache.get(train_spec(SIM_ROWS_BY_ID["flow10"], 1, profile))
-    shutil.rmtree(Path(flow1["result"]["checkpoint"]).parents[2])
-    cache.path(train_spec(finetune, 1, profile)).unlink()
-    cache.path(eval_spec(finetune, 1, profile)).unlink()
-    with pytest.raises(RuntimeError, match="no longer on disk"):
-        run_sim_benchmark(
+    flow_spec = train_spec(SIM_ROWS_BY_ID["flow10"], 1, profile)
+
+    def forget_seed1():
+        shutil.rmtree(Path(cache.get(flow_spec)["result"]["checkpoint"]).parents[2])
+        cache.path(train_spec(finetune, 1, profile)).unlink()
+        cache.path(eval_spec(finetune, 1, profile)).unlink()
+
+    def rerun(train):
+        commands.clear(), evaluated.clear()
+        return run_sim_benchmark(
             profile,
             [SIM_ROWS_BY_ID["flow10"], finetune],
             cache,
             tmp_path / "work",
-            train_fn=fake_train,
+            train_fn=train,
             eval_fn=fake_eval,
             log=lambda _: None,
             progress=False,
         )
+
+    forget_seed1()
+    rerun(fake_train)
+    assert [(r, s) for r, s, _ in commands] == [("flow10", 1), ("shortcut_ft2", 1)]
+    assert len(evaluated) == 1  # the fine-tuning only; flow's evaluations are kept
+    assert Path(cache.get(flow_spec)["result"]["checkpoint"], "config.json").is_file()
+    assert "retrain_seconds" in cache.get(flow_spec)["result"]
+
+    # a retraining that logs other losses is another checkpoint: flow's evaluations go and nothing is fine-tuned
+    def other_losses(row, prof, dataset_root, out_dir, seed, command=None):
+        return {**fake_train(row, prof, dataset_root, out_dir, seed, command), "logged_losses": [["1", 0.5]]}
+
+    forget_seed1()
+    with pytest.raises(RuntimeError, match="gave other losses"):
+        rerun(other_losses)
+    assert [(r, s) for r, s, _ in commands] == [("flow10", 1)]
+    assert cache.get(eval_spec(SIM_ROWS_BY_ID["flow10"], 1, profile)) is None
+    assert cache.get(eval_spec(SIM_ROWS_BY_ID["flow10"], 0, profile)) is not None
+    rerun(fake_train)  # the next run re-evaluates flow from its new checkpoint, then fine-tunes it
+    assert [(r, s) for r, s, _ in commands] == [("shortcut_ft2", 1)]
+    assert cache.get(eval_spec(SIM_ROWS_BY_ID["flow10"], 1, profile)) is not None
