@@ -319,7 +319,7 @@ def trained_steps(pretrained_dir: Path) -> int:
     return int(load_file(str(pretrained_dir / "model.safetensors"))["model.trained_steps"])
 
 
-def eval_pusht_episode(pretrained_dir: Path, eval_dir: Path, cwd: Path) -> dict:
+def eval_pusht_episode(pretrained_dir: Path, eval_dir: Path, cwd: Path, episode_length: int = 300) -> dict:
     """``lerobot-eval --policy.path=...`` for one PushT episode; returns eval_info.json's ``overall``."""
     run_cli(
         [
@@ -327,6 +327,7 @@ def eval_pusht_episode(pretrained_dir: Path, eval_dir: Path, cwd: Path) -> dict:
             f"--policy.path={pretrained_dir}",
             "--policy.device=cpu",
             "--env.type=pusht",
+            f"--env.episode_length={episode_length}",
             "--eval.n_episodes=1",
             "--eval.batch_size=1",
             "--eval.use_async_envs=false",
@@ -341,3 +342,43 @@ def eval_pusht_episode(pretrained_dir: Path, eval_dir: Path, cwd: Path) -> dict:
     assert overall["n_episodes"] == 1 and overall["pc_success"] in (0.0, 100.0)
     assert all(Path(p).is_file() and Path(p).stat().st_size > 0 for p in overall["video_paths"])
     return overall
+
+
+def tiny_pi05_args(tokenizer_dir: Path) -> list[str]:
+    """lerobot-train's --policy.* arguments of a tiny cfvla pi05 policy with the tokenizer at ``tokenizer_dir``."""
+    sizes = [f"--policy.{name}={value}" for name, value in tiny_pi05_fields().items()]
+    return [
+        "--policy.type=cfvla",
+        "--policy.backbone=pi05",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--policy.chunk_size=8",
+        "--policy.n_action_steps=8",
+        *sizes,
+        f"--policy.pi05_tokenizer_name_or_path={tokenizer_dir}",
+        "--policy.pi05_tokenizer_max_length=48",
+        "--policy.phase1_steps=3",
+        f"--policy.task_when_missing={TASK}",
+    ]
+
+
+def train_from_tiny_pi05(work: Path, *extra: str) -> tuple[str, Path, Path]:
+    """Write a tiny dataset, tokenizer and LeRobot pi0.5 checkpoint in ``work``; train cfvla from it for 2 steps.
+
+    Returns the log, the output dir and the pi0.5 checkpoint; ``extra`` are more lerobot-train arguments.
+    """
+    write_tiny_dataset(work / "dataset", episodes=3, frames=24)
+    tokenizer = write_tiny_paligemma_tokenizer(work / "tokenizer")
+    pi05 = save_tiny_lerobot_pi05(work / "pi05_checkpoint")
+    out_dir = work / "train"
+    first = run_cli(
+        [
+            str(BIN / "lerobot-train"),
+            *tiny_pi05_args(tokenizer),
+            f"--policy.pretrained_path={pi05}",
+            *extra,
+            *train_args(work / "dataset", out_dir, 2, 2, batch_size=2),
+        ],
+        work,
+    )
+    return first, out_dir, pi05

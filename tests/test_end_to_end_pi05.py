@@ -9,60 +9,23 @@ from __future__ import annotations
 import json
 import re
 import shutil
-from pathlib import Path
 
 import pytest
 from helpers import (
-    BIN,
-    TASK,
     eval_pusht_episode,
     resume_training,
-    run_cli,
-    save_tiny_lerobot_pi05,
-    tiny_pi05_fields,
-    train_args,
+    train_from_tiny_pi05,
     trained_steps,
-    write_tiny_dataset,
-    write_tiny_paligemma_tokenizer,
 )
 from safetensors.torch import load_file
 
 pytestmark = pytest.mark.slow
 
 
-def tiny_pi05_args(tokenizer_dir: Path) -> list[str]:
-    sizes = [f"--policy.{name}={value}" for name, value in tiny_pi05_fields().items()]
-    return [
-        "--policy.type=cfvla",
-        "--policy.backbone=pi05",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--policy.chunk_size=8",
-        "--policy.n_action_steps=8",
-        *sizes,
-        f"--policy.pi05_tokenizer_name_or_path={tokenizer_dir}",
-        "--policy.pi05_tokenizer_max_length=48",
-        "--policy.phase1_steps=3",
-        f"--policy.task_when_missing={TASK}",
-    ]
-
-
 @pytest.fixture(scope="module")
 def pi05_run(tmp_path_factory):
     work = tmp_path_factory.mktemp("e2e_pi05")
-    write_tiny_dataset(work / "dataset", episodes=3, frames=24)
-    tokenizer = write_tiny_paligemma_tokenizer(work / "tokenizer")
-    pi05 = save_tiny_lerobot_pi05(work / "pi05_checkpoint")
-    out_dir = work / "train"
-    first = run_cli(
-        [
-            str(BIN / "lerobot-train"),
-            *tiny_pi05_args(tokenizer),
-            f"--policy.pretrained_path={pi05}",
-            *train_args(work / "dataset", out_dir, 2, 2, batch_size=2),
-        ],
-        work,
-    )
+    first, out_dir, pi05 = train_from_tiny_pi05(work)
     pi05_state = load_file(str(pi05 / "model.safetensors"))
     shutil.rmtree(pi05)  # resume and eval must not need the pi0.5 checkpoint any more
     resumed = resume_training(out_dir, from_step=2, steps=4, cwd=work)

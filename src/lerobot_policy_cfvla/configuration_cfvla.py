@@ -161,6 +161,9 @@ class CFVLAConfig(PreTrainedConfig):
     trained_phase: int | None = (
         None  # written when a checkpoint is saved: the CF phase it reached (read-only)
     )
+    # written when a checkpoint is saved: the optimizer steps taken; read only to restore the step counter of a
+    # LoRA/PEFT adapter, whose files hold none (a full checkpoint's counter is in model.safetensors)
+    trained_steps: int | None = None
 
     # flow baseline (the time sampling is also shortcut's flow-matching part)
     flow_time_beta_alpha: float = FLOW.flow_time_beta_alpha

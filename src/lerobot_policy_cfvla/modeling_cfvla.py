@@ -119,6 +119,9 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.__dict__["_dataset_stats"] = dataset_stats  # compared with a distillation teacher's
         # Why sampling is refused until the first update() (an untrained adoption, changed settings), or None.
         self.__dict__["_untrained_refusal"] = None
+        self.__dict__["_fresh_modules"] = (
+            False  # the method's own modules started fresh (not in the checkpoint)
+        )
         self.__dict__["_loaded_from"] = None  # the checkpoint this policy was loaded from, if any
         self.__dict__["_run_settled"] = False  # the first switch to training mode has read the run
         self.__dict__["rtc_processor"] = None
@@ -189,6 +192,7 @@ class CFVLAPolicy(PreTrainedPolicy):
     def _refuse_sampling_untrained_adoption(self, source: str) -> None:
         """Refuse sampling until trained: the weights come from ``source``, with fresh method parameters."""
         method = self.config.method
+        self.__dict__["_fresh_modules"] = bool(self.model.backbone.spec_parameters())
         self.__dict__["_untrained_refusal"] = (
             f"This method={method} policy was initialised from the {source} and has not been trained yet, so it "
             f"would sample with the other method's weights and freshly initialised {method} parameters. Train "
@@ -197,8 +201,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         )
 
     def _save_pretrained(self, save_directory: Any, state_dict: Any = None) -> None:
-        """Save as LeRobot does, with the phase reached written into the config (``trained_phase``) and the log."""
-        self.config.trained_phase = self.trained_phase
+        """Save as LeRobot does, with the steps and phase reached written into the config and the phase logged."""
+        self.config.trained_steps, self.config.trained_phase = self.trained_steps, self.trained_phase
         if self.trained_phase is not None:
             logger.info(
                 f"CF-VLA: saving a checkpoint at step {self.trained_steps}, trained in CF phase {self.trained_phase}."
@@ -206,13 +210,56 @@ class CFVLAPolicy(PreTrainedPolicy):
         super()._save_pretrained(save_directory, state_dict=state_dict)
 
     def update(self) -> None:
-        """Advance the step counter (lerobot-train calls this after every optimizer step)."""
+        """Advance the step counter (lerobot-train calls this after every optimizer step).
+
+        The config mirrors it (``trained_steps``, ``trained_phase``), as a PEFT checkpoint saves only the config
+        and the adapter.
+        """
         before = self.method.stage(self.trained_steps)
         self.model.trained_steps += 1
+        self.config.trained_steps, self.config.trained_phase = self.trained_steps, self.trained_phase
         self.__dict__["_untrained_refusal"] = None
         after = self.method.stage(self.trained_steps)
         if after != before:
             logger.info(f"CF-VLA: {before} done after {self.trained_steps} steps; {after} starts.")
+
+    # --- LoRA / PEFT (lerobot-train --peft.*) ------------------------------------------------------
+    def wrap_with_peft(self, peft_config: Any = None, peft_cli_overrides: dict | None = None) -> Any:
+        """LeRobot's PEFT wrapping, with the adapter's base named even for a run started from pi0.5."""
+        from .peft_adapters import adapted_checkpoint
+
+        self.name_or_path = adapted_checkpoint(self)  # PEFT's base_model_name_or_path
+        return super().wrap_with_peft(peft_config=peft_config, peft_cli_overrides=peft_cli_overrides)
+
+    def _get_default_peft_targets(self) -> dict[str, Any] | None:
+        from .peft_adapters import default_peft_targets
+
+        return default_peft_targets(self)
+
+    def _validate_peft_config(self, peft_config: Any) -> None:
+        from .peft_adapters import validate_peft_config
+
+        validate_peft_config(self, peft_config)
+
+    def _become_adapter_base(self, adapter: str, revision: str | None) -> None:
+        """Prepare this freshly loaded base for LeRobot to load the PEFT ``adapter`` on it.
+
+        The modules the method adds to the base must be in the adapter (else they would sample freshly
+        initialised); the step counter comes from the adapter's config, as its files hold none.
+        """
+        from .peft_adapters import check_adapter_covers_new_modules
+
+        if self.__dict__.get("_fresh_modules"):
+            check_adapter_covers_new_modules(self, adapter, revision)
+        steps = self.config.trained_steps or 0
+        self.model.trained_steps.fill_(steps)
+        self.__dict__["_loaded_from"] = adapter
+        self.__dict__["_untrained_refusal"] = None
+        if not steps:
+            self.__dict__["_untrained_refusal"] = (
+                f"The PEFT adapter {adapter} records no training step (trained_steps in its config.json), so its "
+                "weights are untrained: train it first (lerobot-train ... --peft.method_type=lora)."
+            )
 
     # --- Training ---------------------------------------------------------------------------------
     def get_optim_params(self) -> dict:
@@ -363,15 +410,22 @@ class CFVLAPolicy(PreTrainedPolicy):
         initialisation checkpoint is not read then.
         """
         config = kwargs.get("config")
+        # LeRobot loads a PEFT adapter's base with the adapter's config (pretrained_path = the adapter)
+        adapter = str(config.pretrained_path) if config is not None and config.use_peft else None
         if config is not None and adopt_initialisation_checkpoint(config, pretrained_name_or_path):
             logger.info(
                 f"{pretrained_name_or_path} is a pi0.5 checkpoint: initialising a fresh CF-VLA policy from it."
             )
-            kwargs = {k: v for k, v in kwargs.items() if k in ("config", "dataset_stats", "dataset_meta")}
-            policy = cls(**kwargs)
+            fresh_kwargs = {
+                k: v for k, v in kwargs.items() if k in ("config", "dataset_stats", "dataset_meta")
+            }
+            policy = cls(**fresh_kwargs)
             policy.to(config.device)
             if policy.model.backbone.spec_parameters():
                 policy._refuse_sampling_untrained_adoption(f"pi0.5 checkpoint {pretrained_name_or_path}")
+            if adapter is not None:
+                config.pretrained_path = adapter  # LeRobot's meaning for a PEFT checkpoint
+                policy._become_adapter_base(adapter, config.pretrained_revision)
             return policy.eval()
         revision = kwargs.get("revision")
         saved = checkpoint_config(pretrained_name_or_path, revision) if config is not None else None
@@ -388,10 +442,15 @@ class CFVLAPolicy(PreTrainedPolicy):
             )
         saved_method = (saved or {}).get("method")
         if saved and saved_method and saved_method != config.method:
-            return cls._adopt(pretrained_name_or_path, saved_method, **kwargs)
+            policy = cls._adopt(pretrained_name_or_path, saved_method, **kwargs)
+            if adapter is not None:
+                policy._become_adapter_base(adapter, config.pretrained_revision)
+            return policy
         with loading_checkpoint():
             policy = super().from_pretrained(pretrained_name_or_path, **kwargs)
         policy.__dict__["_loaded_from"] = str(pretrained_name_or_path)
+        if adapter is not None:
+            policy._become_adapter_base(adapter, config.pretrained_revision)
         changes = changed_fields(saved or {}, policy.config, TRAINED_FOR_FIELDS)
         if changes:
             logger.warning(

@@ -95,6 +95,14 @@ class Backbone(nn.Module, ABC):
         """State-dict prefixes of every parameter that some spec adds (what may differ between two methods)."""
         return ()
 
+    def method_specific_modules(self) -> list[str]:
+        """Names (in this module) of the submodules built for the spec, e.g. CF's log-variance head."""
+        return sorted({name.rsplit(".", 1)[0] for name in self.spec_parameters()})
+
+    def peft_target_modules(self) -> str | None:
+        """Regex over this module's submodule names of the layers LoRA adapts by default (None: no default)."""
+        return None
+
     def expert(self, context: Any) -> BoundExpert:
         """Return the action expert bound to ``context`` (what methods call)."""
         return BoundExpert(self, context)

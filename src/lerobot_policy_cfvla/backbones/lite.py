@@ -212,6 +212,10 @@ class LiteBackbone(Backbone):
     def method_specific_prefixes(cls) -> tuple[str, ...]:
         return ("log_var_head.", "step_mlp.")
 
+    def peft_target_modules(self) -> str | None:
+        # the action expert's Linear layers: its blocks' MLPs and modulations, the action/time projections
+        return r"(blocks\.\d+\.(mlp\.(0|3)|modulation)|action_in|time_mlp\.(0|2)|velocity_head)"
+
     def spec_parameters(self) -> dict[str, str]:
         names: dict[str, str] = {}
         if self.log_var_head is not None:

@@ -180,6 +180,11 @@ class Pi05Backbone(Backbone):
     def method_specific_prefixes(cls) -> tuple[str, ...]:
         return ("log_var_head.", "step_mlp_in.", "step_mlp_out.")
 
+    def peft_target_modules(self) -> str | None:
+        # LeRobot's pi0.5 default: the action expert's query/value projections and the action/time projections
+        expert_attention = r"pi05\.paligemma_with_expert\.gemma_expert\..*\.self_attn\.(q|v)_proj"
+        return rf"({expert_attention}|pi05\.(action_in_proj|action_out_proj|time_mlp_in|time_mlp_out))"
+
     def spec_parameters(self) -> dict[str, str]:
         names: dict[str, str] = {}
         if self.log_var_head is not None:
