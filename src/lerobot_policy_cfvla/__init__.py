@@ -1,8 +1,9 @@
 """CF-VLA for LeRobot: coarse-to-fine two-step action generation (``--policy.type=cfvla``).
 
 Importing the package registers the ``cfvla`` config type, the custom processor steps and the
-``metaworld_fast`` (``envs.py``) and ``cfvla_bypass`` (``bypass.py``) env types, which is what
-LeRobot's plugin discovery (any installed ``lerobot_policy_*`` distribution) relies on.
+``metaworld_fast`` (``envs.py``) and ``cfvla_bypass`` (``bypass.py``) env types and the simulated
+``cfvla_bypass_robot`` robot type (``sim_robot.py``), which is what LeRobot's plugin discovery (any
+installed ``lerobot_policy_*`` distribution) relies on.
 """
 
 from importlib.metadata import PackageNotFoundError, version
@@ -23,6 +24,7 @@ from .processor_cfvla import (
     FillMissingTaskStep,
     make_cfvla_pre_post_processors,
 )
+from .sim_robot import CFVLABypassRobot, CFVLABypassRobotConfig  # --robot.type=cfvla_bypass_robot
 
 try:
     __version__ = version("lerobot_policy_cfvla")
@@ -31,6 +33,8 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 __all__ = [
     "ByteTaskTokenizerStep",
+    "CFVLABypassRobot",
+    "CFVLABypassRobotConfig",
     "CFVLAConfig",
     "CFVLAPolicy",
     "FillMissingTaskStep",
