@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Create (or reuse) a Python >= 3.12 virtual environment and install the plugin with its test/sim extras.
-# Usage: bash scripts/setup_env.sh [VENV_DIR]   (default: .venv in the repository root)
+# Usage: bash scripts/setup_env.sh [VENV_DIR] [EXTRAS]   (defaults: .venv in the repository root, test)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${1:-${CFVLA_VENV:-$ROOT/.venv}}"
+EXTRAS="${2:-test}"
 
 runs_py312_plus() {
     [ -n "$1" ] && [ "$("$1" -c 'import sys; print(sys.version_info >= (3, 12))' 2>/dev/null)" = "True" ]
@@ -40,5 +41,5 @@ fi
 "$VENV/bin/python" -m pip --version >/dev/null 2>&1 || "$VENV/bin/python" -m ensurepip --upgrade >/dev/null
 "$VENV/bin/python" -m pip install --quiet --upgrade pip uv
 # uv resolves and installs LeRobot + torch in seconds; never let it download a Python.
-UV_PYTHON_DOWNLOADS=never "$VENV/bin/uv" pip install --quiet -p "$VENV/bin/python" -e "$ROOT[test]"
+UV_PYTHON_DOWNLOADS=never "$VENV/bin/uv" pip install --quiet -p "$VENV/bin/python" -e "$ROOT[$EXTRAS]"
 "$VENV/bin/python" -c "import lerobot, lerobot_policy_cfvla; print('[setup] lerobot', lerobot.__version__, '| lerobot_policy_cfvla', lerobot_policy_cfvla.__version__)"

@@ -1,3 +1,5 @@
+import logging
+
 import pytest
 import torch
 from helpers import CHUNK, raw_batch, tiny_config, tiny_stats
@@ -532,3 +534,20 @@ def test_a_checkpoint_of_exactly_phase1_steps_samples_as_the_phase_one_model_it_
     assert (
         policy.trained_phase == 1 and policy.phase == 2
     )  # trained in Phase I; the next step would be Phase II
+
+
+def test_frames_of_another_size_than_in_training_are_warned_about_once(make_policy, caplog):
+    policy, pre, _ = make_policy()
+    batch = pre(raw_batch(2, with_actions=False))
+    with caplog.at_level(logging.WARNING, logger="lerobot_policy_cfvla.modeling_cfvla"):
+        policy.predict_action_chunk(batch)
+    assert "trained on" not in caplog.text  # the training size: no warning
+    policy, pre, _ = make_policy()
+    batch = pre(raw_batch(2, with_actions=False))
+    batch["observation.image"] = torch.nn.functional.interpolate(batch["observation.image"], size=(48, 40))
+    with caplog.at_level(logging.WARNING, logger="lerobot_policy_cfvla.modeling_cfvla"):
+        policy.predict_action_chunk(batch)
+        policy.predict_action_chunk(batch)
+    assert (
+        caplog.text.count("observation.image frames are 48x40, but this checkpoint was trained on 32x32") == 1
+    )

@@ -18,6 +18,7 @@ except ImportError as unsupported:
 
 from . import bypass, envs  # noqa: F401 (register --env.type=cfvla_bypass and metaworld_fast)
 from .configuration_cfvla import CFVLAConfig
+from .libero_assets import wire_libero_assets
 from .modeling_cfvla import CFVLAPolicy
 from .processor_cfvla import (
     ByteTaskTokenizerStep,
@@ -25,6 +26,8 @@ from .processor_cfvla import (
     make_cfvla_pre_post_processors,
 )
 from .sim_robot import CFVLABypassRobot, CFVLABypassRobotConfig  # --robot.type=cfvla_bypass_robot
+
+wire_libero_assets()  # LeRobot's LIBERO offline with the [libero] extra's asset packages (no-op without LIBERO)
 
 try:
     __version__ = version("lerobot_policy_cfvla")

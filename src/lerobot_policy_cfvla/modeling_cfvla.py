@@ -374,6 +374,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         """
         if self._untrained_refusal is not None:
             raise RuntimeError(self._untrained_refusal)
+        if not self.__dict__.get("_image_sizes_checked"):
+            self._warn_on_other_image_sizes(batch)
         guidance = self._rtc_guidance(kwargs)
         context = self.model.backbone.encode(batch)
         noise = kwargs.get("noise")  # (B, H, A) or (B, H, chunk_dim); missing dims are zero
@@ -391,6 +393,26 @@ class CFVLAPolicy(PreTrainedPolicy):
         else:
             chunk = self.method.sample(expert, noise, step, guidance=guidance)
         return chunk[..., : self.action_dim]
+
+    def _warn_on_other_image_sizes(self, batch: dict[str, Tensor]) -> None:
+        """Warn (once) when a camera's frames differ in size from those the checkpoint was trained on."""
+        self.__dict__["_image_sizes_checked"] = True
+        for key, feature in self.config.image_features.items():
+            image = batch.get(key)
+            if (
+                not isinstance(image, Tensor)
+                or image.ndim < 3
+                or tuple(image.shape[-2:]) == feature.shape[-2:]
+            ):
+                continue
+            (h, w), (th, tw) = tuple(image.shape[-2:]), tuple(feature.shape[-2:])
+            logger.warning(
+                f"CF-VLA: {key} frames are {h}x{w}, but this checkpoint was trained on {th}x{tw} frames. They are "
+                "resized to the network's input, but objects then appear at other scales and sharpness than in "
+                f"training, which can lower success. Render at the training size (lerobot-eval: e.g. "
+                f"--env.observation_height={th} --env.observation_width={tw} for LIBERO, --env.image_size for "
+                "metaworld_fast)."
+            )
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
