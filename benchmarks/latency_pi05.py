@@ -33,6 +33,10 @@ from lerobot_policy_cfvla.methods import make_method
 ROOT = Path(__file__).resolve().parent
 PAPER = {"cf_sampling_ms": 7.81, "flow10_sampling_ms": 29.17, "cf_chunk_ms": 49.55, "flow10_chunk_ms": 70.91}
 VARIANTS = (("cf", "cf", 2), ("flow", "flow", 10), ("flow", "flow", 2))
+LEROBOT = (
+    "lerobot PI05Policy",
+    10,
+)  # LeRobot's own pi0.5 sampling, the reference the targets are stated against
 
 
 def parse_args() -> argparse.Namespace:
@@ -164,6 +168,41 @@ def environment(args: argparse.Namespace) -> dict[str, str | int]:
     }
 
 
+def lerobot_pi05_policy(policy: CFVLAPolicy):
+    """LeRobot's own ``PI05Policy`` around the very ``PI05Pytorch`` (subclass) module the cfvla rows use.
+
+    Built on the meta device and given the cfvla backbone's module, so no second copy of the weights exists (at full
+    size one copy is ~19 GB of RSS in bf16 on a CPU).
+    """
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+    from lerobot_policy_cfvla.backbones.pi05 import pi05_config
+
+    config = pi05_config(policy.config)
+    config.device = "meta"
+    with torch.device("meta"):
+        wrapper = PI05Policy(config)
+    wrapper.model = policy.model.backbone.pi05
+    wrapper.config.device = policy.config.device
+    return wrapper.eval()
+
+
+def lerobot_sampling(pi05, context, noise: torch.Tensor, steps: int) -> torch.Tensor:
+    """LeRobot's own action sampling: its ``euler_integrate`` over its ``denoise_step`` on the prefix KV cache."""
+    from lerobot.policies.common.flow_matching import euler_integrate
+
+    return euler_integrate(
+        lambda x, t: pi05.denoise_step(context.prefix_pad_masks, context.past_key_values, x, t), noise, steps
+    )
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far (Linux: ru_maxrss is in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 @torch.no_grad()
 def run(args: argparse.Namespace) -> dict:
     if args.threads:
@@ -197,10 +236,19 @@ def run(args: argparse.Namespace) -> dict:
         use(key)
         policy.predict_action_chunk(batch, noise=noise)
 
+    lerobot = lerobot_pi05_policy(policy)
+    nfe = LEROBOT[1]
+
+    def lerobot_chunk() -> torch.Tensor:
+        use(("flow", nfe))  # the shared module: no variance head, as in pi0.5
+        return lerobot.predict_action_chunk(batch, noise=noise, num_steps=nfe)
+
     fns: dict[tuple, object] = {}
     for key in methods:
         fns[("sampling", *key)] = partial(sampling, key)
         fns[("chunk", *key)] = partial(whole_chunk, key)
+    fns[("sampling", *LEROBOT)] = lambda: lerobot_sampling(backbone.pi05, context, noise, nfe)
+    fns[("chunk", *LEROBOT)] = lerobot_chunk
     times = timed(fns, args)
     results = [
         {
@@ -209,14 +257,22 @@ def run(args: argparse.Namespace) -> dict:
             "sampling_ms": summary(times[("sampling", label, nfe)]),
             "chunk_ms": summary(times[("chunk", label, nfe)]),
         }
-        for label, nfe in methods
+        for label, nfe in [*methods, LEROBOT]
     ]
+    # the same chunk from both code paths (the plugin's flow NFE 10 is LeRobot's sampler on the same weights)
+    use(("flow", nfe))
+    ours = policy.predict_action_chunk(batch, noise=noise).float()
+    theirs = lerobot_chunk().float()
+    agreement = {"flow10_vs_lerobot_max_abs_diff": float((ours - theirs).abs().max())}
     use(("cf", 2))
     by_key = {(r["method"], r["nfe"]): r for r in results}
-    cf, flow10 = by_key[("cf", 2)], by_key[("flow", 10)]
+    cf, flow10, pi05 = by_key[("cf", 2)], by_key[("flow", 10)], by_key[LEROBOT]
     ratios = {
         "sampling_cf2_over_flow10": cf["sampling_ms"]["median"] / flow10["sampling_ms"]["median"],
         "chunk_cf2_over_flow10": cf["chunk_ms"]["median"] / flow10["chunk_ms"]["median"],
+        "sampling_cf2_over_lerobot_pi05": cf["sampling_ms"]["median"] / pi05["sampling_ms"]["median"],
+        "chunk_cf2_over_lerobot_pi05": cf["chunk_ms"]["median"] / pi05["chunk_ms"]["median"],
+        "sampling_flow10_over_lerobot_pi05": flow10["sampling_ms"]["median"] / pi05["sampling_ms"]["median"],
         "paper_sampling_cf2_over_flow10": PAPER["cf_sampling_ms"] / PAPER["flow10_sampling_ms"],
         "paper_chunk_cf2_over_flow10": PAPER["cf_chunk_ms"] / PAPER["flow10_chunk_ms"],
     }
@@ -225,8 +281,17 @@ def run(args: argparse.Namespace) -> dict:
         **vars(args),
         "parameters": parameters,
         "prefix_tokens": int(context.prefix_pad_masks.shape[1]),
+        "lerobot_row": "LeRobot's PI05Policy.predict_action_chunk (sampling: its euler_integrate over denoise_step) "
+        "run on the cfvla rows' own PI05Pytorch subclass module, one copy of the weights",
     }
-    return {"settings": settings, "environment": environment(args), "results": results, "ratios": ratios}
+    return {
+        "settings": settings,
+        "environment": environment(args),
+        "results": results,
+        "ratios": ratios,
+        "agreement": agreement,
+        "peak_rss_mb": peak_rss_mb(),
+    }
 
 
 def table(report: dict) -> str:
@@ -245,6 +310,12 @@ def table(report: dict) -> str:
         f"cf NFE 2 / flow NFE 10: sampling {ratios['sampling_cf2_over_flow10']:.3f} "
         f"(paper {ratios['paper_sampling_cf2_over_flow10']:.3f}), whole chunk {ratios['chunk_cf2_over_flow10']:.3f} "
         f"(paper {ratios['paper_chunk_cf2_over_flow10']:.3f})"
+    )
+    rows.append(
+        f"cf NFE 2 / LeRobot PI05Policy NFE 10: sampling {ratios['sampling_cf2_over_lerobot_pi05']:.3f}, whole chunk "
+        f"{ratios['chunk_cf2_over_lerobot_pi05']:.3f}; plugin flow NFE 10 / LeRobot sampling "
+        f"{ratios['sampling_flow10_over_lerobot_pi05']:.3f}; same chunk max |diff| "
+        f"{report['agreement']['flow10_vs_lerobot_max_abs_diff']:.2e}; peak RSS {report['peak_rss_mb']:.0f} MB"
     )
     return "\n".join(rows)
 
