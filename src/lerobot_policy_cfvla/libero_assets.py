@@ -56,6 +56,25 @@ def write_default_config(benchmark_root: Path, config_file: Path) -> None:
     os.replace(tmp, config_file)
 
 
+def warn_on_stale_config(config_file: Path, benchmark_root: Path) -> None:
+    """Warn when LIBERO's config names a benchmark folder that no longer exists (e.g. a deleted environment's)."""
+    import yaml
+
+    try:
+        configured = (yaml.safe_load(config_file.read_text()) or {}).get("benchmark_root")
+    except (OSError, yaml.YAMLError):
+        return
+    if configured and not Path(configured).is_dir():
+        logger.warning(
+            "LIBERO's config %s names benchmark_root %s, which does not exist (written by another environment?), "
+            "so LIBERO will not find its task files. Delete the file to let it be rewritten for %s, or set "
+            "LIBERO_CONFIG_PATH to another folder.",
+            config_file,
+            configured,
+            benchmark_root,
+        )
+
+
 def wire_libero_assets() -> Path | None:
     """Link the PyPI LIBERO assets where hf-libero looks; return the assets folder LIBERO will use (or None).
 
@@ -68,6 +87,8 @@ def wire_libero_assets() -> Path | None:
     benchmark_root = libero / "libero"
     if not libero_config_file().is_file():
         write_default_config(benchmark_root, libero_config_file())
+    else:
+        warn_on_stale_config(libero_config_file(), benchmark_root)
     expected = benchmark_root / "assets"
     if expected.exists():
         return expected
