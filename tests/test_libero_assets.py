@@ -54,3 +54,13 @@ def test_missing_assets_and_a_stale_config_are_warned_about(site, tmp_path, capl
     assert "benchmark_root /gone/libero/libero, which does not exist" in caplog.text
     assert "pip install 'lerobot_policy_cfvla[libero]'" in caplog.text
     assert not (site / "libero" / "libero" / "assets").exists()
+
+
+def test_a_link_to_assets_that_moved_is_replaced(site, tmp_path, caplog):
+    add_pypi_assets(site)
+    expected = site / "libero" / "libero" / "assets"
+    expected.symlink_to(tmp_path / "moved_away", target_is_directory=True)
+    with caplog.at_level(logging.WARNING, logger="lerobot_policy_cfvla.libero_assets"):
+        assert wire_libero_assets() == expected
+    assert "links to a missing" in caplog.text
+    assert (expected / "scenes" / "libero_floor_base_style.xml").is_file()

@@ -131,3 +131,12 @@ def test_an_adapter_without_the_methods_new_modules_is_refused_when_loaded(lora_
     cfg.pretrained_path = pretrained
     with pytest.raises(ValueError, match="does not hold"):
         make_policy(cfg, ds_meta=LeRobotDatasetMetadata("local/cfvla_tiny", root=work / "dataset"))
+
+
+def test_loading_an_adapter_folder_as_a_full_checkpoint_says_how_to_load_it(tmp_path):
+    from helpers import tiny_config
+
+    tiny_config().save_pretrained(tmp_path)
+    (tmp_path / "adapter_config.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match="is a LoRA/PEFT adapter"):
+        CFVLAPolicy.from_pretrained(tmp_path)

@@ -142,6 +142,11 @@ def run_sim_benchmark(
                 f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not "
                 f"trained yet: put {row.init_from} before it in --rows."
             )
+        if cache.get(eval_spec(base_row, seed, profile)) is None:
+            raise RuntimeError(
+                f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which has no evaluation: "
+                f"put {row.init_from} before it in --rows, so that the base is evaluated first."
+            )
         if Path(base["result"]["checkpoint"], "config.json").is_file():
             return base
         log(f"the {row.init_from} checkpoint of seed {seed} is gone; retraining it for {row.id}")

@@ -86,12 +86,25 @@ def wire_libero_assets() -> Path | None:
         return None  # hf-libero is not installed
     benchmark_root = libero / "libero"
     if not libero_config_file().is_file():
-        write_default_config(benchmark_root, libero_config_file())
+        try:
+            write_default_config(benchmark_root, libero_config_file())
+        except OSError as err:
+            logger.warning(
+                "Could not write LIBERO's default config %s (%s): LIBERO will ask for it on first import. Set "
+                "LIBERO_CONFIG_PATH to a writable folder.",
+                libero_config_file(),
+                err,
+            )
     else:
         warn_on_stale_config(libero_config_file(), benchmark_root)
     expected = benchmark_root / "assets"
     if expected.exists():
         return expected
+    if (
+        expected.is_symlink()
+    ):  # a link to assets that moved (e.g. a copied environment): replace it, and say so
+        logger.warning("LIBERO assets: %s links to a missing %s; relinking", expected, os.readlink(expected))
+        expected.unlink()
     packaged = _package_dir(ASSET_PACKAGE)
     source = packaged / "assets" if packaged is not None else None
     if source is None or not source.is_dir():

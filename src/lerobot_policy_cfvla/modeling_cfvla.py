@@ -407,11 +407,11 @@ class CFVLAPolicy(PreTrainedPolicy):
                 continue
             (h, w), (th, tw) = tuple(image.shape[-2:]), tuple(feature.shape[-2:])
             logger.warning(
-                f"CF-VLA: {key} frames are {h}x{w}, but this checkpoint was trained on {th}x{tw} frames. They are "
-                "resized to the network's input, but objects then appear at other scales and sharpness than in "
-                f"training, which can lower success. Render at the training size (lerobot-eval: e.g. "
-                f"--env.observation_height={th} --env.observation_width={tw} for LIBERO, --env.image_size for "
-                "metaworld_fast)."
+                f"CF-VLA: {key} frames are {h}x{w}, but this checkpoint was trained on {th}x{tw} frames. Both are "
+                "resized to the network's input; unless the training frames were themselves resized from this size "
+                "(e.g. metaworld_demos --image-size), the images differ from training in scale and sharpness, "
+                f"which can lower success. Render at the training size then (lerobot-eval: e.g. "
+                f"--env.observation_height={th} --env.observation_width={tw} for LIBERO)."
             )
 
     @torch.no_grad()
@@ -459,9 +459,12 @@ class CFVLAPolicy(PreTrainedPolicy):
             )
         if saved is not None:
             check_structure(saved, config, str(pretrained_name_or_path))
-            check_processor_settings(
-                saved, config, str(pretrained_name_or_path), lerobot_train_run() is not None
-            )
+            if (
+                adapter is None
+            ):  # an adapter's own run may have changed these on purpose; its config is the truth
+                check_processor_settings(
+                    saved, config, str(pretrained_name_or_path), lerobot_train_run() is not None
+                )
         saved_method = (saved or {}).get("method")
         if saved and saved_method and saved_method != config.method:
             policy = cls._adopt(pretrained_name_or_path, saved_method, **kwargs)
@@ -473,7 +476,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         policy.__dict__["_loaded_from"] = str(pretrained_name_or_path)
         if adapter is not None:
             policy._become_adapter_base(adapter, config.pretrained_revision)
-        changes = changed_fields(saved or {}, policy.config, TRAINED_FOR_FIELDS)
+        changes = changed_fields(saved or {}, policy.config, TRAINED_FOR_FIELDS) if adapter is None else {}
         if changes:
             logger.warning(
                 f"{pretrained_name_or_path}: loaded with changed training settings {describe(changes)}."
@@ -506,6 +509,12 @@ class CFVLAPolicy(PreTrainedPolicy):
     def _load_as_safetensor(cls, model: CFVLAPolicy, model_file: str, map_location: str, strict: bool):
         """Load weights strictly: a missing file or a missing/unexpected key is an error, never random weights."""
         if not os.path.isfile(model_file):
+            if os.path.isfile(os.path.join(os.path.dirname(model_file), "adapter_config.json")):
+                raise FileNotFoundError(
+                    f"{os.path.dirname(model_file)} is a LoRA/PEFT adapter, not a full CF-VLA checkpoint. Load it the "
+                    "way LeRobot loads adapters: lerobot-eval / lerobot-rollout --policy.path=<it>, or "
+                    "lerobot.policies.factory.make_policy with its config (the base it names, then the adapter)."
+                )
             raise FileNotFoundError(
                 f"No weights file at {model_file}. A CF-VLA checkpoint directory holds config.json and "
                 "model.safetensors (as written by lerobot-train under checkpoints/<step>/pretrained_model)."

@@ -32,7 +32,7 @@ class CFVLABypassRobotConfig(RobotConfig):
     """``--robot.type=cfvla_bypass_robot`` options."""
 
     image_size: int = 32  # the camera's square frame, in pixels
-    seed: int = 0  # the start position's jitter
+    seed: int = 0  # seeds the env's reset (the bypass task's start has no jitter by default)
     log_path: str | None = None  # append every command received (JSON lines)
 
     def __post_init__(self) -> None:
@@ -98,12 +98,13 @@ class CFVLABypassRobot(Robot):
             raise ValueError(
                 f"{ROBOT_TYPE} takes x.vel and y.vel (or x.pos and y.pos) commands, got keys {sorted(action)}."
             )
+        velocity = np.clip(velocity, -1.0, 1.0)  # what the env executes
         self._env.step(velocity)
         if self.config.log_path:
             line = {"position": before.tolist(), "command": {k: float(v) for k, v in action.items()}}
             with Path(self.config.log_path).open("a") as log:
                 log.write(json.dumps(line) + "\n")
-        return dict(action)
+        return {f"{j}.vel": float(v) for j, v in zip(JOINTS, velocity, strict=True)}
 
     def disconnect(self) -> None:
         self._connected = False
