@@ -119,9 +119,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.__dict__["_dataset_stats"] = dataset_stats  # compared with a distillation teacher's
         # Why sampling is refused until the first update() (an untrained adoption, changed settings), or None.
         self.__dict__["_untrained_refusal"] = None
-        self.__dict__["_fresh_modules"] = (
-            False  # the method's own modules started fresh (not in the checkpoint)
-        )
+        # Whether the method's own modules started fresh (not in the checkpoint the weights came from).
+        self.__dict__["_fresh_modules"] = False
         self.__dict__["_loaded_from"] = None  # the checkpoint this policy was loaded from, if any
         self.__dict__["_run_settled"] = False  # the first switch to training mode has read the run
         self.__dict__["rtc_processor"] = None
@@ -202,7 +201,7 @@ class CFVLAPolicy(PreTrainedPolicy):
 
     def _save_pretrained(self, save_directory: Any, state_dict: Any = None) -> None:
         """Save as LeRobot does, with the steps and phase reached written into the config and the phase logged."""
-        self.config.trained_steps, self.config.trained_phase = self.trained_steps, self.trained_phase
+        self._mirror_progress_in_config()
         if self.trained_phase is not None:
             logger.info(
                 f"CF-VLA: saving a checkpoint at step {self.trained_steps}, trained in CF phase {self.trained_phase}."
@@ -217,11 +216,15 @@ class CFVLAPolicy(PreTrainedPolicy):
         """
         before = self.method.stage(self.trained_steps)
         self.model.trained_steps += 1
-        self.config.trained_steps, self.config.trained_phase = self.trained_steps, self.trained_phase
+        self._mirror_progress_in_config()
         self.__dict__["_untrained_refusal"] = None
         after = self.method.stage(self.trained_steps)
         if after != before:
             logger.info(f"CF-VLA: {before} done after {self.trained_steps} steps; {after} starts.")
+
+    def _mirror_progress_in_config(self) -> None:
+        """Write the steps taken and the phase reached into the config (what config.json records)."""
+        self.config.trained_steps, self.config.trained_phase = self.trained_steps, self.trained_phase
 
     # --- LoRA / PEFT (lerobot-train --peft.*) ------------------------------------------------------
     def wrap_with_peft(self, peft_config: Any = None, peft_cli_overrides: dict | None = None) -> Any:
@@ -254,12 +257,12 @@ class CFVLAPolicy(PreTrainedPolicy):
         steps = self.config.trained_steps or 0
         self.model.trained_steps.fill_(steps)
         self.__dict__["_loaded_from"] = adapter
-        self.__dict__["_untrained_refusal"] = None
-        if not steps:
-            self.__dict__["_untrained_refusal"] = (
-                f"The PEFT adapter {adapter} records no training step (trained_steps in its config.json), so its "
-                "weights are untrained: train it first (lerobot-train ... --peft.method_type=lora)."
-            )
+        self.__dict__["_untrained_refusal"] = (
+            None
+            if steps
+            else f"The PEFT adapter {adapter} records no training step (trained_steps in its config.json), so its "
+            "weights are untrained: train it first (lerobot-train ... --peft.method_type=lora)."
+        )
 
     # --- Training ---------------------------------------------------------------------------------
     def get_optim_params(self) -> dict:
@@ -459,9 +462,8 @@ class CFVLAPolicy(PreTrainedPolicy):
             )
         if saved is not None:
             check_structure(saved, config, str(pretrained_name_or_path))
-            if (
-                adapter is None
-            ):  # an adapter's own run may have changed these on purpose; its config is the truth
+            # an adapter's own run may have changed these on purpose: its config is the truth
+            if adapter is None:
                 check_processor_settings(
                     saved, config, str(pretrained_name_or_path), lerobot_train_run() is not None
                 )
