@@ -1,11 +1,16 @@
-"""Latency of CF-VLA (NFE 2) vs pi0.5 flow matching (NFE 10 and 2) on the same pi05 weights.
+"""Latency of CF-VLA (NFE 2), shortcut (NFE 2) and pi0.5 flow matching (NFE 10 and 2) on the same pi05 weights,
+against LeRobot's own ``PI05Policy`` (NFE 10) sampling the very same module.
 
-Reports, per method, the action-sampling time (the expert passes after the prefix KV cache is built: what the
-paper calls "action sampling latency") and the whole ``predict_action_chunk`` time (prefix + sampling), as a
-markdown table and a JSON file with the settings, git commit, torch version and device.
+Reports, per row and batch size, the action-sampling time (the expert passes after the prefix KV cache is built:
+what the paper calls "action sampling latency") and the whole ``predict_action_chunk`` time (prefix + sampling),
+as a markdown table, a JSON file (written after every repeat, so a run cut short keeps what it measured) and a
+PNG. Rows marked "LeRobot's pass" run the plugin's sampler with the exact shortcuts of ``pi05_fast_paths`` off
+(``pi05_read_only_prefix_cache``, ``pi05_reuse_time_conditioning``): the before/after of those switches.
 
-    python benchmarks/latency_pi05.py --size tiny --device cpu            # what CI-size machines can run
-    python benchmarks/latency_pi05.py --size full --device cuda --dtype bfloat16 [--weights lerobot/pi05_base]
+    python benchmarks/latency_pi05.py --size tiny --device cpu                 # what CI-size machines can run
+    python benchmarks/latency_pi05.py --size full --dtype bfloat16 --repeats 3 --threads 2 --prompt-tokens 200
+    python benchmarks/latency_pi05.py --size full --device cuda --dtype bfloat16 --batch-sizes 1 8 32
+    python benchmarks/latency_pi05.py --size full --dtype-diff                  # bf16 vs fp32 actions, same weights
 
 Random weights unless ``--weights`` names a pi0.5 checkpoint: latency does not depend on the values.
 """
@@ -20,35 +25,44 @@ import subprocess
 import sys
 import time
 from dataclasses import replace
-from functools import partial
 from pathlib import Path
 
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
+from torch import nn
 
 from lerobot_policy_cfvla import CFVLAConfig, CFVLAPolicy
 from lerobot_policy_cfvla.backbones.pi05_network import FULL_SIZES, TINY_SIZES
 from lerobot_policy_cfvla.methods import make_method
+from lerobot_policy_cfvla.methods.base import ExpertSpec
 
 ROOT = Path(__file__).resolve().parent
 PAPER = {"cf_sampling_ms": 7.81, "flow10_sampling_ms": 29.17, "cf_chunk_ms": 49.55, "flow10_chunk_ms": 70.91}
-VARIANTS = (("cf", "cf", 2), ("flow", "flow", 10), ("flow", "flow", 2))
-LEROBOT = (
-    "lerobot PI05Policy",
-    10,
-)  # LeRobot's own pi0.5 sampling, the reference the targets are stated against
+LEROBOT_LABEL = "lerobot PI05Policy"
+PLAIN = ", LeRobot's pass"  # label suffix of the rows with the pi05_fast_paths shortcuts off
+# row id -> (label, method, NFE, fast paths on); "lerobot10" is LeRobot's own PI05Policy (method None)
+ROWS = {
+    "cf2": ("cf", "cf", 2, True),
+    "shortcut2": ("shortcut", "shortcut", 2, True),
+    "flow10": ("flow", "flow", 10, True),
+    "flow2": ("flow", "flow", 2, True),
+    "cf2_plain": ("cf" + PLAIN, "cf", 2, False),
+    "flow10_plain": ("flow" + PLAIN, "flow", 10, False),
+    "lerobot10": (LEROBOT_LABEL, None, 10, False),
+}
 
 
-def parse_args() -> argparse.Namespace:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--size", choices=("tiny", "full"), default="tiny")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
-    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[1])
     parser.add_argument("--cameras", type=int, default=1)
     parser.add_argument("--chunk-size", type=int, default=50)
     parser.add_argument("--action-dim", type=int, default=7)
     parser.add_argument("--prompt-tokens", type=int, default=None, help="real (unpadded) prompt tokens")
+    parser.add_argument("--rows", nargs="+", choices=list(ROWS), default=list(ROWS))
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -60,9 +74,22 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--compile", action="store_true", help="pi05_compile_sampler=True")
     parser.add_argument("--weights", default=None, help="pi0.5 checkpoint (hub id or dir) to load")
     parser.add_argument(
-        "--out", default=None, help="JSON path (default results/latency_<size>_<device>.json)"
+        "--dtype-diff",
+        action="store_true",
+        help="instead of timing: build in float32, sample, convert to pi0.5's bf16 and sample again from the same "
+        "noise; report the action differences",
     )
-    return parser.parse_args()
+    parser.add_argument(
+        "--out", default=None, help="JSON path (default results/latency_<size>_<device>[_<cameras>cam].json)"
+    )
+    args = parser.parse_args(argv)
+    if args.dtype_diff and args.dtype != "float32":
+        parser.error("--dtype-diff builds in float32 and converts to bfloat16 itself; leave --dtype out")
+    return args
+
+
+def log(message: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
 
 
 def build_config(args: argparse.Namespace) -> CFVLAConfig:
@@ -93,10 +120,31 @@ def build_config(args: argparse.Namespace) -> CFVLAConfig:
     )
 
 
-def synthetic_batch(config: CFVLAConfig, args: argparse.Namespace) -> dict[str, torch.Tensor]:
+def build_policy(args: argparse.Namespace) -> CFVLAPolicy:
+    """The cf policy every row samples with; its backbone also gets the shortcut's step-size embedding.
+
+    One module serves every row (cf's variance head and the shortcut's step embedding are only used by their own
+    rows), so the rows differ only in their sampler and the machine holds one copy of the weights.
+    """
+    torch.manual_seed(0)
+    with torch.device(args.device):  # build in place: the full size is 4B parameters
+        policy = CFVLAPolicy(build_config(args))
+    policy = policy.to(args.device).eval()
+    backbone = policy.model.backbone
+    like = backbone.pi05.time_mlp_in.weight
+    width = like.shape[1]
+    backbone.step_mlp_in = nn.Linear(width, width, device=like.device, dtype=like.dtype)
+    backbone.step_mlp_out = nn.Linear(width, width, device=like.device, dtype=like.dtype)
+    backbone.spec = ExpertSpec(log_var_init=backbone.spec.log_var_init, step_size_input=True)
+    return policy
+
+
+def synthetic_batch(
+    config: CFVLAConfig, args: argparse.Namespace, batch_size: int
+) -> dict[str, torch.Tensor]:
     """A preprocessed batch: images in [0, 1], a right-padded prompt of ``prompt_tokens`` real tokens."""
     g = torch.Generator().manual_seed(0)
-    b, length = args.batch_size, config.pi05_tokenizer_max_length
+    b, length = batch_size, config.pi05_tokenizer_max_length
     real = args.prompt_tokens or length // 2
     batch = {
         key: torch.rand(b, *ft.shape, generator=g)
@@ -111,23 +159,31 @@ def synthetic_batch(config: CFVLAConfig, args: argparse.Namespace) -> dict[str, 
     return {k: v.to(args.device) for k, v in batch.items()}
 
 
-def timed(fns: dict[tuple, object], args: argparse.Namespace) -> dict[tuple, list[float]]:
+def synchronize(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def timed(fns: dict, args: argparse.Namespace, on_repeat) -> dict:
     """Milliseconds per call of each function, after ``warmup`` calls; CUDA synchronised.
 
     The functions take turns in every repeat, so background load on a shared machine hits them alike.
+    ``on_repeat(times, done)`` is called after every repeat (partial results).
     """
-    sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
-    for fn in fns.values():
+    for name, fn in fns.items():
         for _ in range(args.warmup):
             fn()
-    sync()
-    times: dict[tuple, list[float]] = {name: [] for name in fns}
-    for _ in range(args.repeats):
+        log(f"  warmed up {name}")
+    synchronize(args.device)
+    times: dict = {name: [] for name in fns}
+    for repeat in range(args.repeats):
         for name, fn in fns.items():
             start = time.perf_counter()
             fn()
-            sync()
+            synchronize(args.device)
             times[name].append((time.perf_counter() - start) * 1e3)
+        on_repeat(times, repeat + 1)
+        log(f"  repeat {repeat + 1}/{args.repeats} done")
     return times
 
 
@@ -138,6 +194,7 @@ def summary(times: list[float]) -> dict[str, float]:
         "mean": statistics.fmean(ordered),
         "p90": ordered[min(len(ordered) - 1, int(0.9 * len(ordered)))],
         "min": ordered[0],
+        "n": len(ordered),
     }
 
 
@@ -164,6 +221,7 @@ def environment(args: argparse.Namespace) -> dict[str, str | int]:
         "lerobot": lerobot.__version__,
         "python": platform.python_version(),
         "device_name": device_name,
+        "cpu_count": len(__import__("os").sched_getaffinity(0)),
         "torch_threads": torch.get_num_threads(),
     }
 
@@ -172,7 +230,7 @@ def lerobot_pi05_policy(policy: CFVLAPolicy):
     """LeRobot's own ``PI05Policy`` around the very ``PI05Pytorch`` (subclass) module the cfvla rows use.
 
     Built on the meta device and given the cfvla backbone's module, so no second copy of the weights exists (at full
-    size one copy is ~19 GB of RSS in bf16 on a CPU).
+    size one copy is ~10 GB of RSS in bf16 on a CPU).
     """
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
@@ -203,141 +261,326 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def current_rss_mb() -> float:
+    """Resident memory of this process now (Linux ``/proc/self/statm``)."""
+    import os
+
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def transient_memory_mb(fn, device: str) -> float:
+    """Memory one call of ``fn`` needs above what is held before it: CUDA's peak allocation, or on a CPU the peak
+    of the resident set sampled every millisecond by a thread (activations, caches, outputs)."""
+    import threading
+
+    if device.startswith("cuda"):
+        synchronize(device)
+        before = torch.cuda.memory_allocated()
+        torch.cuda.reset_peak_memory_stats()
+        fn()
+        synchronize(device)
+        return (torch.cuda.max_memory_allocated() - before) / 2**20
+    before, peak, done = current_rss_mb(), [0.0], threading.Event()
+
+    def sample() -> None:
+        while not done.is_set():
+            peak[0] = max(peak[0], current_rss_mb())
+            time.sleep(0.001)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    try:
+        fn()
+    finally:
+        done.set()
+        sampler.join()
+    return max(peak[0], current_rss_mb()) - before
+
+
+class Rows:
+    """Every row's sampling and whole-chunk call on one module, for one batch size."""
+
+    def __init__(self, policy: CFVLAPolicy, args: argparse.Namespace, batch_size: int) -> None:
+        self.policy, self.args = policy, args
+        self.backbone = policy.model.backbone
+        self.log_var_head = self.backbone.log_var_head
+        self.batch = synthetic_batch(policy.config, args, batch_size)
+        self.noise = torch.randn(
+            batch_size, args.chunk_size, self.backbone.chunk_dim, device=args.device, generator=None
+        )
+        self.context = self.backbone.encode(self.batch)
+        self.methods = {
+            row: make_method(replace(policy.config, method=method, num_inference_steps=nfe))
+            for row, (_, method, nfe, _) in ROWS.items()
+            if method is not None
+        }
+        self.lerobot = lerobot_pi05_policy(policy)
+
+    def use(self, row: str) -> None:
+        """Point the shared policy at ``row``'s sampler (and the switches of its pass)."""
+        _, method, _, fast = ROWS[row]
+        self.policy.method = self.methods.get(row, self.methods["flow10"])
+        self.backbone.log_var_head = (
+            self.log_var_head if method == "cf" else None
+        )  # only cf has a variance head
+        self.backbone.read_only_prefix_cache = self.backbone.reuse_time_conditioning = fast
+
+    def sampling(self, row: str):
+        self.use(row)
+        if ROWS[row][1] is None:
+            return lerobot_sampling(self.backbone.pi05, self.context, self.noise, ROWS[row][2])
+        return self.methods[row].sample(
+            self.backbone.expert(self.context), self.noise, self.policy.trained_steps
+        )
+
+    def chunk(self, row: str) -> torch.Tensor:
+        self.use(row)
+        if ROWS[row][1] is None:
+            return self.lerobot.predict_action_chunk(self.batch, noise=self.noise, num_steps=ROWS[row][2])
+        return self.policy.predict_action_chunk(self.batch, noise=self.noise)
+
+    def max_diff(self, row_a: str, row_b: str) -> float:
+        """Largest action difference between two rows' chunks from the same noise (and the same seed for cf's
+        posterior sample)."""
+        chunks = []
+        for row in (row_a, row_b):
+            torch.manual_seed(0)
+            chunks.append(self.chunk(row).float())
+        return float((chunks[0] - chunks[1]).abs().max())
+
+
+def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
+    """Median ratios between the rows present (sampling and whole chunk), and the paper's."""
+    pairs = {
+        "cf2_over_lerobot_pi05": ("cf2", "lerobot10"),
+        "shortcut2_over_lerobot_pi05": ("shortcut2", "lerobot10"),
+        "flow10_over_lerobot_pi05": ("flow10", "lerobot10"),
+        "cf2_over_flow10": ("cf2", "flow10"),
+        "cf2_fast_over_plain": ("cf2", "cf2_plain"),
+        "flow10_fast_over_plain": ("flow10", "flow10_plain"),
+    }
+    ratios = {}
+    for name, (a, b) in pairs.items():
+        if a in by_row and b in by_row:
+            for kind in ("sampling", "chunk"):
+                ratios[f"{kind}_{name}"] = (
+                    by_row[a][f"{kind}_ms"]["median"] / by_row[b][f"{kind}_ms"]["median"]
+                )
+    ratios["paper_sampling_cf2_over_flow10"] = PAPER["cf_sampling_ms"] / PAPER["flow10_sampling_ms"]
+    ratios["paper_chunk_cf2_over_flow10"] = PAPER["cf_chunk_ms"] / PAPER["flow10_chunk_ms"]
+    return ratios
+
+
+TARGETS = {"sampling_cf2_over_lerobot_pi05": 0.20, "chunk_cf2_over_lerobot_pi05": 0.65}
+
+
+def default_out(args: argparse.Namespace) -> Path:
+    cameras = "" if args.cameras == 1 else f"_{args.cameras}cam"
+    kind = "_dtype_diff" if args.dtype_diff else ""
+    return ROOT / "results" / f"latency_{args.size}_{args.device.split(':')[0]}{cameras}{kind}.json"
+
+
 @torch.no_grad()
-def run(args: argparse.Namespace) -> dict:
+def run(args: argparse.Namespace, write=None) -> dict:
+    """Time every row at every batch size; ``write(report)`` is called with the partial report as it grows."""
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.flush_denormal:
         torch.set_flush_denormal(True)
-    config = build_config(args)
-    torch.manual_seed(0)
-    with torch.device(args.device):  # build in place: the full size is 4B parameters
-        policy = CFVLAPolicy(config)
-    policy = policy.to(args.device).eval()
-    backbone = policy.model.backbone
-    batch = synthetic_batch(config, args)
-    noise = torch.randn(args.batch_size, args.chunk_size, backbone.chunk_dim, device=args.device)
-    context = backbone.encode(batch)
-    log_var_head = backbone.log_var_head
-    methods = {
-        (label, nfe): make_method(replace(config, method=name, num_inference_steps=nfe))
-        for label, name, nfe in VARIANTS
-    }
-
-    def use(key: tuple[str, int]) -> None:
-        policy.method = methods[key]
-        backbone.log_var_head = log_var_head if key[0] == "cf" else None  # flow has no variance head
-
-    def sampling(key: tuple[str, int]) -> None:
-        use(key)
-        methods[key].sample(backbone.expert(context), noise, policy.trained_steps)
-
-    def whole_chunk(key: tuple[str, int]) -> None:
-        use(key)
-        policy.predict_action_chunk(batch, noise=noise)
-
-    lerobot = lerobot_pi05_policy(policy)
-    nfe = LEROBOT[1]
-
-    def lerobot_chunk() -> torch.Tensor:
-        use(("flow", nfe))  # the shared module: no variance head, as in pi0.5
-        return lerobot.predict_action_chunk(batch, noise=noise, num_steps=nfe)
-
-    fns: dict[tuple, object] = {}
-    for key in methods:
-        fns[("sampling", *key)] = partial(sampling, key)
-        fns[("chunk", *key)] = partial(whole_chunk, key)
-    fns[("sampling", *LEROBOT)] = lambda: lerobot_sampling(backbone.pi05, context, noise, nfe)
-    fns[("chunk", *LEROBOT)] = lerobot_chunk
-    times = timed(fns, args)
-    results = [
-        {
-            "method": label,
-            "nfe": nfe,
-            "sampling_ms": summary(times[("sampling", label, nfe)]),
-            "chunk_ms": summary(times[("chunk", label, nfe)]),
-        }
-        for label, nfe in [*methods, LEROBOT]
-    ]
-    # the same chunk from both code paths (the plugin's flow NFE 10 is LeRobot's sampler on the same weights)
-    use(("flow", nfe))
-    ours = policy.predict_action_chunk(batch, noise=noise).float()
-    theirs = lerobot_chunk().float()
-    agreement = {"flow10_vs_lerobot_max_abs_diff": float((ours - theirs).abs().max())}
-    use(("cf", 2))
-    by_key = {(r["method"], r["nfe"]): r for r in results}
-    cf, flow10, pi05 = by_key[("cf", 2)], by_key[("flow", 10)], by_key[LEROBOT]
-    ratios = {
-        "sampling_cf2_over_flow10": cf["sampling_ms"]["median"] / flow10["sampling_ms"]["median"],
-        "chunk_cf2_over_flow10": cf["chunk_ms"]["median"] / flow10["chunk_ms"]["median"],
-        "sampling_cf2_over_lerobot_pi05": cf["sampling_ms"]["median"] / pi05["sampling_ms"]["median"],
-        "chunk_cf2_over_lerobot_pi05": cf["chunk_ms"]["median"] / pi05["chunk_ms"]["median"],
-        "sampling_flow10_over_lerobot_pi05": flow10["sampling_ms"]["median"] / pi05["sampling_ms"]["median"],
-        "paper_sampling_cf2_over_flow10": PAPER["cf_sampling_ms"] / PAPER["flow10_sampling_ms"],
-        "paper_chunk_cf2_over_flow10": PAPER["cf_chunk_ms"] / PAPER["flow10_chunk_ms"],
-    }
-    parameters = sum(p.numel() for p in policy.parameters())
-    settings = {
-        **vars(args),
-        "parameters": parameters,
-        "prefix_tokens": int(context.prefix_pad_masks.shape[1]),
-        "lerobot_row": "LeRobot's PI05Policy.predict_action_chunk (sampling: its euler_integrate over denoise_step) "
-        "run on the cfvla rows' own PI05Pytorch subclass module, one copy of the weights",
-    }
-    return {
-        "settings": settings,
+    started = time.perf_counter()
+    policy = build_policy(args)
+    build_s = time.perf_counter() - started
+    log(f"built pi05 {args.size} in {build_s:.0f} s; peak RSS {peak_rss_mb():.0f} MB")
+    report: dict = {
+        "settings": {
+            **vars(args),
+            "parameters": sum(p.numel() for p in policy.parameters()),
+            "build_s": build_s,
+            "rows": {
+                row: {"label": ROWS[row][0], "nfe": ROWS[row][2], "fast_paths": ROWS[row][3]}
+                for row in args.rows
+            },
+            "lerobot_row": "LeRobot's PI05Policy.predict_action_chunk (sampling: its euler_integrate over "
+            "denoise_step) run on the cfvla rows' own PI05Pytorch subclass module, one copy of the weights",
+            "note": "rows sample repeatedly from one observation, as a robot does; the fast rows' AdaRMS projections "
+            "are computed on the warm-up call and reused after (pi05_reuse_time_conditioning)",
+        },
         "environment": environment(args),
-        "results": results,
-        "ratios": ratios,
-        "agreement": agreement,
+        "results": [],
+        "ratios": {},
+        "agreement": {},
+        "memory_mb": {},
+        "complete": False,
+    }
+    write = write or (lambda report: None)
+    for batch_size in args.batch_sizes:
+        log(f"batch {batch_size}: encoding")
+        rows = Rows(policy, args, batch_size)
+        report["settings"]["prefix_tokens"] = int(rows.context.prefix_pad_masks.shape[1])
+        fns = {}
+        for row in args.rows:
+            fns[("sampling", row)] = lambda row=row, rows=rows: rows.sampling(row)
+            fns[("chunk", row)] = lambda row=row, rows=rows: rows.chunk(row)
+
+        def on_repeat(times: dict, done: int, batch_size: int = batch_size) -> None:
+            results = [r for r in report["results"] if r["batch_size"] != batch_size]
+            for row in args.rows:
+                results.append(
+                    {
+                        "row": row,
+                        "method": ROWS[row][0],
+                        "nfe": ROWS[row][2],
+                        "fast_paths": ROWS[row][3],
+                        "batch_size": batch_size,
+                        "sampling_ms": summary(times[("sampling", row)]),
+                        "chunk_ms": summary(times[("chunk", row)]),
+                    }
+                )
+            report["results"] = results
+            by_row = {r["row"]: r for r in results if r["batch_size"] == batch_size}
+            report["ratios"][str(batch_size)] = ratios_of(by_row)
+            report["peak_rss_mb"] = peak_rss_mb()
+            write(report)
+
+        timed(fns, args, on_repeat)
+        agreement = {}
+        if {"flow10", "lerobot10"} <= set(args.rows):
+            agreement["flow10_vs_lerobot_max_abs_diff"] = rows.max_diff("flow10", "lerobot10")
+        if {"cf2", "cf2_plain"} <= set(args.rows):
+            agreement["cf2_fast_vs_plain_max_abs_diff"] = rows.max_diff("cf2", "cf2_plain")
+        report["agreement"][str(batch_size)] = agreement
+        report["memory_mb"][str(batch_size)] = {
+            row: transient_memory_mb(lambda row=row, rows=rows: rows.chunk(row), args.device)
+            for row in args.rows
+        }
+        rows.use("cf2")
+        write(report)
+    report["peak_rss_mb"] = peak_rss_mb()
+    report["complete"] = True
+    write(report)
+    return report
+
+
+@torch.no_grad()
+def dtype_diff(args: argparse.Namespace) -> dict:
+    """bf16 vs fp32 actions on the same weights and noise: sample in fp32, convert to pi0.5's bf16, sample again."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    policy = build_policy(args)
+    log("built in float32")
+    rows = Rows(policy, args, args.batch_sizes[0])
+    compared = [row for row in args.rows if ROWS[row][1] is not None and ROWS[row][3]]
+    fp32 = {row: rows.chunk(row).float() for row in compared}
+    policy.model.backbone.pi05.paligemma_with_expert.to_bfloat16_for_selected_params("bfloat16")
+    log("converted to bfloat16")
+    rows.context = policy.model.backbone.encode(rows.batch)  # the prefix cache is bf16 now
+    diffs = {}
+    for row in compared:
+        bf16 = rows.chunk(row).float()
+        diffs[row] = {
+            "max_abs_diff": float((bf16 - fp32[row]).abs().max()),
+            "mean_abs_diff": float((bf16 - fp32[row]).abs().mean()),
+            "fp32_action_std": float(fp32[row].std()),
+        }
+    return {
+        "settings": {
+            **vars(args),
+            "weights_note": "random weights unless --weights" if not args.weights else "",
+        },
+        "environment": environment(args),
+        "dtype_diff": diffs,
         "peak_rss_mb": peak_rss_mb(),
+        "complete": True,
     }
 
 
 def table(report: dict) -> str:
-    rows = [
-        "| method | NFE | action sampling ms (median / p90) | predict_action_chunk ms (median / p90) |",
-        "| --- | --- | --- | --- |",
+    lines = [
+        "| method | NFE | batch | action sampling ms (median / p90) | predict_action_chunk ms (median / p90) | "
+        "chunk memory MB | repeats |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in report["results"]:
         s, c = r["sampling_ms"], r["chunk_ms"]
-        rows.append(
-            f"| {r['method']} | {r['nfe']} | {s['median']:.2f} / {s['p90']:.2f} | {c['median']:.2f} / {c['p90']:.2f} |"
+        memory = report["memory_mb"].get(str(r["batch_size"]), {}).get(r["row"])
+        memory = "-" if memory is None else f"{memory:.0f}"
+        lines.append(
+            f"| {r['method']} | {r['nfe']} | {r['batch_size']} | {s['median']:.2f} / {s['p90']:.2f} | "
+            f"{c['median']:.2f} / {c['p90']:.2f} | {memory} | {s['n']} |"
         )
-    ratios = report["ratios"]
-    rows.append("")
-    rows.append(
-        f"cf NFE 2 / flow NFE 10: sampling {ratios['sampling_cf2_over_flow10']:.3f} "
-        f"(paper {ratios['paper_sampling_cf2_over_flow10']:.3f}), whole chunk {ratios['chunk_cf2_over_flow10']:.3f} "
-        f"(paper {ratios['paper_chunk_cf2_over_flow10']:.3f})"
+    lines.append("")
+    for batch_size, ratios in report["ratios"].items():
+        parts = [f"{name} {value:.3f}" for name, value in ratios.items()]
+        lines.append(f"batch {batch_size} ratios (medians): " + ", ".join(parts))
+        for name, target in TARGETS.items():
+            if name in ratios:
+                verdict = "met" if ratios[name] <= target else "MISSED"
+                lines.append(f"- target {name} <= {target}: {ratios[name]:.3f} ({verdict})")
+    for batch_size, agreement in report["agreement"].items():
+        parts = [f"{name} {value:.2e}" for name, value in agreement.items()]
+        lines.append(f"batch {batch_size} same-chunk agreement: " + ", ".join(parts))
+    lines.append(
+        f"peak RSS {report.get('peak_rss_mb', 0):.0f} MB (one process, one copy of the weights for every row); "
+        + ("complete" if report["complete"] else "PARTIAL: the run stopped early")
     )
-    rows.append(
-        f"cf NFE 2 / LeRobot PI05Policy NFE 10: sampling {ratios['sampling_cf2_over_lerobot_pi05']:.3f}, whole chunk "
-        f"{ratios['chunk_cf2_over_lerobot_pi05']:.3f}; plugin flow NFE 10 / LeRobot sampling "
-        f"{ratios['sampling_flow10_over_lerobot_pi05']:.3f}; same chunk max |diff| "
-        f"{report['agreement']['flow10_vs_lerobot_max_abs_diff']:.2e}; peak RSS {report['peak_rss_mb']:.0f} MB"
-    )
-    return "\n".join(rows)
+    return "\n".join(lines)
+
+
+def plot(report: dict, path: Path) -> None:
+    """Latency vs NFE (fast rows and LeRobot's) and the whole-chunk split into prefix and sampling, batch 1."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    batch_size = min(r["batch_size"] for r in report["results"])
+    results = [r for r in report["results"] if r["batch_size"] == batch_size]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    for r in results:
+        marker = "s" if r["row"] == "lerobot10" else ("x" if not r["fast_paths"] else "o")
+        left.scatter(
+            r["nfe"], r["sampling_ms"]["median"], marker=marker, s=60, label=f"{r['method']} NFE {r['nfe']}"
+        )
+    left.set(xlabel="NFE (expert passes)", ylabel="action sampling ms (median)", title=f"batch {batch_size}")
+    left.legend(fontsize=7)
+    names = [f"{r['method']}\nNFE {r['nfe']}" for r in results]
+    sampling = [r["sampling_ms"]["median"] for r in results]
+    prefix = [max(r["chunk_ms"]["median"] - r["sampling_ms"]["median"], 0.0) for r in results]
+    right.bar(names, prefix, label="prefix (chunk - sampling)")
+    right.bar(names, sampling, bottom=prefix, label="action sampling")
+    right.set(ylabel="predict_action_chunk ms (median)", title="whole chunk")
+    right.tick_params(axis="x", labelsize=6)
+    right.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def main() -> None:
     args = parse_args()
-    report = run(args)
-    out = (
-        Path(args.out)
-        if args.out
-        else ROOT / "results" / f"latency_{args.size}_{args.device.split(':')[0]}.json"
-    )
+    out = Path(args.out) if args.out else default_out(args)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2) + "\n")
+
+    def write(report: dict) -> None:
+        out.write_text(json.dumps(report, indent=2) + "\n")
+        if report.get("results"):
+            out.with_suffix(".md").write_text(table(report) + "\n")
+
+    if args.dtype_diff:
+        report = dtype_diff(args)
+        write(report)
+        print(json.dumps(report["dtype_diff"], indent=2))
+        return
+    report = run(args, write)
     settings = report["settings"]
     print(
         f"pi05 {args.size} ({settings['parameters'] / 1e6:.1f}M parameters, {settings['prefix_tokens']} prefix "
-        f"tokens) on {report['environment']['device_name']}, {args.dtype}, batch {args.batch_size}, "
-        f"chunk {args.chunk_size}, {args.repeats} repeats"
+        f"tokens) on {report['environment']['device_name']}, {args.dtype}, chunk {args.chunk_size}, "
+        f"{args.repeats} repeats"
     )
     print(table(report))
-    out.with_suffix(".md").write_text(table(report) + "\n")
+    plot(report, out.with_suffix(".png"))
     print(f"wrote {out}")
 
 

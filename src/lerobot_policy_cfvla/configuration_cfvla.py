@@ -221,6 +221,11 @@ class CFVLAConfig(PreTrainedConfig):
     pi05_max_period: float = 4.0
     pi05_compile_sampler: bool = False  # torch.compile the expert pass (static shapes)
     pi05_compile_mode: str = "reduce-overhead"  # CUDA graphs on CUDA
+    # Exact sampling shortcuts (same actions as LeRobot's path; README, Fast inference):
+    pi05_read_only_prefix_cache: bool = True  # expert passes read the prefix KV cache instead of copying it
+    pi05_reuse_time_conditioning: bool = (
+        True  # AdaRMS projections of a repeated (t, d) computed once (no-grad)
+    )
     # --- end pi05 backbone ------------------------------------------------------------------------
 
     # --- Optimisation -----------------------------------------------------------------------------

@@ -1,19 +1,52 @@
-"""benchmarks/latency_pi05.py at tiny size: every row runs, and LeRobot's own PI05Policy row shares the weights."""
+"""benchmarks/latency_pi05.py at tiny size: every row runs, LeRobot's own PI05Policy row shares the weights, the
+fast paths give the reference chunk, partial results are written as the run goes, and the bf16 check runs."""
 
 from __future__ import annotations
 
+import copy
 import sys
 
 from benchmarks import latency_pi05
 
 
-def test_the_latency_benchmark_times_lerobots_pi05_on_the_same_module_and_gets_the_same_chunk(monkeypatch):
-    monkeypatch.setattr(sys, "argv", ["latency_pi05.py", "--size", "tiny", "--repeats", "1", "--warmup", "0"])
-    report = latency_pi05.run(latency_pi05.parse_args())
-    rows = {(r["method"], r["nfe"]) for r in report["results"]}
-    assert rows == {("cf", 2), ("flow", 10), ("flow", 2), latency_pi05.LEROBOT}
-    # LeRobot's PI05Policy sampled the plugin's own module: flow NFE 10 is the same chunk, to the bit in fp32
-    assert report["agreement"]["flow10_vs_lerobot_max_abs_diff"] == 0.0
-    assert report["ratios"]["sampling_cf2_over_lerobot_pi05"] > 0 and report["peak_rss_mb"] > 0
+def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(monkeypatch, tmp_path):
+    args = latency_pi05.parse_args(
+        ["--size", "tiny", "--repeats", "2", "--warmup", "0", "--batch-sizes", "1", "2"]
+    )
+    written = []
+    report = latency_pi05.run(args, lambda report: written.append(copy.deepcopy(report)))
+    assert {(r["row"], r["batch_size"]) for r in report["results"]} == {
+        (row, b) for row in latency_pi05.ROWS for b in (1, 2)
+    }
+    # LeRobot's PI05Policy sampled the plugin's own module: flow NFE 10 is the same chunk, to the bit in fp32;
+    # the shortcuts of pi05_fast_paths change no action
+    for b in ("1", "2"):
+        assert report["agreement"][b] == {
+            "flow10_vs_lerobot_max_abs_diff": 0.0,
+            "cf2_fast_vs_plain_max_abs_diff": 0.0,
+        }
+        assert report["ratios"][b]["sampling_cf2_over_lerobot_pi05"] > 0
+        assert set(report["memory_mb"][b]) == set(latency_pi05.ROWS)
     assert "one copy of the weights" in report["settings"]["lerobot_row"]
-    assert "| lerobot PI05Policy | 10 |" in latency_pi05.table(report)
+    # a partial report after every repeat of every batch size, then the complete one
+    partial = [r for r in written if not r["complete"]]
+    assert len(partial) >= 4 and written[-1]["complete"]
+    assert {r["sampling_ms"]["n"] for r in partial[0]["results"]} == {1}
+    text = latency_pi05.table(report)
+    assert "| lerobot PI05Policy | 10 | 1 |" in text and "| shortcut | 2 | 2 |" in text
+    assert "target sampling_cf2_over_lerobot_pi05 <= 0.2" in text and "PARTIAL" not in text
+    assert "PARTIAL" in latency_pi05.table(partial[0])
+    latency_pi05.plot(report, tmp_path / "latency.png")
+    assert (tmp_path / "latency.png").stat().st_size > 10_000
+
+
+def test_dtype_diff_reports_bf16_against_fp32_on_the_same_weights(monkeypatch, tmp_path):
+    out = tmp_path / "diff.json"
+    monkeypatch.setattr(sys, "argv", ["latency_pi05.py", "--size", "tiny", "--dtype-diff", "--out", str(out)])
+    latency_pi05.main()
+    import json
+
+    diffs = json.loads(out.read_text())["dtype_diff"]
+    assert set(diffs) == {row for row, spec in latency_pi05.ROWS.items() if spec[1] is not None and spec[3]}
+    for diff in diffs.values():  # bf16 rounds, so the actions move, but far less than their own spread
+        assert 0 < diff["max_abs_diff"] < diff["fp32_action_std"]

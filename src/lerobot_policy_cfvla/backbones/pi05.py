@@ -21,6 +21,7 @@ expert call, traded for checkpointed activation memory. Both give the same loss 
 from __future__ import annotations
 
 import logging
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +43,7 @@ from ..configuration_cfvla import EMPTY_CAMERA_TAG, CFVLAConfig
 from ..methods.base import ExpertSpec, Prediction
 from .base import Backbone, camera_images
 from .pi05_checkpoint import load_pi05_weights
+from .pi05_fast_paths import ReadOnlyPrefixCache, install_conditioning_linears, reuse_conditioning
 from .pi05_network import Pi05Sizes, SizedPI05
 
 logger = logging.getLogger(__name__)
@@ -167,6 +169,12 @@ class Pi05Backbone(Backbone):
             nn.init.zeros_(self.step_mlp_out.bias)
         if config.pi05_weights and load_initial_weights:
             load_pi05_weights(self.pi05, config.pi05_weights, self.spec_parameters())
+        # Exact sampling shortcuts (pi05_fast_paths); plain attributes so a benchmark can time both ways.
+        self.read_only_prefix_cache = config.pi05_read_only_prefix_cache
+        self.reuse_time_conditioning = config.pi05_reuse_time_conditioning
+        self._conditioning_linears = install_conditioning_linears(
+            self.pi05.paligemma_with_expert.gemma_expert
+        )
 
         self._compiled_expert_pass = None
         if config.pi05_compile_sampler:
@@ -269,21 +277,31 @@ class Pi05Backbone(Backbone):
     ) -> Tensor:
         """pi0.5's denoise step up to the expert's hidden states: (B, H, expert_width) float32.
 
-        The suffix attends to the prefix through a copy of the cache, so the context is never modified.
+        The suffix attends to the prefix through a read-only view of the cache (``pi05_read_only_prefix_cache``)
+        or, as in LeRobot, a copy of it; either way the context is never modified. In no-grad evaluation the
+        AdaRMS projections reuse their outputs for a repeated (t, d) (``pi05_reuse_time_conditioning``).
         """
         suffix_embs, suffix_pad, suffix_att, adarms_cond = self._suffix(x, t, step_cond)
         batch_size, suffix_len = suffix_pad.shape
         prefix_2d = prefix_pad_masks[:, None, :].expand(batch_size, suffix_len, prefix_pad_masks.shape[1])
         att_2d = torch.cat([prefix_2d, make_att_2d_masks(suffix_pad, suffix_att)], dim=2)
         position_ids = prefix_pad_masks.sum(dim=-1)[:, None] + torch.cumsum(suffix_pad, dim=1) - 1
-        (_, suffix_out), _ = self.pi05.paligemma_with_expert.forward(
-            attention_mask=prepare_attention_masks_4d(att_2d),
-            position_ids=position_ids,
-            past_key_values=clone_past_key_values(past_key_values),
-            inputs_embeds=[None, suffix_embs],
-            use_cache=False,
-            adarms_cond=[None, adarms_cond],
-        )
+        # A compiled pass (pi05_compile_sampler) keeps LeRobot's copy: Dynamo captures neither shortcut whole.
+        compiling = torch.compiler.is_compiling()
+        if self.read_only_prefix_cache and not compiling:
+            cache = ReadOnlyPrefixCache(past_key_values)
+        else:
+            cache = clone_past_key_values(past_key_values)
+        reuse = self.reuse_time_conditioning and not (torch.is_grad_enabled() or self.training or compiling)
+        with reuse_conditioning(self._conditioning_linears, adarms_cond) if reuse else nullcontext():
+            (_, suffix_out), _ = self.pi05.paligemma_with_expert.forward(
+                attention_mask=prepare_attention_masks_4d(att_2d),
+                position_ids=position_ids,
+                past_key_values=cache,
+                inputs_embeds=[None, suffix_embs],
+                use_cache=False,
+                adarms_cond=[None, adarms_cond],
+            )
         return suffix_out[:, -self.chunk_size :].to(torch.float32)
 
     def _joint_expert_pass(

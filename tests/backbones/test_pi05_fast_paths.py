@@ -1,0 +1,118 @@
+"""pi05 sampling shortcuts: the read-only prefix cache and the reused AdaRMS projections give LeRobot's numbers."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import CHUNK, pi05_batch, save_tiny_lerobot_pi05, tiny_pi05_config
+
+from lerobot_policy_cfvla import CFVLAPolicy
+from lerobot_policy_cfvla.backbones.pi05_fast_paths import ConditioningLinear
+
+
+@pytest.fixture(scope="module")
+def pi05_dir(tmp_path_factory):
+    return save_tiny_lerobot_pi05(tmp_path_factory.mktemp("pi05") / "checkpoint")
+
+
+def policy_with_live_conditioning(pi05_dir, **overrides) -> CFVLAPolicy:
+    """A tiny pi05 policy (cf: posterior mean, no extra noise) whose AdaRMS projections and step embedding are
+    random (pi0.5 initialises them at 0)."""
+    torch.manual_seed(0)
+    policy = CFVLAPolicy(
+        tiny_pi05_config(pi05_weights=str(pi05_dir), force_phase=2, coarse_inference="mean", **overrides)
+    ).eval()
+    generator = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for name, parameter in policy.model.backbone.named_parameters():
+            if ".dense." in name or "step_mlp_out" in name:
+                parameter.copy_(0.05 * torch.randn(parameter.shape, generator=generator))
+    return policy
+
+
+def conditioning_linears(policy: CFVLAPolicy) -> list[ConditioningLinear]:
+    return policy.model.backbone._conditioning_linears
+
+
+def set_shortcuts(policy: CFVLAPolicy, on: bool) -> None:
+    policy.model.backbone.read_only_prefix_cache = on
+    policy.model.backbone.reuse_time_conditioning = on
+
+
+def count_projections(monkeypatch) -> dict[str, int]:
+    """Count the AdaRMS projections actually computed (the memo returns without calling nn.Linear.forward)."""
+    counter = {"computed": 0}
+    original = torch.nn.Linear.forward
+
+    def counting(self, x):
+        if isinstance(self, ConditioningLinear):
+            counter["computed"] += 1
+        return original(self, x)
+
+    monkeypatch.setattr(torch.nn.Linear, "forward", counting)
+    return counter
+
+
+@pytest.mark.parametrize(("method", "nfe"), [("cf", 2), ("flow", 10), ("shortcut", 2)])
+def test_shortcuts_give_the_reference_actions_exactly(pi05_dir, monkeypatch, method, nfe):
+    policy = policy_with_live_conditioning(pi05_dir, method=method, num_inference_steps=nfe)
+    linears = conditioning_linears(policy)
+    assert len(linears) == 2 * 2 + 1  # two norms per expert layer (tiny: 2 layers) and the final norm
+    batch, noise = pi05_batch(with_actions=False), torch.randn(3, CHUNK, 32)
+    set_shortcuts(policy, False)
+    reference = policy.predict_action_chunk(batch, noise=noise)
+    set_shortcuts(policy, True)
+    counter = count_projections(monkeypatch)
+    first = policy.predict_action_chunk(batch, noise=noise)
+    assert counter["computed"] == nfe * len(linears)  # first chunk: each (t, d) of the grid computed once
+    second = policy.predict_action_chunk(batch, noise=noise)
+    assert counter["computed"] == nfe * len(linears)  # second chunk: every projection reused
+    assert all(len(linear._memo) == nfe for linear in linears)
+    torch.testing.assert_close(first, reference, rtol=0, atol=0)
+    torch.testing.assert_close(second, reference, rtol=0, atol=0)
+
+
+def test_changed_weights_are_never_served_from_the_memo(pi05_dir):
+    policy = policy_with_live_conditioning(pi05_dir)
+    batch, noise = pi05_batch(with_actions=False), torch.randn(3, CHUNK, 32)
+    before = policy.predict_action_chunk(batch, noise=noise)
+    changed = {
+        name: value + 0.05
+        for name, value in policy.state_dict().items()
+        if "input_layernorm.dense.weight" in name
+    }
+    policy.load_state_dict(changed, strict=False)  # copies in place: the same storage, a new version
+    after = policy.predict_action_chunk(batch, noise=noise)
+    set_shortcuts(policy, False)
+    reference = policy.predict_action_chunk(batch, noise=noise)
+    torch.testing.assert_close(after, reference, rtol=0, atol=0)
+    assert not torch.allclose(after, before)
+
+
+def test_training_passes_compute_every_projection(pi05_dir, monkeypatch):
+    policy = policy_with_live_conditioning(pi05_dir).train()
+    counter = count_projections(monkeypatch)
+    policy.forward(pi05_batch())  # cf phase 2: a coarse and a fine expert pass with gradients
+    assert counter["computed"] == 2 * len(conditioning_linears(policy))
+    assert all(not linear.__dict__.get("_memo") for linear in conditioning_linears(policy))
+
+
+def test_switches_off_are_lerobots_path(pi05_dir, monkeypatch):
+    policy = policy_with_live_conditioning(
+        pi05_dir, pi05_read_only_prefix_cache=False, pi05_reuse_time_conditioning=False
+    )
+    clones = {"n": 0}
+    import lerobot_policy_cfvla.backbones.pi05 as pi05_module
+
+    original = pi05_module.clone_past_key_values
+
+    def counting_clone(cache):
+        clones["n"] += 1
+        return original(cache)
+
+    monkeypatch.setattr(pi05_module, "clone_past_key_values", counting_clone)
+    counter = count_projections(monkeypatch)
+    for _ in range(2):
+        policy.predict_action_chunk(pi05_batch(with_actions=False))
+    assert clones["n"] == 4  # one copy of the cache per expert pass, as LeRobot's denoise_step
+    assert counter["computed"] == 4 * len(conditioning_linears(policy))
