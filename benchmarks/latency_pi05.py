@@ -63,6 +63,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--action-dim", type=int, default=7)
     parser.add_argument("--prompt-tokens", type=int, default=None, help="real (unpadded) prompt tokens")
     parser.add_argument("--rows", nargs="+", choices=list(ROWS), default=list(ROWS))
+    parser.add_argument(
+        "--kinds",
+        nargs="+",
+        choices=("sampling", "chunk"),
+        default=["sampling", "chunk"],
+        help="what to time: action sampling (expert passes on a built prefix cache) and/or the whole chunk",
+    )
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -164,15 +171,19 @@ def synchronize(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def timed(fns: dict, args: argparse.Namespace, on_repeat) -> dict:
+def timed(fns: dict, args: argparse.Namespace, on_repeat, memory: dict) -> dict:
     """Milliseconds per call of each function, after ``warmup`` calls; CUDA synchronised.
 
     The functions take turns in every repeat, so background load on a shared machine hits them alike.
-    ``on_repeat(times, done)`` is called after every repeat (partial results).
+    ``on_repeat(times, done)`` is called after every repeat (partial results). The first warm-up call of each
+    function also measures the memory it needs (``transient_memory_mb``, into ``memory``), outside the timing.
     """
     for name, fn in fns.items():
-        for _ in range(args.warmup):
-            fn()
+        for warm in range(args.warmup):
+            if warm == 0:
+                memory[name] = transient_memory_mb(fn, args.device)
+            else:
+                fn()
         log(f"  warmed up {name}")
     synchronize(args.device)
     times: dict = {name: [] for name in fns}
@@ -341,12 +352,13 @@ class Rows:
         return self.policy.predict_action_chunk(self.batch, noise=self.noise)
 
     def max_diff(self, row_a: str, row_b: str) -> float:
-        """Largest action difference between two rows' chunks from the same noise (and the same seed for cf's
-        posterior sample)."""
+        """Largest action difference between two rows' chunks (sampling outputs if only sampling is timed) from the
+        same noise (and the same seed for cf's posterior sample)."""
         chunks = []
+        call = self.chunk if "chunk" in self.args.kinds else self.sampling
         for row in (row_a, row_b):
             torch.manual_seed(0)
-            chunks.append(self.chunk(row).float())
+            chunks.append(call(row)[..., : self.args.action_dim].float())
         return float((chunks[0] - chunks[1]).abs().max())
 
 
@@ -364,6 +376,8 @@ def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
     for name, (a, b) in pairs.items():
         if a in by_row and b in by_row:
             for kind in ("sampling", "chunk"):
+                if f"{kind}_ms" not in by_row[a]:
+                    continue
                 ratios[f"{kind}_{name}"] = (
                     by_row[a][f"{kind}_ms"]["median"] / by_row[b][f"{kind}_ms"]["median"]
                 )
@@ -420,8 +434,11 @@ def run(args: argparse.Namespace, write=None) -> dict:
         report["settings"]["prefix_tokens"] = int(rows.context.prefix_pad_masks.shape[1])
         fns = {}
         for row in args.rows:
-            fns[("sampling", row)] = lambda row=row, rows=rows: rows.sampling(row)
-            fns[("chunk", row)] = lambda row=row, rows=rows: rows.chunk(row)
+            if "sampling" in args.kinds:
+                fns[("sampling", row)] = lambda row=row, rows=rows: rows.sampling(row)
+            if "chunk" in args.kinds:
+                fns[("chunk", row)] = lambda row=row, rows=rows: rows.chunk(row)
+        memory: dict = {}
 
         def on_repeat(times: dict, done: int, batch_size: int = batch_size) -> None:
             results = [r for r in report["results"] if r["batch_size"] != batch_size]
@@ -433,8 +450,7 @@ def run(args: argparse.Namespace, write=None) -> dict:
                         "nfe": ROWS[row][2],
                         "fast_paths": ROWS[row][3],
                         "batch_size": batch_size,
-                        "sampling_ms": summary(times[("sampling", row)]),
-                        "chunk_ms": summary(times[("chunk", row)]),
+                        **{f"{kind}_ms": summary(times[(kind, row)]) for kind in args.kinds},
                     }
                 )
             report["results"] = results
@@ -443,17 +459,15 @@ def run(args: argparse.Namespace, write=None) -> dict:
             report["peak_rss_mb"] = peak_rss_mb()
             write(report)
 
-        timed(fns, args, on_repeat)
+        report["memory_mb"][str(batch_size)] = {f"{kind}_{row}": mb for (kind, row), mb in memory.items()}
+        timed(fns, args, on_repeat, memory)
+        report["memory_mb"][str(batch_size)] = {f"{kind}_{row}": mb for (kind, row), mb in memory.items()}
         agreement = {}
         if {"flow10", "lerobot10"} <= set(args.rows):
             agreement["flow10_vs_lerobot_max_abs_diff"] = rows.max_diff("flow10", "lerobot10")
         if {"cf2", "cf2_plain"} <= set(args.rows):
             agreement["cf2_fast_vs_plain_max_abs_diff"] = rows.max_diff("cf2", "cf2_plain")
         report["agreement"][str(batch_size)] = agreement
-        report["memory_mb"][str(batch_size)] = {
-            row: transient_memory_mb(lambda row=row, rows=rows: rows.chunk(row), args.device)
-            for row in args.rows
-        }
         rows.use("cf2")
         write(report)
     report["peak_rss_mb"] = peak_rss_mb()
@@ -498,16 +512,21 @@ def dtype_diff(args: argparse.Namespace) -> dict:
 def table(report: dict) -> str:
     lines = [
         "| method | NFE | batch | action sampling ms (median / p90) | predict_action_chunk ms (median / p90) | "
-        "chunk memory MB | repeats |",
+        "memory MB (sampling / chunk) | repeats |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
+
+    def cell(times: dict | None) -> str:
+        return "-" if times is None else f"{times['median']:.2f} / {times['p90']:.2f}"
+
     for r in report["results"]:
-        s, c = r["sampling_ms"], r["chunk_ms"]
-        memory = report["memory_mb"].get(str(r["batch_size"]), {}).get(r["row"])
-        memory = "-" if memory is None else f"{memory:.0f}"
+        memory = report["memory_mb"].get(str(r["batch_size"]), {})
+        used = [memory.get(f"{kind}_{r['row']}") for kind in ("sampling", "chunk")]
+        used = " / ".join("-" if mb is None else f"{mb:.0f}" for mb in used)
+        repeats = (r.get("sampling_ms") or r.get("chunk_ms"))["n"]
         lines.append(
-            f"| {r['method']} | {r['nfe']} | {r['batch_size']} | {s['median']:.2f} / {s['p90']:.2f} | "
-            f"{c['median']:.2f} / {c['p90']:.2f} | {memory} | {s['n']} |"
+            f"| {r['method']} | {r['nfe']} | {r['batch_size']} | {cell(r.get('sampling_ms'))} | "
+            f"{cell(r.get('chunk_ms'))} | {used} | {repeats} |"
         )
     lines.append("")
     for batch_size, ratios in report["ratios"].items():
@@ -536,6 +555,8 @@ def plot(report: dict, path: Path) -> None:
 
     batch_size = min(r["batch_size"] for r in report["results"])
     results = [r for r in report["results"] if r["batch_size"] == batch_size]
+    if "sampling_ms" not in results[0]:
+        return  # the plot needs the sampling times
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
     for r in results:
         marker = "s" if r["row"] == "lerobot10" else ("x" if not r["fast_paths"] else "o")
@@ -546,7 +567,8 @@ def plot(report: dict, path: Path) -> None:
     left.legend(fontsize=7)
     names = [f"{r['method']}\nNFE {r['nfe']}" for r in results]
     sampling = [r["sampling_ms"]["median"] for r in results]
-    prefix = [max(r["chunk_ms"]["median"] - r["sampling_ms"]["median"], 0.0) for r in results]
+    chunk = [r["chunk_ms"]["median"] if "chunk_ms" in r else r["sampling_ms"]["median"] for r in results]
+    prefix = [max(c - s, 0.0) for c, s in zip(chunk, sampling, strict=True)]
     right.bar(names, prefix, label="prefix (chunk - sampling)")
     right.bar(names, sampling, bottom=prefix, label="action sampling")
     right.set(ylabel="predict_action_chunk ms (median)", title="whole chunk")

@@ -11,7 +11,7 @@ from benchmarks import latency_pi05
 
 def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(monkeypatch, tmp_path):
     args = latency_pi05.parse_args(
-        ["--size", "tiny", "--repeats", "2", "--warmup", "0", "--batch-sizes", "1", "2"]
+        ["--size", "tiny", "--repeats", "2", "--warmup", "1", "--batch-sizes", "1", "2"]
     )
     written = []
     report = latency_pi05.run(args, lambda report: written.append(copy.deepcopy(report)))
@@ -26,7 +26,9 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
             "cf2_fast_vs_plain_max_abs_diff": 0.0,
         }
         assert report["ratios"][b]["sampling_cf2_over_lerobot_pi05"] > 0
-        assert set(report["memory_mb"][b]) == set(latency_pi05.ROWS)
+        assert set(report["memory_mb"][b]) == {
+            f"{k}_{row}" for k in ("sampling", "chunk") for row in latency_pi05.ROWS
+        }
     assert "one copy of the weights" in report["settings"]["lerobot_row"]
     # a partial report after every repeat of every batch size, then the complete one
     partial = [r for r in written if not r["complete"]]
