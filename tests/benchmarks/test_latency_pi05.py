@@ -52,3 +52,27 @@ def test_dtype_diff_reports_bf16_against_fp32_on_the_same_weights(monkeypatch, t
     assert set(diffs) == {row for row, spec in latency_pi05.ROWS.items() if spec[1] is not None and spec[3]}
     for diff in diffs.values():  # bf16 rounds, so the actions move, but far less than their own spread
         assert 0 < diff["max_abs_diff"] < diff["fp32_action_std"]
+
+
+def test_sampling_only_runs_skip_the_chunk_and_compare_sampler_outputs():
+    args = latency_pi05.parse_args(
+        [
+            "--size",
+            "tiny",
+            "--repeats",
+            "1",
+            "--warmup",
+            "0",
+            "--kinds",
+            "sampling",
+            "--rows",
+            "flow10",
+            "lerobot10",
+        ]
+    )
+    report = latency_pi05.run(args)
+    assert all("chunk_ms" not in r and r["sampling_ms"]["n"] == 1 for r in report["results"])
+    assert report["agreement"]["1"] == {"flow10_vs_lerobot_max_abs_diff": 0.0}
+    assert set(report["ratios"]["1"]) >= {"sampling_flow10_over_lerobot_pi05"}
+    assert "chunk_flow10_over_lerobot_pi05" not in report["ratios"]["1"]
+    assert "| flow | 10 | 1 |" in latency_pi05.table(report) and "| - |" in latency_pi05.table(report)
