@@ -9,7 +9,10 @@ VENV="${CFVLA_VENV:-$ROOT/.venv}"
 bash "$ROOT/scripts/setup_env.sh" "$VENV"
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled MUJOCO_GL="${MUJOCO_GL:-egl}"
 cd "$ROOT"
-"$VENV/bin/python" -m pytest -ra --durations=15 "$@"
+# Two workers, each taking whole test files (module fixtures stay in one process): most of the suite's time is
+# lerobot-* subprocesses importing and stepping single-threaded, which overlap on two cores.
+# CFVLA_TEST_WORKERS=0 runs serially.
+"$VENV/bin/python" -m pytest -ra --durations=15 -n "${CFVLA_TEST_WORKERS:-2}" --dist loadfile "$@"
 if [ $# -eq 0 ] && [ "${CFVLA_SKIP_LIBERO:-0}" != 1 ]; then
     LIBERO_VENV="${CFVLA_LIBERO_VENV:-$ROOT/.venv-libero}"
     bash "$ROOT/scripts/setup_env.sh" "$LIBERO_VENV" libero

@@ -531,3 +531,36 @@ def _joint_rows(context, index):
         prefix_embs=context.prefix_embs[index],
         prefix_att_masks=context.prefix_att_masks[index],
     )
+
+
+@pytest.mark.parametrize(
+    ("dtype", "has_bf16", "warns"),
+    [("bfloat16", False, True), ("bfloat16", True, False), ("float32", False, False)],
+)
+def test_bf16_on_a_cpu_without_bf16_instructions_is_warned_about_once(
+    pi05_dir, monkeypatch, caplog, dtype, has_bf16, warns
+):
+    import lerobot_policy_cfvla.backbones.pi05 as pi05_module
+
+    monkeypatch.setattr(pi05_module, "cpu_has_bf16_matmul", lambda: has_bf16)
+    policy = cfvla_from(pi05_dir, method="flow", pi05_dtype=dtype).eval()
+    with caplog.at_level(logging.WARNING, logger="lerobot_policy_cfvla"):
+        for _ in range(2):
+            policy.predict_action_chunk(pi05_batch(with_actions=False))
+    assert caplog.text.count("pi05_dtype=bfloat16 on a CPU without bf16") == (1 if warns else 0)
+    if warns:
+        assert "--policy.pi05_dtype=float32" in caplog.text
+
+
+def test_cpu_bf16_detection_reads_the_cpu_flags(tmp_path):
+    from lerobot_policy_cfvla.backbones.pi05 import cpu_has_bf16_matmul
+
+    def cpuinfo(flags: str) -> str:
+        path = tmp_path / "cpuinfo"
+        path.write_text(f"processor\t: 0\nmodel name\t: test\nflags\t\t: {flags}\n\n")
+        return str(path)
+
+    assert cpu_has_bf16_matmul(cpuinfo("fpu sse2 avx2 fma")) is False
+    assert cpu_has_bf16_matmul(cpuinfo("fpu avx2 avx512f avx512_bf16")) is True
+    assert cpu_has_bf16_matmul(cpuinfo("fpu avx2 amx_tile amx_bf16")) is True
+    assert cpu_has_bf16_matmul(str(tmp_path / "absent")) is None

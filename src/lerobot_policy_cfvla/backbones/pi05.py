@@ -128,6 +128,31 @@ def preprocess_images(
     return images, masks
 
 
+def cpu_has_bf16_matmul(cpuinfo_path: str = "/proc/cpuinfo") -> bool | None:
+    """Whether this CPU has bf16 matrix instructions (AVX512-BF16 or AMX-BF16); None where Linux's cpuinfo is absent."""
+    try:
+        with open(cpuinfo_path) as cpuinfo:
+            flags = next((line for line in cpuinfo if line.startswith("flags")), "").split()
+    except OSError:
+        return None
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
+def warn_if_bf16_is_emulated(device: torch.device) -> None:
+    """Warn when bf16 weights run on a CPU without bf16 matrix instructions.
+
+    There torch's bf16 matrix products are far slower than float32 ones (benchmarks/results/latency_full_cpu_*:
+    ~4x at full size on an AVX2 EPYC).
+    """
+    if device.type == "cpu" and cpu_has_bf16_matmul() is False:
+        logger.warning(
+            "CF-VLA: pi05_dtype=bfloat16 on a CPU without bf16 matrix instructions (no avx512_bf16 / amx_bf16 in "
+            "/proc/cpuinfo): bf16 matrix products are emulated there and run several times slower than float32 "
+            "(about 4x measured at full size). For CPU inference set --policy.pi05_dtype=float32 (it needs twice "
+            "the memory for the weights)."
+        )
+
+
 class Pi05Backbone(Backbone):
     """LeRobot's pi0.5 network behind the encode / predict seam, plus the CF log-variance head."""
 
@@ -176,6 +201,7 @@ class Pi05Backbone(Backbone):
             self.pi05.paligemma_with_expert.gemma_expert
         )
 
+        self._checked_bf16_device = False  # encode warns once about bf16 on a CPU that emulates it
         self._compiled_expert_pass = None
         if config.pi05_compile_sampler:
             # Sampling only (no-grad): static shapes, one graph per (batch, chunk) shape; "reduce-overhead"
@@ -229,6 +255,9 @@ class Pi05Backbone(Backbone):
                     f"The batch has no '{key}'. Run the policy's preprocessor (make_pre_post_processors) on raw "
                     f"observations before calling the policy; got keys {sorted(batch)}."
                 )
+        if not self._checked_bf16_device and self.pi05.uses_bfloat16:
+            warn_if_bf16_is_emulated(batch[OBS_LANGUAGE_TOKENS].device)
+        self._checked_bf16_device = True
         images, image_masks = preprocess_images(batch, self.image_keys, self.image_size)
         tokens, token_masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
         embs, pad_masks, att_masks = self.pi05.embed_prefix(images, image_masks, tokens, token_masks)
