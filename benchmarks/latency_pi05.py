@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import subprocess
@@ -476,6 +477,22 @@ def run(args: argparse.Namespace, write=None) -> dict:
     return report
 
 
+def to_pi05_bfloat16(module: nn.Module) -> None:
+    """Cast to bf16 exactly the parameters pi0.5's bf16 mode keeps in bf16, leaving the fp32 ones untouched.
+
+    LeRobot's own ``to_bfloat16_for_selected_params`` casts everything and then back, which would round the
+    vision tower and norms too. Which parameters are bf16 is read off a bf16 build on the meta device.
+    """
+    from lerobot_policy_cfvla.backbones.pi05_network import SizedPaliGemmaWithExpert
+
+    with torch.device("meta"):
+        reference = SizedPaliGemmaWithExpert(module.sizes, precision="bfloat16")
+    in_bf16 = {name for name, p in reference.named_parameters() if p.dtype == torch.bfloat16}
+    for name, parameter in module.named_parameters():
+        if name in in_bf16:
+            parameter.data = parameter.data.to(torch.bfloat16)
+
+
 @torch.no_grad()
 def dtype_diff(args: argparse.Namespace) -> dict:
     """bf16 vs fp32 actions on the same weights and noise: sample in fp32, convert to pi0.5's bf16, sample again."""
@@ -486,7 +503,7 @@ def dtype_diff(args: argparse.Namespace) -> dict:
     rows = Rows(policy, args, args.batch_sizes[0])
     compared = [row for row in args.rows if ROWS[row][1] is not None and ROWS[row][3]]
     fp32 = {row: rows.chunk(row).float() for row in compared}
-    policy.model.backbone.pi05.paligemma_with_expert.to_bfloat16_for_selected_params("bfloat16")
+    to_pi05_bfloat16(policy.model.backbone.pi05.paligemma_with_expert)
     log("converted to bfloat16")
     rows.context = policy.model.backbone.encode(rows.batch)  # the prefix cache is bf16 now
     diffs = {}
@@ -557,7 +574,9 @@ def plot(report: dict, path: Path) -> None:
     results = [r for r in report["results"] if r["batch_size"] == batch_size]
     if "sampling_ms" not in results[0]:
         return  # the plot needs the sampling times
-    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    with_chunk = "chunk_ms" in results[0]
+    fig, axes = plt.subplots(1, 2 if with_chunk else 1, figsize=(11 if with_chunk else 6, 4), squeeze=False)
+    left = axes[0][0]
     for r in results:
         marker = "s" if r["row"] == "lerobot10" else ("x" if not r["fast_paths"] else "o")
         left.scatter(
@@ -565,15 +584,16 @@ def plot(report: dict, path: Path) -> None:
         )
     left.set(xlabel="NFE (expert passes)", ylabel="action sampling ms (median)", title=f"batch {batch_size}")
     left.legend(fontsize=7)
-    names = [f"{r['method']}\nNFE {r['nfe']}" for r in results]
-    sampling = [r["sampling_ms"]["median"] for r in results]
-    chunk = [r["chunk_ms"]["median"] if "chunk_ms" in r else r["sampling_ms"]["median"] for r in results]
-    prefix = [max(c - s, 0.0) for c, s in zip(chunk, sampling, strict=True)]
-    right.bar(names, prefix, label="prefix (chunk - sampling)")
-    right.bar(names, sampling, bottom=prefix, label="action sampling")
-    right.set(ylabel="predict_action_chunk ms (median)", title="whole chunk")
-    right.tick_params(axis="x", labelsize=6)
-    right.legend(fontsize=7)
+    if with_chunk:  # the whole chunk split into the prefix and the sampling
+        right = axes[0][1]
+        names = [f"{r['method']}\nNFE {r['nfe']}" for r in results]
+        sampling = [r["sampling_ms"]["median"] for r in results]
+        prefix = [max(r["chunk_ms"]["median"] - r["sampling_ms"]["median"], 0.0) for r in results]
+        right.bar(names, prefix, label="prefix (chunk - sampling)")
+        right.bar(names, sampling, bottom=prefix, label="action sampling")
+        right.set(ylabel="predict_action_chunk ms (median)", title="whole chunk")
+        right.tick_params(axis="x", labelsize=6)
+        right.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -585,7 +605,10 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
 
     def write(report: dict) -> None:
-        out.write_text(json.dumps(report, indent=2) + "\n")
+        # write-then-rename: a run killed mid-write keeps the previous complete file
+        partial = out.with_suffix(".json.tmp")
+        partial.write_text(json.dumps(report, indent=2) + "\n")
+        os.replace(partial, out)
         if report.get("results"):
             out.with_suffix(".md").write_text(table(report) + "\n")
 

@@ -327,8 +327,9 @@ class CFVLAPolicy(PreTrainedPolicy):
 
     # --- Inference --------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Clear the action queue (call at every episode start)."""
+        """Clear the action queue and what the backbone keeps between chunks (call at every episode start)."""
         self._queue.clear()
+        self.model.backbone.forget_cached()
 
     def supports_rtc(self) -> bool:
         """Real-time chunking (LeRobot's RTC guidance of Euler sampling): the flow baseline only."""

@@ -84,6 +84,10 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
     check_statistics(config, dataset_stats, path)
     teacher.to(device).eval()
     teacher.requires_grad_(False)
+    if hasattr(teacher.model.backbone, "reuse_time_conditioning"):
+        teacher.model.backbone.reuse_time_conditioning = (
+            False  # its targets' times are random: nothing repeats
+        )
     logger.info(f"shortcut: flow-map targets distilled from the frozen flow teacher {path}.")
     return teacher
 

@@ -7,7 +7,11 @@ import torch
 from helpers import CHUNK, pi05_batch, save_tiny_lerobot_pi05, tiny_pi05_config
 
 from lerobot_policy_cfvla import CFVLAPolicy
-from lerobot_policy_cfvla.backbones.pi05_fast_paths import ConditioningLinear
+from lerobot_policy_cfvla.backbones.pi05_fast_paths import (
+    MAX_REMEMBERED,
+    ConditioningLinear,
+    ReadOnlyPrefixCache,
+)
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +35,11 @@ def policy_with_live_conditioning(pi05_dir, **overrides) -> CFVLAPolicy:
 
 
 def conditioning_linears(policy: CFVLAPolicy) -> list[ConditioningLinear]:
-    return policy.model.backbone._conditioning_linears
+    return [linear for _, linear in policy.model.backbone._conditioning_linears]
+
+
+def kept(policy: CFVLAPolicy) -> list[int]:
+    return [len(linear.__dict__.get("_memo", {})) for linear in conditioning_linears(policy)]
 
 
 def set_shortcuts(policy: CFVLAPolicy, on: bool) -> None:
@@ -116,3 +124,98 @@ def test_switches_off_are_lerobots_path(pi05_dir, monkeypatch):
         policy.predict_action_chunk(pi05_batch(with_actions=False))
     assert clones["n"] == 4  # one copy of the cache per expert pass, as LeRobot's denoise_step
     assert counter["computed"] == 4 * len(conditioning_linears(policy))
+
+
+def test_data_writes_are_forgotten_at_reset_and_moves_and_mode_flips_forget(pi05_dir):
+    policy = policy_with_live_conditioning(pi05_dir)
+    batch, noise = pi05_batch(with_actions=False), torch.randn(3, CHUNK, 32)
+    policy.predict_action_chunk(batch, noise=noise)
+    assert set(kept(policy)) == {2}
+    with torch.no_grad():  # a write through .data does not bump the version counter
+        for linear in conditioning_linears(policy):
+            linear.weight.data += 0.05
+    policy.reset()  # every episode start
+    assert set(kept(policy)) == {0}
+    after = policy.predict_action_chunk(batch, noise=noise)
+    set_shortcuts(policy, False)
+    torch.testing.assert_close(after, policy.predict_action_chunk(batch, noise=noise), rtol=0, atol=0)
+    set_shortcuts(policy, True)
+    for change in (lambda: policy.to("cpu"), lambda: policy.train().eval()):
+        policy.predict_action_chunk(batch, noise=noise)
+        change()
+        assert set(kept(policy)) == {0}
+
+
+def test_rows_at_different_times_keep_nothing_and_the_memo_is_bounded(pi05_dir, monkeypatch):
+    policy = policy_with_live_conditioning(pi05_dir, method="flow")
+    backbone = policy.model.backbone
+    counter = count_projections(monkeypatch)
+    x = torch.randn(3, CHUNK, 32)
+    with torch.no_grad():
+        context = backbone.encode(pi05_batch(with_actions=False))
+        t = torch.tensor([1.0, 0.5, 0.2])
+        mixed = backbone.predict(context, x, t).velocity
+        assert set(kept(policy)) == {0}  # a teacher's random per-row times: nothing to reuse
+        backbone.predict(context, x, t)
+        assert counter["computed"] == 2 * len(conditioning_linears(policy))
+        backbone.reuse_time_conditioning = False
+        torch.testing.assert_close(mixed, backbone.predict(context, x, t).velocity, rtol=0, atol=0)
+        backbone.reuse_time_conditioning = True
+        for value in torch.linspace(0.05, 1.0, MAX_REMEMBERED + 4):
+            backbone.predict(context, x, torch.full((3,), float(value)))
+    assert set(kept(policy)) == {MAX_REMEMBERED}
+
+
+def test_a_wrapped_projection_keeps_nothing(pi05_dir):
+    """PEFT replaces a targeted module by a wrapper that calls it (and merges through ``.data``)."""
+
+    class Wrapper(torch.nn.Module):
+        def __init__(self, base):
+            super().__init__()
+            self.base = base
+
+        def forward(self, x):
+            return self.base(x) + 0.0
+
+    policy = policy_with_live_conditioning(pi05_dir)
+    batch, noise = pi05_batch(with_actions=False), torch.randn(3, CHUNK, 32)
+    policy.predict_action_chunk(batch, noise=noise)
+    norms = [norm for norm, _ in policy.model.backbone._conditioning_linears]
+    for norm in norms:
+        norm.dense = Wrapper(norm.dense)
+    policy.predict_action_chunk(batch, noise=noise)
+    assert set(kept(policy)) == {0}
+    with torch.no_grad():
+        for linear in conditioning_linears(policy):
+            linear.weight.data += 0.05  # a merge
+    for norm in norms:
+        norm.dense = norm.dense.base  # unloaded
+    after = policy.predict_action_chunk(batch, noise=noise)
+    set_shortcuts(policy, False)
+    torch.testing.assert_close(after, policy.predict_action_chunk(batch, noise=noise), rtol=0, atol=0)
+
+
+def test_training_through_the_read_only_cache_gives_the_copys_gradients(pi05_dir):
+    grads = []
+    for on in (True, False):
+        policy = policy_with_live_conditioning(pi05_dir).train()
+        set_shortcuts(policy, on)
+        torch.manual_seed(3)
+        loss, _ = policy.forward(pi05_batch())
+        loss.backward()
+        grads.append({n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and any("vision_tower" in n for n in grads[0])
+    for name in grads[0]:
+        torch.testing.assert_close(grads[0][name], grads[1][name], rtol=0, atol=0, msg=name)
+
+
+def test_the_read_only_view_only_takes_plain_dynamic_caches(pi05_dir):
+    from transformers.cache_utils import DynamicCache, DynamicSlidingWindowLayer
+
+    policy = policy_with_live_conditioning(pi05_dir)
+    with torch.no_grad():
+        cache = policy.model.backbone.encode(pi05_batch(with_actions=False)).past_key_values
+    assert ReadOnlyPrefixCache.supports(cache)
+    sliding = DynamicCache()
+    sliding.layers = [DynamicSlidingWindowLayer(sliding_window=4)]
+    assert not ReadOnlyPrefixCache.supports(sliding) and not ReadOnlyPrefixCache.supports(object())

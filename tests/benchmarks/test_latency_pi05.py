@@ -6,6 +6,8 @@ from __future__ import annotations
 import copy
 import sys
 
+import torch
+
 from benchmarks import latency_pi05
 
 
@@ -76,3 +78,17 @@ def test_sampling_only_runs_skip_the_chunk_and_compare_sampler_outputs():
     assert set(report["ratios"]["1"]) >= {"sampling_flow10_over_lerobot_pi05"}
     assert "chunk_flow10_over_lerobot_pi05" not in report["ratios"]["1"]
     assert "| flow | 10 | 1 |" in latency_pi05.table(report) and "| - |" in latency_pi05.table(report)
+
+
+def test_the_bf16_cast_of_the_dtype_check_leaves_pi05s_fp32_parameters_untouched():
+    args = latency_pi05.parse_args(["--size", "tiny"])
+    policy = latency_pi05.build_policy(args)
+    module = policy.model.backbone.pi05.paligemma_with_expert
+    before = {name: p.detach().clone() for name, p in module.named_parameters()}
+    latency_pi05.to_pi05_bfloat16(module)
+    after = dict(module.named_parameters())
+    kept = [name for name, p in after.items() if p.dtype == before[name].dtype]
+    assert any("vision_tower" in name for name in kept) and any("layernorm.dense" in name for name in kept)
+    assert all(torch.equal(after[name], before[name]) for name in kept)  # not rounded through bf16
+    cast = [name for name, p in after.items() if p.dtype == torch.bfloat16]
+    assert any("mlp" in name for name in cast) and len(cast) + len(kept) == len(after)

@@ -103,6 +103,12 @@ class Backbone(nn.Module, ABC):
         """Regex over this module's submodule names of the layers LoRA adapts by default (None: no default)."""
         return None
 
+    def forget_cached(self) -> None:
+        """Drop whatever the backbone keeps from one chunk to the next (nothing by default).
+
+        The policy's ``reset()`` calls it at every episode start.
+        """
+
     def expert(self, context: Any) -> BoundExpert:
         """Return the action expert bound to ``context`` (what methods call)."""
         return BoundExpert(self, context)

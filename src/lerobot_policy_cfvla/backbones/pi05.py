@@ -43,7 +43,12 @@ from ..configuration_cfvla import EMPTY_CAMERA_TAG, CFVLAConfig
 from ..methods.base import ExpertSpec, Prediction
 from .base import Backbone, camera_images
 from .pi05_checkpoint import load_pi05_weights
-from .pi05_fast_paths import ReadOnlyPrefixCache, install_conditioning_linears, reuse_conditioning
+from .pi05_fast_paths import (
+    ReadOnlyPrefixCache,
+    forget_conditioning,
+    install_conditioning_linears,
+    reuse_conditioning,
+)
 from .pi05_network import Pi05Sizes, SizedPI05
 
 logger = logging.getLogger(__name__)
@@ -132,10 +137,12 @@ def cpu_has_bf16_matmul(cpuinfo_path: str = "/proc/cpuinfo") -> bool | None:
     """Whether this CPU has bf16 matrix instructions (AVX512-BF16 or AMX-BF16); None where Linux's cpuinfo is absent."""
     try:
         with open(cpuinfo_path) as cpuinfo:
-            flags = next((line for line in cpuinfo if line.startswith("flags")), "").split()
+            flags = next((line for line in cpuinfo if line.startswith("flags")), None)
     except OSError:
         return None
-    return "avx512_bf16" in flags or "amx_bf16" in flags
+    if flags is None:  # not an x86 cpuinfo (an ARM one lists "Features"): unknown, no warning
+        return None
+    return "avx512_bf16" in flags.split() or "amx_bf16" in flags.split()
 
 
 def warn_if_bf16_is_emulated(device: torch.device) -> None:
@@ -241,6 +248,10 @@ class Pi05Backbone(Backbone):
         emb = create_sinusoidal_pos_embedding(d, width, self.min_period, self.max_period, device=d.device)
         return self.step_mlp_out(torch.nn.functional.silu(self.step_mlp_in(emb.to(d.dtype))))
 
+    def forget_cached(self) -> None:
+        """Drop the AdaRMS projections kept between chunks (``pi05_reuse_time_conditioning``)."""
+        forget_conditioning(self)
+
     # --- encode -----------------------------------------------------------------------------------
     @property
     def joint_passes(self) -> bool:
@@ -256,7 +267,7 @@ class Pi05Backbone(Backbone):
                     f"observations before calling the policy; got keys {sorted(batch)}."
                 )
         if not self._checked_bf16_device and self.pi05.uses_bfloat16:
-            warn_if_bf16_is_emulated(batch[OBS_LANGUAGE_TOKENS].device)
+            warn_if_bf16_is_emulated(self.pi05.action_in_proj.weight.device)
         self._checked_bf16_device = True
         images, image_masks = preprocess_images(batch, self.image_keys, self.image_size)
         tokens, token_masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
@@ -317,11 +328,16 @@ class Pi05Backbone(Backbone):
         position_ids = prefix_pad_masks.sum(dim=-1)[:, None] + torch.cumsum(suffix_pad, dim=1) - 1
         # A compiled pass (pi05_compile_sampler) keeps LeRobot's copy: Dynamo captures neither shortcut whole.
         compiling = torch.compiler.is_compiling()
-        if self.read_only_prefix_cache and not compiling:
+        if self.read_only_prefix_cache and not compiling and ReadOnlyPrefixCache.supports(past_key_values):
             cache = ReadOnlyPrefixCache(past_key_values)
         else:
             cache = clone_past_key_values(past_key_values)
-        reuse = self.reuse_time_conditioning and not (torch.is_grad_enabled() or self.training or compiling)
+        # CPU only: the key is read on the host, a sync per pass on a GPU (unmeasured there)
+        reuse = (
+            self.reuse_time_conditioning
+            and adarms_cond.device.type == "cpu"
+            and not (torch.is_grad_enabled() or self.training or compiling)
+        )
         with reuse_conditioning(self._conditioning_linears, adarms_cond) if reuse else nullcontext():
             (_, suffix_out), _ = self.pi05.paligemma_with_expert.forward(
                 attention_mask=prepare_attention_masks_4d(att_2d),

@@ -18,14 +18,17 @@ from __future__ import annotations
 
 from collections.abc import Hashable, Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 
 import torch
 from lerobot.policies.pi_gemma import PiGemmaRMSNorm
 from torch import Tensor, nn
-from transformers.cache_utils import DynamicCache
+from transformers.cache_utils import DynamicCache, DynamicLayer
 
 # Conditioning values kept per projection: a sampler's grid (flow NFE 10 uses 10, cf and shortcut 2) with room.
 MAX_REMEMBERED = 16
+# The conditioning value of the expert pass running in this thread / task (None: compute every projection).
+_CURRENT_KEY: ContextVar[Hashable | None] = ContextVar("cfvla_conditioning_key", default=None)
 
 
 class ReadOnlyPrefixCache(DynamicCache):
@@ -33,6 +36,18 @@ class ReadOnlyPrefixCache(DynamicCache):
 
     def __init__(self, prefix: DynamicCache) -> None:  # shares the prefix's layers, copies nothing
         self.__dict__.update(prefix.__dict__)
+
+    @staticmethod
+    def supports(prefix) -> bool:
+        """Whether ``prefix`` is a plain ``DynamicCache`` of full-attention layers.
+
+        Sliding-window, offloaded or quantised layers update differently, so they keep LeRobot's copy.
+        """
+        return (
+            type(prefix) is DynamicCache
+            and not getattr(prefix, "offloading", False)
+            and all(type(layer) is DynamicLayer for layer in prefix.layers)
+        )
 
     def update(
         self, key_states: Tensor, value_states: Tensor, layer_idx: int, cache_kwargs: dict | None = None
@@ -42,59 +57,100 @@ class ReadOnlyPrefixCache(DynamicCache):
 
 
 class ConditioningLinear(nn.Linear):
-    """``nn.Linear`` that, while ``key`` is set and no gradient is recorded, reuses its output per input value.
+    """``nn.Linear`` that, inside ``reuse_conditioning`` and with no gradient recorded, reuses its output per input.
 
-    The kept outputs are dropped when the weights change (an optimizer step or ``load_state_dict`` bumps their
-    version counters), so a stale output is never returned.
+    The kept outputs are dropped whenever they could be stale: when the weights' storage or version counter
+    changes (an optimizer step, ``load_state_dict``, ``.to()``), on ``train()`` / ``eval()``, and on any
+    ``_apply`` (device or dtype moves). Writes through ``.data`` bypass version counters: after editing the
+    weights that way, call ``forget_conditioning(model)`` (``CFVLAPolicy.reset()`` does).
     """
 
-    key: Hashable | None = None
-
     def forward(self, cond: Tensor) -> Tensor:
-        if self.key is None or torch.is_grad_enabled():
+        if torch.compiler.is_compiling():  # a compiled pass (pi05_compile_sampler) never reuses
             return super().forward(cond)
-        weights = tuple((p.data_ptr(), p._version) for p in (self.weight, self.bias) if p is not None)
+        key = _CURRENT_KEY.get()
+        if key is None or torch.is_grad_enabled() or self.__dict__.get("_wrapped"):
+            return super().forward(cond)
+        key = (key, torch.is_autocast_enabled(cond.device.type), torch.get_autocast_dtype(cond.device.type))
+        weights = tuple(
+            (p.data_ptr(), p._version, p.dtype) for p in (self.weight, self.bias) if p is not None
+        )
         memo = self.__dict__.setdefault("_memo", {})
         if self.__dict__.get("_memo_weights") != weights:
             memo.clear()
             self._memo_weights = weights
-        out = memo.get(self.key)
+        out = memo.get(key)
         if out is None:
             if len(memo) >= MAX_REMEMBERED:
                 memo.pop(next(iter(memo)))
-            out = memo[self.key] = super().forward(cond)
+            out = memo[key] = super().forward(cond)
         return out
 
     def forget(self) -> None:
-        """Drop the kept outputs (for example before freeing memory)."""
+        """Drop the kept outputs."""
         self.__dict__.pop("_memo", None)
+        self.__dict__.pop("_memo_weights", None)
+
+    def train(self, mode: bool = True):
+        self.forget()
+        return super().train(mode)
+
+    def _apply(self, fn, recurse: bool = True):
+        self.forget()
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:
+        self.forget()
+        super()._load_from_state_dict(*args, **kwargs)
 
 
-def install_conditioning_linears(model: nn.Module) -> list[ConditioningLinear]:
-    """Turn the ``dense`` of every AdaRMS norm under ``model`` into a ``ConditioningLinear`` (same parameters)."""
+def install_conditioning_linears(model: nn.Module) -> list[tuple[PiGemmaRMSNorm, ConditioningLinear]]:
+    """Turn the ``dense`` of every AdaRMS norm under ``model`` into a ``ConditioningLinear``; return the pairs.
+
+    The parameters (and so the state-dict keys) stay the same objects.
+    """
     installed = []
     for norm in model.modules():
         if isinstance(norm, PiGemmaRMSNorm) and isinstance(norm.dense, nn.Linear):
             if not isinstance(norm.dense, ConditioningLinear):
                 norm.dense.__class__ = ConditioningLinear
-            installed.append(norm.dense)
+            installed.append((norm, norm.dense))
     return installed
 
 
-def conditioning_key(cond: Tensor) -> Hashable:
-    """Return the exact value of a conditioning tensor as a dict key (dtype, shape, device and bytes)."""
+def forget_conditioning(model: nn.Module) -> None:
+    """Drop every kept AdaRMS projection under ``model``."""
+    for module in model.modules():
+        if isinstance(module, ConditioningLinear):
+            module.forget()
+
+
+def conditioning_key(cond: Tensor) -> Hashable | None:
+    """Return the exact value of a conditioning tensor as a dict key, or None when there is nothing to reuse.
+
+    Only a batch whose rows all have the same conditioning (a sampler's shared time grid) gets a key.
+    """
+    if cond.shape[0] > 1 and not bool((cond == cond[:1]).all()):
+        return None  # per-row times (a teacher's targets, RTC-like uses): each value is seen once
     raw = cond.detach().contiguous().view(torch.uint8).cpu().numpy().tobytes()
     return (str(cond.dtype), tuple(cond.shape), str(cond.device), raw)
 
 
 @contextmanager
-def reuse_conditioning(linears: list[ConditioningLinear], cond: Tensor) -> Iterator[None]:
-    """Within the block, ``linears`` reuse their outputs for ``cond`` (computed on first use)."""
-    key = conditioning_key(cond)
-    for linear in linears:
-        linear.key = key
+def reuse_conditioning(
+    installed: list[tuple[PiGemmaRMSNorm, ConditioningLinear]], cond: Tensor
+) -> Iterator[None]:
+    """Within the block, the installed projections reuse their outputs for ``cond`` (computed on first use).
+
+    A projection that is no longer its norm's ``dense`` (wrapped by PEFT, say) forgets what it kept and keeps
+    nothing while wrapped (a merge writes its weights through ``.data``).
+    """
+    for norm, linear in installed:
+        linear._wrapped = norm.dense is not linear
+        if linear._wrapped:
+            linear.forget()
+    token = _CURRENT_KEY.set(conditioning_key(cond))
     try:
         yield
     finally:
-        for linear in linears:
-            linear.key = None
+        _CURRENT_KEY.reset(token)

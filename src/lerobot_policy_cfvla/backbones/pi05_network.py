@@ -143,6 +143,7 @@ class SizedPaliGemmaWithExpert(PaliGemmaWithExpertModel):
         train_expert_only: bool = False,
     ) -> None:
         nn.Module.__init__(self)  # the parent's __init__ only knows LeRobot's two Gemma variants
+        self.sizes = sizes
         self.freeze_vision_encoder = freeze_vision_encoder
         self.train_expert_only = train_expert_only
         self.paligemma = PaliGemmaForConditionalGenerationWithPiGemma(config=paligemma_hf_config(sizes))
