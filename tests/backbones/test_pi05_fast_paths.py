@@ -219,3 +219,15 @@ def test_the_read_only_view_only_takes_plain_dynamic_caches(pi05_dir):
     sliding = DynamicCache()
     sliding.layers = [DynamicSlidingWindowLayer(sliding_window=4)]
     assert not ReadOnlyPrefixCache.supports(sliding) and not ReadOnlyPrefixCache.supports(object())
+
+
+def test_weights_without_a_version_counter_are_never_reused(pi05_dir, monkeypatch):
+    with torch.inference_mode():  # parameters made here are inference tensors: no version counter
+        policy = policy_with_live_conditioning(pi05_dir)
+    counter = count_projections(monkeypatch)
+    batch, noise = pi05_batch(with_actions=False), torch.randn(3, CHUNK, 32)
+    with torch.inference_mode():
+        first = policy.predict_action_chunk(batch, noise=noise)
+        second = policy.predict_action_chunk(batch, noise=noise)
+    assert counter["computed"] == 4 * len(conditioning_linears(policy)) and set(kept(policy)) == {0}
+    torch.testing.assert_close(first, second, rtol=0, atol=0)

@@ -72,9 +72,12 @@ class ConditioningLinear(nn.Linear):
         if key is None or torch.is_grad_enabled() or self.__dict__.get("_wrapped"):
             return super().forward(cond)
         key = (key, torch.is_autocast_enabled(cond.device.type), torch.get_autocast_dtype(cond.device.type))
-        weights = tuple(
-            (p.data_ptr(), p._version, p.dtype) for p in (self.weight, self.bias) if p is not None
-        )
+        try:
+            weights = tuple(
+                (p.data_ptr(), p._version, p.dtype) for p in (self.weight, self.bias) if p is not None
+            )
+        except RuntimeError:  # weights made under torch.inference_mode() have no version counter: never reuse
+            return super().forward(cond)
         memo = self.__dict__.setdefault("_memo", {})
         if self.__dict__.get("_memo_weights") != weights:
             memo.clear()
