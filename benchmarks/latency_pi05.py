@@ -460,7 +460,6 @@ def run(args: argparse.Namespace, write=None) -> dict:
             report["peak_rss_mb"] = peak_rss_mb()
             write(report)
 
-        report["memory_mb"][str(batch_size)] = {f"{kind}_{row}": mb for (kind, row), mb in memory.items()}
         timed(fns, args, on_repeat, memory)
         report["memory_mb"][str(batch_size)] = {f"{kind}_{row}": mb for (kind, row), mb in memory.items()}
         agreement = {}

@@ -142,7 +142,7 @@ def cpu_has_bf16_matmul(cpuinfo_path: str = "/proc/cpuinfo") -> bool | None:
         return None
     if flags is None:  # not an x86 cpuinfo (an ARM one lists "Features"): unknown, no warning
         return None
-    return "avx512_bf16" in flags.split() or "amx_bf16" in flags.split()
+    return not {"avx512_bf16", "amx_bf16"}.isdisjoint(flags.split())
 
 
 def warn_if_bf16_is_emulated(device: torch.device) -> None:
