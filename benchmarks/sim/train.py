@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -73,6 +74,24 @@ def checkpoint_dir(out_dir: Path, step: int | None = None, total_steps: int | No
     return Path(out_dir) / "checkpoints" / get_step_identifier(step, total_steps or step) / "pretrained_model"
 
 
+def resumable_step(out_dir: Path, command: list[str]) -> int | None:
+    """The step of ``out_dir``'s last checkpoint when an interrupted run of ``command`` can resume from it.
+
+    That needs the checkpoint's training state and a saved config with the same ``--steps`` and ``--seed`` as
+    ``command`` (the output folder is keyed by everything else) and a step short of the total; else ``None``.
+    """
+    last = Path(out_dir) / "checkpoints" / "last"
+    config_path = last / "pretrained_model" / "train_config.json"
+    step_path = last / "training_state" / "training_step.json"
+    if not (config_path.is_file() and step_path.is_file()):
+        return None
+    saved = json.loads(config_path.read_text())
+    wanted = {a.split("=", 1)[0][2:]: a.split("=", 1)[1] for a in command if a.startswith("--") and "=" in a}
+    step = int(json.loads(step_path.read_text())["step"])
+    same = str(saved.get("steps")) == wanted.get("steps") and str(saved.get("seed")) == wanted.get("seed")
+    return step if same and 0 < step < int(saved["steps"]) else None
+
+
 def run_training(
     row: SimRow,
     profile: SimProfile,
@@ -81,30 +100,44 @@ def run_training(
     seed: int,
     command: list[str] | None = None,
 ) -> dict:
-    """Train (replacing an unfinished ``out_dir``); return the checkpoint, wall seconds and logged losses.
+    """Train, resuming an interrupted run from its last checkpoint; return the checkpoint, seconds and losses.
 
-    ``command`` replaces the row's ``train_command`` (e.g. a ``finetune_command``).
+    ``command`` replaces the row's ``train_command`` (e.g. a ``finetune_command``). An ``out_dir`` left by a run
+    that was stopped after saving a checkpoint continues with ``lerobot-train --resume=true`` (optimizer,
+    scheduler and RNG state restored; the record's ``resumed_from_step`` says so, and ``train_seconds`` counts
+    this invocation only); any other leftover ``out_dir`` is replaced.
 
     Raises ``RuntimeError`` with the log's tail when lerobot-train fails.
     """
     out_dir = Path(out_dir)
-    if out_dir.exists():
-        shutil.rmtree(out_dir)  # lerobot-train refuses an existing output_dir without --resume
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
     command = command or train_command(row, profile, dataset_root, out_dir, seed)
     log_path = out_dir.with_name(out_dir.name + ".log")
+    resumed_from = resumable_step(out_dir, command)
+    if resumed_from is None:
+        if out_dir.exists():
+            shutil.rmtree(out_dir)  # lerobot-train refuses an existing output_dir without --resume
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        run, mode = command, "w"
+    else:
+        config_path = out_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+        run, mode = [lerobot_train_bin(), "--resume=true", f"--config_path={config_path}"], "a"
     start = time.perf_counter()
-    with log_path.open("w") as log:
-        proc = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, text=True, check=False)
+    with log_path.open(mode) as log:
+        if resumed_from is not None:
+            log.write(f"\n[sim_tier] resuming from step {resumed_from}: {' '.join(run)}\n")
+            log.flush()
+        proc = subprocess.run(run, stdout=log, stderr=subprocess.STDOUT, text=True, check=False)
     seconds = time.perf_counter() - start
     text = log_path.read_text()
     if proc.returncode != 0 or not (checkpoint_dir(out_dir) / "config.json").is_file():
         tail = "\n".join(text.splitlines()[-30:])
         raise RuntimeError(f"lerobot-train failed for {row.id} seed {seed} (log {log_path}):\n{tail}")
-    losses = [(step, float(loss)) for step, loss in LOSS_RE.findall(text)]
+    logged = {step: float(loss) for step, loss in LOSS_RE.findall(text)}  # a resumed run's repeats: the last
+    losses = list(logged.items())
     return {
         "checkpoint": str(checkpoint_dir(out_dir)),
         "train_seconds": seconds,
         "logged_losses": losses,
         "command": command,
+        "resumed_from_step": resumed_from,
     }
