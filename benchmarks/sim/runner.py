@@ -8,6 +8,7 @@ first unfinished item; seeds run one after another, so a partial run holds whole
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
@@ -19,7 +20,7 @@ from .dataset import dataset_settings, ensure_dataset
 from .evaluate import evaluate
 from .profile import SimProfile
 from .rows import SIM_ROWS_BY_ID, SimRow, policy_fields
-from .train import checkpoint_dir, finetune_command, run_training
+from .train import checkpoint_dir, finetune_command, run_training, saved_step
 
 BENCH_VERSION = 1  # bump when a code change changes what a training gives (retrains and re-evaluates all)
 EVAL_VERSION = 2  # bump when a code change changes what an evaluation gives (re-evaluates, keeps trainings)
@@ -147,10 +148,15 @@ def run_sim_benchmark(
                 f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which has no evaluation: "
                 f"put {row.init_from} before it in --rows, so that the base is evaluated first."
             )
-        if Path(base["result"]["checkpoint"], "config.json").is_file():
+        # "last" of an interrupted retraining points at an earlier step: only the finished checkpoint will do
+        if saved_step(base["result"]["checkpoint"]) == base_row.train_steps(profile.steps):
             return base
-        log(f"the {row.init_from} checkpoint of seed {seed} is gone; retraining it for {row.id}")
+        log(
+            f"the {row.init_from} checkpoint of seed {seed} is gone or unfinished; retraining it for {row.id}"
+        )
         out_dir = checkpoint_root(work_dir, base_spec)
+        # from step 0, never resumed: a resumed run draws other batches, and it must reproduce the recorded one
+        shutil.rmtree(out_dir, ignore_errors=True)
         again = train_fn(base_row, profile, dataset_root, out_dir, seed)
         if json.loads(json.dumps(again["logged_losses"])) != base["result"]["logged_losses"]:
             base_group = [r for r in SIM_ROWS_BY_ID.values() if r.train_id == base_row.train_id]

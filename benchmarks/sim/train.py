@@ -15,6 +15,7 @@ from .dataset import REPO_ID
 from .profile import SimProfile
 from .rows import SimRow, cli_fields, policy_fields
 
+RESUME_MARK = "[sim tier] resuming from step "
 LOSS_RE = re.compile(r"step:\s*(\S+).*?loss:\s*([-+0-9.eE]+)")
 
 
@@ -74,20 +75,41 @@ def checkpoint_dir(out_dir: Path, step: int | None = None, total_steps: int | No
     return Path(out_dir) / "checkpoints" / get_step_identifier(step, total_steps or step) / "pretrained_model"
 
 
+def logged_losses(log_text: str, command: list[str]) -> list[tuple[str, float]]:
+    """The (step label, loss) pairs lerobot-train logged, in order; after each resume, the run's own again.
+
+    A resumed run repeats the steps its killed predecessor logged after the checkpoint; those are dropped (the
+    labels, e.g. "2K", are rounded, so it counts entries: ``--log_freq`` steps each).
+    """
+    log_freq = int(next(a for a in command if a.startswith("--log_freq=")).split("=", 1)[1])
+    parts = re.split(rf"^{re.escape(RESUME_MARK)}(\d+):.*$", log_text, flags=re.MULTILINE)
+    losses = [(step, float(loss)) for step, loss in LOSS_RE.findall(parts[0])]
+    for resumed_from, segment in zip(parts[1::2], parts[2::2], strict=True):
+        kept = losses[: int(resumed_from) // log_freq]
+        losses = kept + [(step, float(loss)) for step, loss in LOSS_RE.findall(segment)]
+    return losses
+
+
+def saved_step(pretrained_dir: Path) -> int | None:
+    """The training step a checkpoint's ``pretrained_model`` folder was saved at (its ``training_state``), if any."""
+    step_path = Path(pretrained_dir).parent / "training_state" / "training_step.json"
+    if not (Path(pretrained_dir) / "config.json").is_file() or not step_path.is_file():
+        return None
+    return int(json.loads(step_path.read_text())["step"])
+
+
 def resumable_step(out_dir: Path, command: list[str]) -> int | None:
     """The step of ``out_dir``'s last checkpoint when an interrupted run of ``command`` can resume from it.
 
     That needs the checkpoint's training state and a saved config with the same ``--steps`` and ``--seed`` as
     ``command`` (the output folder is keyed by everything else) and a step short of the total; else ``None``.
     """
-    last = Path(out_dir) / "checkpoints" / "last"
-    config_path = last / "pretrained_model" / "train_config.json"
-    step_path = last / "training_state" / "training_step.json"
-    if not (config_path.is_file() and step_path.is_file()):
+    config_path = checkpoint_dir(out_dir) / "train_config.json"
+    step = saved_step(checkpoint_dir(out_dir))
+    if step is None or not config_path.is_file():
         return None
     saved = json.loads(config_path.read_text())
     wanted = {a.split("=", 1)[0][2:]: a.split("=", 1)[1] for a in command if a.startswith("--") and "=" in a}
-    step = int(json.loads(step_path.read_text())["step"])
     same = str(saved.get("steps")) == wanted.get("steps") and str(saved.get("seed")) == wanted.get("seed")
     return step if same and 0 < step < int(saved["steps"]) else None
 
@@ -124,7 +146,7 @@ def run_training(
     start = time.perf_counter()
     with log_path.open(mode) as log:
         if resumed_from is not None:
-            log.write(f"\n[sim_tier] resuming from step {resumed_from}: {' '.join(run)}\n")
+            log.write(f"\n{RESUME_MARK}{resumed_from}: {' '.join(run)}\n")
             log.flush()
         proc = subprocess.run(run, stdout=log, stderr=subprocess.STDOUT, text=True, check=False)
     seconds = time.perf_counter() - start
@@ -132,8 +154,7 @@ def run_training(
     if proc.returncode != 0 or not (checkpoint_dir(out_dir) / "config.json").is_file():
         tail = "\n".join(text.splitlines()[-30:])
         raise RuntimeError(f"lerobot-train failed for {row.id} seed {seed} (log {log_path}):\n{tail}")
-    logged = {step: float(loss) for step, loss in LOSS_RE.findall(text)}  # a resumed run's repeats: the last
-    losses = list(logged.items())
+    losses = logged_losses(text, command)
     return {
         "checkpoint": str(checkpoint_dir(out_dir)),
         "train_seconds": seconds,

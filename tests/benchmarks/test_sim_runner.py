@@ -254,6 +254,9 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
         ckpt = checkpoint_dir(out_dir)
         ckpt.mkdir(parents=True, exist_ok=True)  # run_training replaces an unfinished output folder
         (ckpt / "config.json").write_text("{}")  # what the fine-tuning's base must have on disk
+        (ckpt.parent / "training_state").mkdir(exist_ok=True)  # ... saved at the base's last step
+        step = command[command.index("--steps=4")][8:] if command else str(prof.steps)
+        (ckpt.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": int(step)}))
         return {"checkpoint": str(ckpt), "train_seconds": 1.0, "logged_losses": [], "command": command}
 
     def fake_eval(checkpoint, infer, prof):
