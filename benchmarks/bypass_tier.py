@@ -26,6 +26,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from benchmarks.bypass.runner import PROFILES, ROW_IDS, run_bypass_benchmark, tier_row  # noqa: E402
+from benchmarks.common.pairs import pair_verdicts, pairs_table  # noqa: E402
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
 from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.common.stats import wilson_interval  # noqa: E402
@@ -49,7 +50,13 @@ def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
                 "label": row.label,
                 "seeds": sorted(r["seed"] for r in records),
                 "episodes": n,
-                "success": {"rate": interval.mean, "low": interval.low, "high": interval.high},
+                "success": {
+                    "successes": sum(successes),
+                    "episodes": len(successes),
+                    "rate": interval.mean,
+                    "low": interval.low,
+                    "high": interval.high,
+                },
                 "committed": sum(e["route"] != 0 for e in episodes) / n,
                 "left": sum(e["route"] < 0 for e in episodes) / n,
                 "right": sum(e["route"] > 0 for e in episodes) / n,
@@ -147,6 +154,8 @@ def main(argv: list[str] | None = None) -> None:
             for r in rows
         },
         "aggregate": entries,
+        "pairs": pair_verdicts(entries, "success"),
+        "pairs_rule": "separated: each row's success outside the other's Wilson 95% interval",
         "trainings": outcome["trainings"],
         "evaluations": outcome["evaluations"],
     }
@@ -172,6 +181,11 @@ def main(argv: list[str] | None = None) -> None:
         "obstacle; timed out = neither success nor collision within the step limit.",
         "",
         table(entries),
+        "Main pairs (separated when each row's success lies outside the other's Wilson 95% interval, else the "
+        "data cannot say; deterministic rows repeat one trajectory per seed, so their intervals overstate the "
+        "evidence):",
+        "",
+        pairs_table(results["pairs"]),
         "Rows (`--policy.*` at training; evaluation-time overrides):",
         "",
         *[

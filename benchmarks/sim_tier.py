@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from benchmarks.common.pairs import pair_verdicts, pairs_table  # noqa: E402
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
 from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.sim.evaluate import eval_command  # noqa: E402
@@ -172,6 +173,8 @@ def write_report(
         "evaluations": outcome["evaluations"],
         "learning_curves": curves,
         "curve_evaluations": outcome.get("curve", []),
+        "pairs": pair_verdicts(entries, "overall"),
+        "pairs_rule": "separated: each row's overall success outside the other's Wilson 95% interval",
     }
     (out / "sim_results.json").write_text(json.dumps(results, indent=1))
     train_minutes = sum(t["result"]["train_seconds"] for t in outcome["trainings"]) / 60
@@ -232,6 +235,10 @@ def write_report(
         "(encoding plus sampling) for every policy; ratios to flow NFE 10.",
         "",
         markdown_table(entries, profile.evaluated_tasks),
+        "Main pairs (all tasks; separated when each row's success lies outside the other's Wilson 95% "
+        "interval, else the data cannot say):",
+        "",
+        pairs_table(results["pairs"]),
         *every_run_table,
         *curve_lines,
         "Rows (`--policy.*` at training; evaluation-time overrides):",

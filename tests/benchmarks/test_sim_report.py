@@ -127,6 +127,8 @@ def test_report_compares_rows_on_the_seeds_every_row_finished(tmp_path):
     assert results["seeds_complete"] == [0] and len(results["evaluations"]) == len(EVALUATIONS)
     table = (tmp_path / "sim_table.md").read_text()
     assert "Every finished run" in table  # the second table shows seed 1 of cf and flow10 too
+    assert [(v["a"], v["b"]) for v in results["pairs"]] == [("cf", "flow10"), ("cf", "act")]
+    assert "| cf (full, NFE 2) | flow NFE 10 |" in table and "| row A | row B |" in table
 
 
 def test_learning_curve_pools_seeds_per_checkpoint_and_ends_at_the_final_evaluation(tmp_path):

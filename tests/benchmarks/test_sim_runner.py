@@ -237,6 +237,28 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
     again, trainings, evaluations = counted_run(profile, rows, cache, tmp_path)
     assert (trainings, evaluations) == (0, 0)
     assert again["curve"] == outcome["curve"]
+    # a run stopped after its step-1 checkpoint continues from it with lerobot-train --resume=true
+    import shutil
+
+    from benchmarks.sim.train import saved_step
+
+    flow = next(t for t in outcome["trainings"] if t["row"] == rows[0].train_id)["result"]
+    stopped = tmp_path / "stopped"
+    shutil.copytree(Path(flow["checkpoint"]).parents[2], stopped, symlinks=True)
+    shutil.rmtree(stopped / "checkpoints" / "000002")
+    (stopped / "checkpoints" / "last").unlink()
+    (stopped / "checkpoints" / "last").symlink_to("000001")
+    resumed = run_training(rows[0], profile, Path(dataset), stopped, 0)
+    assert resumed["resumed_from_step"] == 1 and saved_step(checkpoint_dir(stopped)) == 2
+    assert resumed["command"] == flow["command"]
+    from safetensors.torch import load_file
+
+    whole = load_file(Path(flow["checkpoint"], "model.safetensors"))
+    again = load_file(checkpoint_dir(stopped) / "model.safetensors")
+    assert whole.keys() == again.keys()
+    assert all(torch.equal(whole[k], again[k]) for k in whole), [
+        k for k in whole if not torch.equal(whole[k], again[k])
+    ][:5]
 
 
 def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed(tmp_path):
