@@ -155,7 +155,8 @@ def main(argv: list[str] | None = None) -> None:
         },
         "aggregate": entries,
         "pairs": pair_verdicts(entries, "success"),
-        "pairs_rule": "separated: each row's success outside the other's Wilson 95% interval",
+        "pairs_rule": "separated: each row's success outside the other's Wilson 95% interval and the pooled "
+        "two-proportion z-test p < 0.05",
         "trainings": outcome["trainings"],
         "evaluations": outcome["evaluations"],
     }
@@ -181,9 +182,9 @@ def main(argv: list[str] | None = None) -> None:
         "obstacle; timed out = neither success nor collision within the step limit.",
         "",
         table(entries),
-        "Main pairs (separated when each row's success lies outside the other's Wilson 95% interval, else the "
-        "data cannot say; deterministic rows repeat one trajectory per seed, so their intervals overstate the "
-        "evidence):",
+        "Main pairs (separated when each row's success lies outside the other's Wilson 95% interval and the "
+        "pooled z-test gives p < 0.05, else the data cannot say; deterministic rows repeat one trajectory per "
+        "seed, so their intervals and p overstate the evidence):",
         "",
         pairs_table(results["pairs"]),
         "Rows (`--policy.*` at training; evaluation-time overrides):",

@@ -174,7 +174,8 @@ def write_report(
         "learning_curves": curves,
         "curve_evaluations": outcome.get("curve", []),
         "pairs": pair_verdicts(entries, "overall"),
-        "pairs_rule": "separated: each row's overall success outside the other's Wilson 95% interval",
+        "pairs_rule": "separated: each row's overall success outside the other's Wilson 95% interval and the "
+        "pooled two-proportion z-test p < 0.05",
     }
     (out / "sim_results.json").write_text(json.dumps(results, indent=1))
     train_minutes = sum(t["result"]["train_seconds"] for t in outcome["trainings"]) / 60
@@ -236,7 +237,7 @@ def write_report(
         "",
         markdown_table(entries, profile.evaluated_tasks),
         "Main pairs (all tasks; separated when each row's success lies outside the other's Wilson 95% "
-        "interval, else the data cannot say):",
+        "interval and the pooled z-test gives p < 0.05, else the data cannot say; episodes pooled over seeds):",
         "",
         pairs_table(results["pairs"]),
         *every_run_table,

@@ -269,6 +269,24 @@ def write_tiny_paligemma_tokenizer(path: Path, texts: list[str] | None = None, v
     return path
 
 
+# lerobot-train flags of a tiny lite cfvla policy on the tiny PushT-like dataset (write_tiny_dataset)
+TINY_LITE_ARGS = [
+    "--policy.type=cfvla",
+    "--policy.backbone=lite",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--policy.chunk_size=8",
+    "--policy.n_action_steps=8",
+    "--policy.lite_dim=32",
+    "--policy.lite_heads=2",
+    "--policy.lite_encoder_layers=1",
+    "--policy.lite_expert_layers=1",
+    "--policy.lite_image_size=32",
+    "--policy.phase1_steps=3",
+    f"--policy.task_when_missing={TASK}",
+]
+
+
 BIN = Path(sys.executable).parent  # lerobot-train, lerobot-eval, accelerate of this environment
 
 

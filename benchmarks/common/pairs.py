@@ -1,12 +1,12 @@
 """Which pairs of a tier's main rows its data separates: the plain statement each tier's README gives.
 
 Two rows are *separated* when each one's success rate lies outside the other's Wilson 95% interval (the
-criterion the benchmark issue sets: a 15-point difference must clear both intervals). Anything else is "cannot
-say", never "equal": overlapping intervals do not show that two methods are the same. Beside it, the two-sided
-p-value of the pooled two-proportion z-test on the same episodes: the criterion is a little more liberal than
-that test at 5% (it needs the gap to exceed 1.96 times the larger standard error, the test 1.96 times the root
-of their squares' sum), so a verdict with p >= 0.05 is a weak one. Both pool episodes over training seeds and
-so leave out the spread between seeds, which the tiers report on their own.
+criterion the benchmark issue sizes the tiers by: a 15-point difference must clear both intervals) **and** the
+pooled two-proportion z-test on the same episodes gives a two-sided p < 0.05. The interval criterion alone is
+more liberal than that test (it needs the gap to exceed 1.96 times the larger standard error, the test 1.96 times
+the root of their squares' sum): 80 of 100 against 71 of 100 clears both intervals at p = 0.14. Anything else is
+"cannot say", never "equal": overlapping intervals do not show that two methods are the same. Both pool the
+episodes over training seeds and so leave out the spread between seeds, which the tiers report on their own.
 """
 
 from __future__ import annotations
@@ -25,14 +25,7 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
 )
 
 
-def separated(a: Mapping[str, float], b: Mapping[str, float]) -> str:
-    """``"above"`` / ``"below"`` (``a`` against ``b``) when each rate is outside the other's interval, else
-    ``"cannot say"``. ``a`` and ``b`` hold ``rate``, ``low`` and ``high``."""
-    if a["rate"] > b["high"] and b["rate"] < a["low"]:
-        return "above"
-    if a["rate"] < b["low"] and b["rate"] > a["high"]:
-        return "below"
-    return "cannot say"
+ALPHA = 0.05
 
 
 def two_proportion_p(k_a: int, n_a: int, k_b: int, n_b: int) -> float:
@@ -42,6 +35,18 @@ def two_proportion_p(k_a: int, n_a: int, k_b: int, n_b: int) -> float:
     if se == 0:
         return 1.0
     return 2 * (1 - NormalDist().cdf(abs(k_a / n_a - k_b / n_b) / se))
+
+
+def separated(a: Mapping[str, float], b: Mapping[str, float]) -> str:
+    """``"above"`` / ``"below"`` (``a`` against ``b``) when the data separates them (module docstring), else
+    ``"cannot say"``. ``a`` and ``b`` hold ``successes``, ``episodes``, ``rate``, ``low`` and ``high``."""
+    if two_proportion_p(a["successes"], a["episodes"], b["successes"], b["episodes"]) >= ALPHA:
+        return "cannot say"
+    if a["rate"] > b["high"] and b["rate"] < a["low"]:
+        return "above"
+    if a["rate"] < b["low"] and b["rate"] > a["high"]:
+        return "below"
+    return "cannot say"
 
 
 def pair_verdicts(

@@ -55,7 +55,9 @@ def test_aggregate_shares_and_table():
         and entry["success"]["low"] < 1 / 8 < entry["success"]["high"]
     )
     assert "| cf (full, NFE 2) | 2 | 8 | 12 [" in table([entry])
-    assert entry["success"]["successes"] == 1 and entry["success"]["episodes"] == 8  # what the pair test reads
+    assert (
+        entry["success"]["successes"] == 1 and entry["success"]["episodes"] == 8
+    )  # what the pair test reads
 
 
 def test_report_only_collects_the_cache_and_runs_nothing(tmp_path):

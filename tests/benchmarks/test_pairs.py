@@ -1,4 +1,4 @@
-"""Pair verdicts: separated only when each row's rate is outside the other's Wilson interval."""
+"""Pair verdicts: separated only when each row's rate is outside the other's Wilson interval and p < 0.05."""
 
 from benchmarks.common.pairs import MAIN_PAIRS, pair_verdicts, pairs_table, separated, two_proportion_p
 from benchmarks.common.stats import wilson_interval
@@ -23,6 +23,13 @@ def test_the_z_test_p_value():
     assert abs(two_proportion_p(91, 100, 80, 100) - 0.0275) < 0.001  # z = 0.11 / 0.0498 = 2.21
     assert two_proportion_p(5, 10, 5, 10) == 1.0
     assert two_proportion_p(0, 10, 0, 10) == 1.0  # no variance at all: nothing to reject
+
+
+def test_clearing_both_intervals_is_not_enough_without_the_test():
+    a, b = cell(80, 100), cell(71, 100)  # the state tier's mip vs flow NFE 10, seed 0
+    assert a["rate"] > b["high"] and b["rate"] < a["low"]
+    assert two_proportion_p(80, 100, 71, 100) > 0.1
+    assert separated(a, b) == "cannot say"
 
 
 def test_one_sided_overlap_is_not_a_separation():

@@ -1,0 +1,185 @@
+"""The simulator tier's state mode with learning curves, a fine-tuning row's base, and resuming a stopped training.
+
+Real lerobot-train runs at toy size (state observations: nothing rendered), except the fine-tuning test, which
+checks the runner's bookkeeping with fake trainings.
+"""
+
+import json
+import os
+from dataclasses import replace
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+import torch
+
+from benchmarks.common.results import ResultCache
+from benchmarks.sim.evaluate import eval_command
+from benchmarks.sim.rows import SIM_ROWS_BY_ID
+from benchmarks.sim.runner import run_sim_benchmark
+from benchmarks.sim.train import checkpoint_dir, run_training
+
+pytest.importorskip("metaworld")
+pytest.importorskip("diffusers")
+
+from sim_helpers import PROFILE, TASK, counted_run
+
+
+def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
+    """State observations (no image) train lite, ACT and diffusion; each saved checkpoint is evaluated once."""
+    from benchmarks.sim.report import learning_curves
+    from benchmarks.sim.runner import curve_spec
+    from lerobot_policy_cfvla.envs import STATE_OBS
+
+    profile = replace(
+        PROFILE,
+        obs_type=STATE_OBS,
+        steps=2,
+        curve_points=2,
+        curve_eval_episodes=1,
+        num_workers=0,
+        eval_async_envs=False,
+    )
+    rows = [SIM_ROWS_BY_ID[r] for r in ("flow10", "act", "diffusion")]
+    cache = ResultCache(tmp_path / "out" / "runs")
+    outcome, trainings, evaluations = counted_run(profile, rows, cache, tmp_path)
+    assert (trainings, evaluations) == (3, 6)  # 3 final evaluations + one at step 1 per row
+    dataset = outcome["dataset"]["root"]
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata("local/cfvla_bench_metaworld", root=dataset)
+    assert "observation.environment_state" in meta.features and not meta.camera_keys
+    assert [c["config"]["curve_step"] for c in outcome["curve"]] == [1, 1, 1]
+    for record in outcome["curve"]:
+        assert "/checkpoints/000001/pretrained_model" in record["result"]["checkpoint"]
+        assert len(record["result"]["tasks"][TASK]) == 1  # curve_eval_episodes
+    assert cache.get(curve_spec(rows[0], 0, profile, 1)) is not None
+    curves = learning_curves(outcome["evaluations"], outcome["curve"], rows, profile.tasks, profile.steps)
+    assert {r: [p["step"] for p in pts] for r, pts in curves.items()} == {r.id: [1, 2] for r in rows}
+    command = eval_command(outcome["evaluations"][0]["result"]["checkpoint"], {}, profile, "<out>")
+    assert f"--env.obs_type={STATE_OBS}" in command
+    again, trainings, evaluations = counted_run(profile, rows, cache, tmp_path)
+    assert (trainings, evaluations) == (0, 0)
+    assert again["curve"] == outcome["curve"]
+    # a run stopped after its step-1 checkpoint continues from it with lerobot-train --resume=true
+    import shutil
+
+    from benchmarks.sim.train import saved_step
+
+    flow = next(t for t in outcome["trainings"] if t["row"] == rows[0].train_id)["result"]
+    stopped = tmp_path / "stopped"
+    shutil.copytree(Path(flow["checkpoint"]).parents[2], stopped, symlinks=True)
+    shutil.rmtree(stopped / "checkpoints" / "000002")
+    (stopped / "checkpoints" / "last").unlink()
+    (stopped / "checkpoints" / "last").symlink_to("000001")
+    resumed = run_training(rows[0], profile, Path(dataset), stopped, 0)
+    assert resumed["resumed_from_step"] == 1 and saved_step(checkpoint_dir(stopped)) == 2
+    assert resumed["command"] == flow["command"]
+    from safetensors.torch import load_file
+
+    whole = load_file(Path(flow["checkpoint"], "model.safetensors"))
+    again = load_file(checkpoint_dir(stopped) / "model.safetensors")
+    assert whole.keys() == again.keys()
+    assert all(torch.equal(whole[k], again[k]) for k in whole), [
+        k for k in whole if not torch.equal(whole[k], again[k])
+    ][:5]
+
+
+def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed(tmp_path):
+    """``init_from`` rows train with ``--policy.path=<base checkpoint>`` and have no learning curve of their own."""
+    from benchmarks.sim.runner import eval_spec, train_spec
+    from lerobot_policy_cfvla.envs import STATE_OBS
+
+    profile = replace(PROFILE, obs_type=STATE_OBS, steps=4, curve_points=2, seeds=(0, 1))
+    finetune = SIM_ROWS_BY_ID["shortcut_ft2"]
+    assert finetune.init_from == "flow10"
+    commands, evaluated = [], []
+
+    def fake_train(row, prof, dataset_root, out_dir, seed, command=None):
+        commands.append((row.id, seed, command))
+        ckpt = checkpoint_dir(out_dir)
+        ckpt.mkdir(parents=True, exist_ok=True)  # run_training replaces an unfinished output folder
+        (ckpt / "config.json").write_text("{}")  # what the fine-tuning's base must have on disk
+        (ckpt.parent / "training_state").mkdir(exist_ok=True)  # ... saved at the base's last step
+        step = command[command.index("--steps=4")][8:] if command else str(prof.steps)
+        (ckpt.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": int(step)}))
+        return {"checkpoint": str(ckpt), "train_seconds": 1.0, "logged_losses": [], "command": command}
+
+    def fake_eval(checkpoint, infer, prof):
+        evaluated.append((checkpoint, prof.eval_episodes))
+        return {"tasks": {TASK: [True]}, "sum_rewards": {TASK: [1.0]}, "eval_seconds": 0.1}
+
+    outcome = run_sim_benchmark(
+        profile,
+        [SIM_ROWS_BY_ID["flow10"], finetune],
+        ResultCache(tmp_path / "runs"),
+        tmp_path / "work",
+        train_fn=fake_train,
+        eval_fn=fake_eval,
+        log=lambda _: None,
+        progress=False,
+    )
+    base_key = train_spec(SIM_ROWS_BY_ID["flow10"], 1, profile).key
+    assert train_spec(finetune, 1, profile).config["init_from"] == base_key
+    assert [(r, s) for r, s, _ in commands] == [
+        ("flow10", 0),
+        ("shortcut_ft2", 0),
+        ("flow10", 1),
+        ("shortcut_ft2", 1),
+    ]
+    for _, seed, command in commands[1::2]:
+        base_ckpt = next(
+            t
+            for t in outcome["trainings"]
+            if t["row"] == SIM_ROWS_BY_ID["flow10"].train_id and t["seed"] == seed
+        )
+        assert f"--policy.path={base_ckpt['result']['checkpoint']}" in command
+        assert f"--policy.shortcut_teacher_path={base_ckpt['result']['checkpoint']}" in command
+        assert "--steps=4" in command and "--save_freq=4" in command  # init_steps, at most the profile's
+    assert [c["row"] for c in outcome["curve"]] == ["flow10", "flow10"]  # one curve point per seed, flow only
+    # seed 1's flow checkpoint is gone and its fine-tuning is not cached: flow is retrained for it, and as the
+    # retraining logs the same losses, flow's evaluations stay and the fine-tuning starts from the new checkpoint
+    import shutil
+
+    cache = ResultCache(tmp_path / "runs")
+    flow_spec = train_spec(SIM_ROWS_BY_ID["flow10"], 1, profile)
+
+    def forget_seed1():
+        shutil.rmtree(Path(cache.get(flow_spec)["result"]["checkpoint"]).parents[2])
+        cache.path(train_spec(finetune, 1, profile)).unlink()
+        cache.path(eval_spec(finetune, 1, profile)).unlink()
+
+    def rerun(train):
+        commands.clear(), evaluated.clear()
+        return run_sim_benchmark(
+            profile,
+            [SIM_ROWS_BY_ID["flow10"], finetune],
+            cache,
+            tmp_path / "work",
+            train_fn=train,
+            eval_fn=fake_eval,
+            log=lambda _: None,
+            progress=False,
+        )
+
+    forget_seed1()
+    rerun(fake_train)
+    assert [(r, s) for r, s, _ in commands] == [("flow10", 1), ("shortcut_ft2", 1)]
+    assert len(evaluated) == 1  # the fine-tuning only; flow's evaluations are kept
+    assert Path(cache.get(flow_spec)["result"]["checkpoint"], "config.json").is_file()
+    assert "retrain_seconds" in cache.get(flow_spec)["result"]
+
+    # a retraining that logs other losses is another checkpoint: flow's evaluations go and nothing is fine-tuned
+    def other_losses(row, prof, dataset_root, out_dir, seed, command=None):
+        return {**fake_train(row, prof, dataset_root, out_dir, seed, command), "logged_losses": [["1", 0.5]]}
+
+    forget_seed1()
+    with pytest.raises(RuntimeError, match="gave other losses"):
+        rerun(other_losses)
+    assert [(r, s) for r, s, _ in commands] == [("flow10", 1)]
+    assert cache.get(eval_spec(SIM_ROWS_BY_ID["flow10"], 1, profile)) is None
+    assert cache.get(eval_spec(SIM_ROWS_BY_ID["flow10"], 0, profile)) is not None
+    rerun(fake_train)  # the next run re-evaluates flow from its new checkpoint, then fine-tunes it
+    assert [(r, s) for r, s, _ in commands] == [("shortcut_ft2", 1)]
+    assert cache.get(eval_spec(SIM_ROWS_BY_ID["flow10"], 1, profile)) is not None
