@@ -53,6 +53,9 @@ def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
                 "success": {
                     "successes": sum(successes),
                     "episodes": len(successes),
+                    "per_seed": [
+                        [sum(r["result"]["successes"]), len(r["result"]["successes"])] for r in records
+                    ],
                     "rate": interval.mean,
                     "low": interval.low,
                     "high": interval.high,
@@ -156,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
         "aggregate": entries,
         "pairs": pair_verdicts(entries, "success"),
         "pairs_rule": "separated: each row's success outside the other's Wilson 95% interval and the pooled "
-        "two-proportion z-test p < 0.05",
+        "two-proportion z-test p < 0.05 with each row's variance scaled by its between-seed overdispersion",
         "trainings": outcome["trainings"],
         "evaluations": outcome["evaluations"],
     }
@@ -182,9 +185,10 @@ def main(argv: list[str] | None = None) -> None:
         "obstacle; timed out = neither success nor collision within the step limit.",
         "",
         table(entries),
-        "Main pairs (separated when each row's success lies outside the other's Wilson 95% interval and the "
-        "pooled z-test gives p < 0.05, else the data cannot say; deterministic rows repeat one trajectory per "
-        "seed, so their intervals and p overstate the evidence):",
+        "Main pairs (separated when each row's success lies outside the other's Wilson 95% interval and a "
+        "z-test, each row's variance widened by its between-seed spread, gives p < 0.05, else the data cannot "
+        "say; benchmarks/common/pairs.py. Deterministic rows repeat one trajectory per seed, so their intervals "
+        "and p overstate the evidence):",
         "",
         pairs_table(results["pairs"]),
         "Rows (`--policy.*` at training; evaluation-time overrides):",

@@ -175,7 +175,7 @@ def write_report(
         "curve_evaluations": outcome.get("curve", []),
         "pairs": pair_verdicts(entries, "overall"),
         "pairs_rule": "separated: each row's overall success outside the other's Wilson 95% interval and the "
-        "pooled two-proportion z-test p < 0.05",
+        "two-proportion z-test p < 0.05 with each row's variance scaled by its between-seed overdispersion",
     }
     (out / "sim_results.json").write_text(json.dumps(results, indent=1))
     train_minutes = sum(t["result"]["train_seconds"] for t in outcome["trainings"]) / 60
@@ -237,7 +237,8 @@ def write_report(
         "",
         markdown_table(entries, profile.evaluated_tasks),
         "Main pairs (all tasks; separated when each row's success lies outside the other's Wilson 95% "
-        "interval and the pooled z-test gives p < 0.05, else the data cannot say; episodes pooled over seeds):",
+        "interval and a z-test, each row's variance widened by its between-seed spread, gives p < 0.05, else the data "
+        "cannot say; benchmarks/common/pairs.py):",
         "",
         pairs_table(results["pairs"]),
         *every_run_table,

@@ -1,12 +1,17 @@
 """Which pairs of a tier's main rows its data separates: the plain statement each tier's README gives.
 
-Two rows are *separated* when each one's success rate lies outside the other's Wilson 95% interval (the
-criterion the benchmark issue sizes the tiers by: a 15-point difference must clear both intervals) **and** the
-pooled two-proportion z-test on the same episodes gives a two-sided p < 0.05. The interval criterion alone is
-more liberal than that test (it needs the gap to exceed 1.96 times the larger standard error, the test 1.96 times
-the root of their squares' sum): 80 of 100 against 71 of 100 clears both intervals at p = 0.14. Anything else is
-"cannot say", never "equal": overlapping intervals do not show that two methods are the same. Both pool the
-episodes over training seeds and so leave out the spread between seeds, which the tiers report on their own.
+Two rows are *separated* when they ran on the same training seeds, each one's success rate lies outside the
+other's Wilson 95% interval (the criterion the benchmark issue sizes the tiers by: a 15-point difference must
+clear both intervals), **and** a two-proportion z-test gives a two-sided p < 0.05. Anything else is "cannot say",
+never "equal": overlapping intervals do not show that two methods are the same.
+
+The z-test pools each row's episodes over its training seeds, but episodes of one seed share one checkpoint, so
+they are not independent. Each row's binomial variance is therefore scaled by its between-seed overdispersion
+``phi = max(1, X^2 / (S - 1))``, with ``X^2`` Pearson's chi-square of its S per-seed counts against its pooled
+rate (a quasi-binomial model; ``phi = 1`` with one seed, which then cannot show seed spread at all):
+``z = (p_a - p_b) / sqrt(p (1 - p) (phi_a / n_a + phi_b / n_b))``, ``p`` the rate of both rows together. The
+interval criterion alone would be more liberal than the test: 80 of 100 against 71 of 100 clears both intervals
+at p = 0.14.
 """
 
 from __future__ import annotations
@@ -28,19 +33,37 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
 ALPHA = 0.05
 
 
-def two_proportion_p(k_a: int, n_a: int, k_b: int, n_b: int) -> float:
-    """Two-sided p-value of the pooled z-test for ``k_a / n_a`` against ``k_b / n_b`` (1.0 when undefined)."""
+def overdispersion(per_seed: Sequence[Sequence[int]]) -> float:
+    """``max(1, X^2 / (S - 1))`` of per-seed ``(successes, episodes)`` counts (module docstring); 1 for one seed."""
+    k, n = sum(c[0] for c in per_seed), sum(c[1] for c in per_seed)
+    if len(per_seed) < 2 or k in (0, n):
+        return 1.0
+    rate = k / n
+    chi2 = sum((ki - ni * rate) ** 2 / (ni * rate * (1 - rate)) for ki, ni in per_seed)
+    return max(1.0, chi2 / (len(per_seed) - 1))
+
+
+def two_proportion_p(k_a: int, n_a: int, k_b: int, n_b: int, phi_a: float = 1.0, phi_b: float = 1.0) -> float:
+    """Two-sided p of the z-test for ``k_a / n_a`` against ``k_b / n_b``, variances scaled by ``phi`` (1.0 when
+    undefined: no variance at all)."""
     pooled = (k_a + k_b) / (n_a + n_b)
-    se = math.sqrt(pooled * (1 - pooled) * (1 / n_a + 1 / n_b))
+    se = math.sqrt(pooled * (1 - pooled) * (phi_a / n_a + phi_b / n_b))
     if se == 0:
         return 1.0
     return 2 * (1 - NormalDist().cdf(abs(k_a / n_a - k_b / n_b) / se))
 
 
-def separated(a: Mapping[str, float], b: Mapping[str, float]) -> str:
+def cell_p(a: Mapping[str, Any], b: Mapping[str, Any]) -> float:
+    """The test of two success cells (``successes``, ``episodes`` and, when known, ``per_seed`` counts)."""
+    phi_a, phi_b = (overdispersion(c.get("per_seed") or [[c["successes"], c["episodes"]]]) for c in (a, b))
+    return two_proportion_p(a["successes"], a["episodes"], b["successes"], b["episodes"], phi_a, phi_b)
+
+
+def separated(a: Mapping[str, Any], b: Mapping[str, Any]) -> str:
     """``"above"`` / ``"below"`` (``a`` against ``b``) when the data separates them (module docstring), else
-    ``"cannot say"``. ``a`` and ``b`` hold ``successes``, ``episodes``, ``rate``, ``low`` and ``high``."""
-    if two_proportion_p(a["successes"], a["episodes"], b["successes"], b["episodes"]) >= ALPHA:
+    ``"cannot say"``. ``a`` and ``b`` hold ``successes``, ``episodes``, ``rate``, ``low``, ``high`` and
+    optionally ``per_seed``."""
+    if cell_p(a, b) >= ALPHA:
         return "cannot say"
     if a["rate"] > b["high"] and b["rate"] < a["low"]:
         return "above"
@@ -61,6 +84,7 @@ def pair_verdicts(
     for a, b in pairs:
         if a in by_row and b in by_row:
             cell_a, cell_b = by_row[a][key], by_row[b][key]
+            same_seeds = by_row[a]["seeds"] == by_row[b]["seeds"]
             verdicts.append(
                 {
                     "a": a,
@@ -69,25 +93,34 @@ def pair_verdicts(
                     "b_label": by_row[b]["label"],
                     "a_rate": cell_a["rate"],
                     "b_rate": cell_b["rate"],
-                    "verdict": separated(cell_a, cell_b),
-                    "p_value": two_proportion_p(
-                        cell_a["successes"], cell_a["episodes"], cell_b["successes"], cell_b["episodes"]
-                    ),
+                    "seeds": [by_row[a]["seeds"], by_row[b]["seeds"]],
+                    "verdict": separated(cell_a, cell_b) if same_seeds else "different seeds",
+                    "p_value": cell_p(cell_a, cell_b),
                 }
             )
     return verdicts
 
 
+def format_p(p: float) -> str:
+    """Three significant figures, and ``<0.001`` below that (a p of 0.0496 must not print as 0.050)."""
+    return "<0.001" if p < 0.001 else f"{p:.3g}"
+
+
 def pairs_table(verdicts: Sequence[dict[str, Any]]) -> str:
     """A markdown table: the two rows, their success %, and whether the data separates them."""
     lines = [
-        "| row A | row B | A % | B % | the data says | z-test p |",
+        "| row A | row B | A % | B % | the data says | z-test p (seed-adjusted) |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    words = {"above": "separated: A above B", "below": "separated: A below B", "cannot say": "cannot say"}
+    words = {
+        "above": "separated: A above B",
+        "below": "separated: A below B",
+        "cannot say": "cannot say",
+        "different seeds": "cannot say (not the same training seeds)",
+    }
     for v in verdicts:
         lines.append(
             f"| {v['a_label']} | {v['b_label']} | {100 * v['a_rate']:.0f} | {100 * v['b_rate']:.0f} | "
-            f"{words[v['verdict']]} | {v['p_value']:.3f} |"
+            f"{words[v['verdict']]} | {format_p(v['p_value'])} |"
         )
     return "\n".join(lines) + "\n"

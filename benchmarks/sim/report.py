@@ -51,7 +51,8 @@ def aggregate_sim(
             "policy_type": row.policy_type,
             "seeds": [r["seed"] for r in records],
             "tasks": {t: success_interval(outcomes) for t, outcomes in per_task.items()},
-            "overall": success_interval([o for outcomes in per_seed for o in outcomes]),
+            "overall": success_interval([o for outcomes in per_seed for o in outcomes])
+            | {"per_seed": [[sum(s), len(s)] for s in per_seed]},
             "seed_mean": mean_interval([sum(s) / len(s) for s in per_seed]).as_dict(),
             "eval_seconds": sum(r["result"]["eval_seconds"] for r in records),
         }

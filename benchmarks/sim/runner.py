@@ -128,16 +128,49 @@ def run_sim_benchmark(
         rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
         log(f"  {row.id:15s} seed {spec.seed}{when}: {rates} ({result['eval_seconds']:.0f} s)")
 
+    def finished(record: dict | None, row: SimRow) -> bool:
+        """A training record whose checkpoint is on disk, saved at the training's last step."""
+        return record is not None and saved_step(record["result"]["checkpoint"]) == row.train_steps(
+            profile.steps
+        )
+
+    def retrain_lost(row: SimRow, seed: int, record: dict) -> tuple[dict, bool]:
+        """Retrain ``row``'s recorded training whose checkpoint is gone or unfinished; return (record, same).
+
+        The cached evaluations were made on the original checkpoint, so the retraining starts from step 0 (a
+        resumed run draws other noise) and must log the record's losses. If it does not (``same`` False), the
+        evaluations of every row sharing the checkpoint are deleted and the new training replaces the record.
+        """
+        spec = train_spec(row, seed, profile)
+        out_dir = checkpoint_root(work_dir, spec)
+        shutil.rmtree(out_dir, ignore_errors=True)
+        args = [row, profile, dataset_root, out_dir, seed]
+        if row.init_from:
+            args.append(finetune_command(*args, base_training(row, seed)["result"]["checkpoint"]))
+        log(f"the {row.train_id} checkpoint of seed {seed} is gone or unfinished; retraining it")
+        again = train_fn(*args)
+        if json.loads(json.dumps(again["logged_losses"])) != record["result"]["logged_losses"]:
+            group = [r for r in SIM_ROWS_BY_ID.values() if r.train_id == row.train_id]
+            stale = [eval_spec(r, seed, profile) for r in group]
+            stale += [curve_spec(r, seed, profile, s) for r in group for s in curve_steps(r, profile)]
+            for stale_spec in stale:
+                cache.path(stale_spec).unlink(missing_ok=True)
+            return cache.put(spec, again, **provenance), False
+        result = {
+            **record["result"],
+            "checkpoint": again["checkpoint"],
+            "retrain_seconds": again["train_seconds"],
+        }
+        return cache.put(spec, result, **provenance), True
+
     def base_training(row: SimRow, seed: int) -> dict:
         """The training record of ``row``'s base, retrained into its checkpoint folder if that is gone.
 
-        The base's evaluations were made on the original checkpoint, so the retrained one must be the same
-        training: its logged losses must equal the record's. If they differ, the base's evaluations are dropped
+        A retraining that logs other losses than the record is another checkpoint: its evaluations are dropped
         (a rerun re-evaluates it) and an error says so, so nothing is fine-tuned from an unevaluated base.
         """
         base_row = SIM_ROWS_BY_ID[row.init_from]
-        base_spec = train_spec(base_row, seed, profile)
-        base = cache.get(base_spec)
+        base = cache.get(train_spec(base_row, seed, profile))
         if base is None:
             raise RuntimeError(
                 f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not "
@@ -148,34 +181,16 @@ def run_sim_benchmark(
                 f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which has no evaluation: "
                 f"put {row.init_from} before it in --rows, so that the base is evaluated first."
             )
-        # "last" of an interrupted retraining points at an earlier step: only the finished checkpoint will do
-        if saved_step(base["result"]["checkpoint"]) == base_row.train_steps(profile.steps):
+        if finished(base, base_row):
             return base
-        log(
-            f"the {row.init_from} checkpoint of seed {seed} is gone or unfinished; retraining it for {row.id}"
-        )
-        out_dir = checkpoint_root(work_dir, base_spec)
-        # from step 0, never resumed: a resumed run draws other batches, and it must reproduce the recorded one
-        shutil.rmtree(out_dir, ignore_errors=True)
-        again = train_fn(base_row, profile, dataset_root, out_dir, seed)
-        if json.loads(json.dumps(again["logged_losses"])) != base["result"]["logged_losses"]:
-            base_group = [r for r in SIM_ROWS_BY_ID.values() if r.train_id == base_row.train_id]
-            stale = [eval_spec(r, seed, profile) for r in base_group]
-            stale += [curve_spec(r, seed, profile, s) for r in base_group for s in curve_steps(r, profile)]
-            for spec in stale:
-                cache.path(spec).unlink(missing_ok=True)
-            cache.put(base_spec, again, **provenance)
+        base, same = retrain_lost(base_row, seed, base)
+        if not same:
             raise RuntimeError(
                 f"retraining the {row.init_from} checkpoint of seed {seed} gave other losses than the recorded "
                 f"training, so its cached evaluations no longer describe it: they were deleted. Run again to "
                 f"re-evaluate {row.init_from} and then train {row.id} from the new checkpoint."
             )
-        result = {
-            **base["result"],
-            "checkpoint": again["checkpoint"],
-            "retrain_seconds": again["train_seconds"],
-        }
-        return cache.put(base_spec, result, **provenance)
+        return base
 
     todo = [(s, g) for s, g in jobs if missing(s, g)]
     log(f"{len(jobs)} trainings, {len(jobs) - len(todo)} with every evaluation cached, {len(todo)} to run")
@@ -185,14 +200,16 @@ def run_sim_benchmark(
     for done, (seed, group) in enumerate(todo, start=1):
         tspec = train_spec(group[0], seed, profile)
         trained = cache.get(tspec)
-        if trained is None or not Path(trained["result"]["checkpoint"], "config.json").is_file():
-            row = group[0]
+        row = group[0]
+        if trained is None:
             args = [row, profile, dataset_root, checkpoint_root(work_dir, tspec), seed]
             if row.init_from:
                 base = base_training(row, seed)
                 args.append(finetune_command(*args, base["result"]["checkpoint"]))
             log(f"training {row.train_id} seed {seed} ({row.train_steps(profile.steps)} steps)")
             trained = cache.put(tspec, train_fn(*args), **provenance)
+        elif not finished(trained, row):  # evaluations missing, checkpoint lost: the same training again
+            trained, _ = retrain_lost(row, seed, trained)
         final = trained["result"]["checkpoint"]
         for row in group:
             evaluate_once(eval_spec(row, seed, profile), row, final, profile, "")

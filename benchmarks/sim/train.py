@@ -81,7 +81,7 @@ def logged_losses(log_text: str, command: list[str]) -> list[tuple[str, float]]:
     A resumed run repeats the steps its killed predecessor logged after the checkpoint; those are dropped (the
     labels, e.g. "2K", are rounded, so it counts entries: ``--log_freq`` steps each).
     """
-    log_freq = int(next(a for a in command if a.startswith("--log_freq=")).split("=", 1)[1])
+    log_freq = int(command_value(command, "log_freq") or 1)
     parts = re.split(rf"^{re.escape(RESUME_MARK)}(\d+):.*$", log_text, flags=re.MULTILINE)
     losses = [(step, float(loss)) for step, loss in LOSS_RE.findall(parts[0])]
     for resumed_from, segment in zip(parts[1::2], parts[2::2], strict=True):
@@ -90,28 +90,50 @@ def logged_losses(log_text: str, command: list[str]) -> list[tuple[str, float]]:
     return losses
 
 
+def _read_json(path: Path) -> dict | None:
+    """``path``'s JSON object, or ``None`` when it is missing or damaged (a write cut short)."""
+    try:
+        value = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
 def saved_step(pretrained_dir: Path) -> int | None:
     """The training step a checkpoint's ``pretrained_model`` folder was saved at (its ``training_state``), if any."""
-    step_path = Path(pretrained_dir).parent / "training_state" / "training_step.json"
-    if not (Path(pretrained_dir) / "config.json").is_file() or not step_path.is_file():
+    state = _read_json(Path(pretrained_dir).parent / "training_state" / "training_step.json")
+    if state is None or not (Path(pretrained_dir) / "config.json").is_file():
         return None
-    return int(json.loads(step_path.read_text())["step"])
+    step = state.get("step")
+    return step if isinstance(step, int) else None
+
+
+def command_value(command: list[str], flag: str) -> str | None:
+    """The value of ``--<flag>=...`` in ``command``, if given."""
+    prefix = f"--{flag}="
+    return next((a[len(prefix) :] for a in command if a.startswith(prefix)), None)
 
 
 def resumable_step(out_dir: Path, command: list[str]) -> int | None:
-    """The step of ``out_dir``'s last checkpoint when an interrupted run of ``command`` can resume from it.
+    """The step of ``out_dir``'s last checkpoint when a run of ``command`` left it there, else ``None``.
 
-    That needs the checkpoint's training state and a saved config with the same ``--steps`` and ``--seed`` as
-    ``command`` (the output folder is keyed by everything else) and a step short of the total; else ``None``.
+    The saved config must name this ``out_dir`` and the same ``--steps`` and ``--seed`` (the folder is keyed by
+    everything else), and the checkpoint must carry its training state. A fine-tuning (``--policy.path``) never
+    resumes: its base may have been retrained since. The step may equal the total (a finished run whose record
+    was not written).
     """
-    config_path = checkpoint_dir(out_dir) / "train_config.json"
-    step = saved_step(checkpoint_dir(out_dir))
-    if step is None or not config_path.is_file():
+    if command_value(command, "policy.path") is not None:
         return None
-    saved = json.loads(config_path.read_text())
-    wanted = {a.split("=", 1)[0][2:]: a.split("=", 1)[1] for a in command if a.startswith("--") and "=" in a}
-    same = str(saved.get("steps")) == wanted.get("steps") and str(saved.get("seed")) == wanted.get("seed")
-    return step if same and 0 < step < int(saved["steps"]) else None
+    step = saved_step(checkpoint_dir(out_dir))
+    saved = _read_json(checkpoint_dir(out_dir) / "train_config.json")
+    if step is None or saved is None:
+        return None
+    same = (
+        str(saved.get("output_dir")) == str(out_dir)
+        and str(saved.get("steps")) == command_value(command, "steps")
+        and str(saved.get("seed")) == command_value(command, "seed")
+    )
+    return step if same and 0 < step <= int(saved["steps"]) else None
 
 
 def run_training(
@@ -125,40 +147,54 @@ def run_training(
     """Train, resuming an interrupted run from its last checkpoint; return the checkpoint, seconds and losses.
 
     ``command`` replaces the row's ``train_command`` (e.g. a ``finetune_command``). An ``out_dir`` left by a run
-    that was stopped after saving a checkpoint continues with ``lerobot-train --resume=true`` (optimizer,
-    scheduler and RNG state restored; the record's ``resumed_from_step`` says so, and ``train_seconds`` counts
-    this invocation only); any other leftover ``out_dir`` is replaced.
+    of the same command that was stopped after saving a checkpoint continues with ``lerobot-train --resume=true``
+    (optimizer, scheduler, RNG state and data order restored); the record's ``resumed_from_step`` says so, and
+    its ``train_seconds`` counts this invocation only. A run that had already finished is not run again
+    (``resumed_from_step`` equals the total, ``train_seconds`` is 0). Any other leftover ``out_dir`` is replaced.
 
-    Raises ``RuntimeError`` with the log's tail when lerobot-train fails.
+    Raises ``RuntimeError`` with the log's tail when lerobot-train fails or stops short of ``--steps``.
     """
     out_dir = Path(out_dir)
     command = command or train_command(row, profile, dataset_root, out_dir, seed)
+    total = int(command_value(command, "steps") or 0)
     log_path = out_dir.with_name(out_dir.name + ".log")
     resumed_from = resumable_step(out_dir, command)
-    if resumed_from is None:
-        if out_dir.exists():
-            shutil.rmtree(out_dir)  # lerobot-train refuses an existing output_dir without --resume
-        out_dir.parent.mkdir(parents=True, exist_ok=True)
-        run, mode = command, "w"
-    else:
-        config_path = out_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-        run, mode = [lerobot_train_bin(), "--resume=true", f"--config_path={config_path}"], "a"
     start = time.perf_counter()
-    with log_path.open(mode) as log:
-        if resumed_from is not None:
-            log.write(f"\n{RESUME_MARK}{resumed_from}: {' '.join(run)}\n")
-            log.flush()
-        proc = subprocess.run(run, stdout=log, stderr=subprocess.STDOUT, text=True, check=False)
+    if resumed_from != total or not log_path.is_file():
+        if resumed_from is None or resumed_from == total:
+            resumed_from = None
+            if out_dir.exists():
+                shutil.rmtree(out_dir)  # lerobot-train refuses an existing output_dir without --resume
+            out_dir.parent.mkdir(parents=True, exist_ok=True)
+            run, mode = command, "w"
+        else:
+            config_path = checkpoint_dir(out_dir) / "train_config.json"
+            run = [
+                lerobot_train_bin(),
+                "--resume=true",
+                f"--config_path={config_path}",
+                f"--output_dir={out_dir}",
+            ]
+            mode = "a"
+        with log_path.open(mode) as log:
+            if resumed_from is not None:
+                log.write(f"\n{RESUME_MARK}{resumed_from}: {' '.join(run)}\n")
+                log.flush()
+            proc = subprocess.run(run, stdout=log, stderr=subprocess.STDOUT, text=True, check=False)
+        failed = proc.returncode != 0
+    else:
+        failed = False  # finished before: its checkpoint and log are already there
     seconds = time.perf_counter() - start
     text = log_path.read_text()
-    if proc.returncode != 0 or not (checkpoint_dir(out_dir) / "config.json").is_file():
+    if failed or saved_step(checkpoint_dir(out_dir)) != total:
         tail = "\n".join(text.splitlines()[-30:])
-        raise RuntimeError(f"lerobot-train failed for {row.id} seed {seed} (log {log_path}):\n{tail}")
-    losses = logged_losses(text, command)
+        raise RuntimeError(
+            f"lerobot-train failed or stopped before step {total} for {row.id} seed {seed} (log {log_path}):\n{tail}"
+        )
     return {
         "checkpoint": str(checkpoint_dir(out_dir)),
         "train_seconds": seconds,
-        "logged_losses": losses,
+        "logged_losses": logged_losses(text, command),
         "command": command,
         "resumed_from_step": resumed_from,
     }

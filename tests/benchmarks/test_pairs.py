@@ -1,12 +1,21 @@
 """Pair verdicts: separated only when each row's rate is outside the other's Wilson interval and p < 0.05."""
 
-from benchmarks.common.pairs import MAIN_PAIRS, pair_verdicts, pairs_table, separated, two_proportion_p
+from benchmarks.common.pairs import (
+    MAIN_PAIRS,
+    format_p,
+    overdispersion,
+    pair_verdicts,
+    pairs_table,
+    separated,
+    two_proportion_p,
+)
 from benchmarks.common.stats import wilson_interval
 
 
-def cell(k: int, n: int) -> dict[str, float]:
+def cell(k: int, n: int, per_seed: list[list[int]] | None = None) -> dict:
     interval = wilson_interval(k, n)
-    return {"successes": k, "episodes": n, "rate": interval.mean, "low": interval.low, "high": interval.high}
+    out = {"successes": k, "episodes": n, "rate": interval.mean, "low": interval.low, "high": interval.high}
+    return out | ({"per_seed": per_seed} if per_seed else {})
 
 
 def test_each_rate_must_lie_outside_the_others_interval():
@@ -41,16 +50,37 @@ def test_one_sided_overlap_is_not_a_separation():
 
 def test_verdicts_cover_the_pairs_whose_rows_both_ran_and_the_table_says_them():
     entries = [
-        {"row": "cf", "label": "cf (full, NFE 2)", "overall": cell(91, 100)},
-        {"row": "flow10", "label": "flow NFE 10", "overall": cell(71, 100)},
-        {"row": "mip", "label": "mip", "overall": cell(80, 100)},
+        {"row": "cf", "label": "cf (full, NFE 2)", "seeds": [0], "overall": cell(91, 100)},
+        {"row": "flow10", "label": "flow NFE 10", "seeds": [0], "overall": cell(71, 100)},
+        {"row": "mip", "label": "mip", "seeds": [0], "overall": cell(80, 100)},
+        {"row": "act", "label": "LeRobot ACT", "seeds": [0, 1], "overall": cell(20, 200)},
     ]
     verdicts = pair_verdicts(entries, "overall")
     assert [(v["a"], v["b"], v["verdict"]) for v in verdicts] == [
         ("cf", "flow10", "above"),
         ("cf", "mip", "above"),
+        ("cf", "act", "different seeds"),
     ]
     assert ("shortcut2", "cf") in MAIN_PAIRS and ("cf", "act") in MAIN_PAIRS
     table = pairs_table(verdicts)
-    assert "| cf (full, NFE 2) | flow NFE 10 | 91 | 71 | separated: A above B | 0.000 |" in table
-    assert "| cf (full, NFE 2) | mip | 91 | 80 | separated: A above B | 0.027 |" in table
+    assert "| cf (full, NFE 2) | flow NFE 10 | 91 | 71 | separated: A above B | <0.001 |" in table
+    assert "| cf (full, NFE 2) | mip | 91 | 80 | separated: A above B | 0.0272 |" in table
+    assert "| cf (full, NFE 2) | LeRobot ACT | 91 | 10 | cannot say (not the same training seeds) |" in table
+
+
+def test_seeds_that_disagree_widen_the_test():
+    assert overdispersion([[10, 20]]) == 1.0  # one seed: no spread to see
+    assert overdispersion([[5, 20], [6, 20]]) == 1.0  # less spread than binomial: never narrower
+    assert overdispersion([[0, 20], [0, 20]]) == 1.0
+    phi = overdispersion([[1, 20], [10, 20]])  # the bypass tier's cf seeds
+    assert 9 < phi < 11
+    # cf 11/40 (seeds 1 and 10 of 20) against 23/40 (seeds 11 and 12): pooled, p ~ 0.007; with cf's spread ~ 0.2
+    cf, other = cell(11, 40, [[1, 20], [10, 20]]), cell(23, 40, [[11, 20], [12, 20]])
+    assert two_proportion_p(23, 40, 11, 40) < 0.01
+    assert separated(other, cf) == "cannot say"
+    steady = cell(11, 40, [[5, 20], [6, 20]])
+    assert separated(other, steady) == "above"
+
+
+def test_p_values_print_without_rounding_across_the_threshold():
+    assert format_p(0.0496) == "0.0496" and format_p(0.0004) == "<0.001" and format_p(0.14) == "0.14"

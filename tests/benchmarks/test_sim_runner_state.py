@@ -18,12 +18,14 @@ from benchmarks.common.results import ResultCache
 from benchmarks.sim.evaluate import eval_command
 from benchmarks.sim.rows import SIM_ROWS_BY_ID
 from benchmarks.sim.runner import run_sim_benchmark
-from benchmarks.sim.train import checkpoint_dir, run_training
+from benchmarks.sim.train import checkpoint_dir, command_value, run_training
+
+pytestmark = pytest.mark.slow
 
 pytest.importorskip("metaworld")
 pytest.importorskip("diffusers")
 
-from sim_helpers import PROFILE, TASK, counted_run
+from sim_helpers import PROFILE, TASK, counted_run  # noqa: E402
 
 
 def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
@@ -65,21 +67,21 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
     # a run stopped after its step-1 checkpoint continues from it with lerobot-train --resume=true
     import shutil
 
+    from safetensors.torch import load_file
+
     from benchmarks.sim.train import saved_step
 
     flow = next(t for t in outcome["trainings"] if t["row"] == rows[0].train_id)["result"]
-    stopped = tmp_path / "stopped"
-    shutil.copytree(Path(flow["checkpoint"]).parents[2], stopped, symlinks=True)
-    shutil.rmtree(stopped / "checkpoints" / "000002")
-    (stopped / "checkpoints" / "last").unlink()
-    (stopped / "checkpoints" / "last").symlink_to("000001")
-    resumed = run_training(rows[0], profile, Path(dataset), stopped, 0)
-    assert resumed["resumed_from_step"] == 1 and saved_step(checkpoint_dir(stopped)) == 2
-    assert resumed["command"] == flow["command"]
-    from safetensors.torch import load_file
-
+    run_dir = Path(flow["checkpoint"]).parents[2]
     whole = load_file(Path(flow["checkpoint"], "model.safetensors"))
-    again = load_file(checkpoint_dir(stopped) / "model.safetensors")
+    shutil.rmtree(run_dir / "checkpoints" / "000002")  # as if stopped after saving step 1
+    (run_dir / "checkpoints" / "last").unlink()
+    (run_dir / "checkpoints" / "last").symlink_to("000001")
+    resumed = run_training(rows[0], profile, Path(dataset), run_dir, 0)
+    assert resumed["resumed_from_step"] == 1 and saved_step(checkpoint_dir(run_dir)) == 2
+    assert resumed["command"] == flow["command"] and len(resumed["logged_losses"]) == 2
+    assert "[sim tier] resuming from step 1" in run_dir.with_name(run_dir.name + ".log").read_text()
+    again = load_file(checkpoint_dir(run_dir) / "model.safetensors")
     assert whole.keys() == again.keys()
     assert all(torch.equal(whole[k], again[k]) for k in whole), [
         k for k in whole if not torch.equal(whole[k], again[k])
@@ -91,7 +93,8 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
     from benchmarks.sim.runner import eval_spec, train_spec
     from lerobot_policy_cfvla.envs import STATE_OBS
 
-    profile = replace(PROFILE, obs_type=STATE_OBS, steps=4, curve_points=2, seeds=(0, 1))
+    # fake trainings: a profile longer than the fine-tuning's 1000 steps costs nothing
+    profile = replace(PROFILE, obs_type=STATE_OBS, steps=2000, curve_points=2, seeds=(0, 1))
     finetune = SIM_ROWS_BY_ID["shortcut_ft2"]
     assert finetune.init_from == "flow10"
     commands, evaluated = [], []
@@ -102,8 +105,8 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
         ckpt.mkdir(parents=True, exist_ok=True)  # run_training replaces an unfinished output folder
         (ckpt / "config.json").write_text("{}")  # what the fine-tuning's base must have on disk
         (ckpt.parent / "training_state").mkdir(exist_ok=True)  # ... saved at the base's last step
-        step = command[command.index("--steps=4")][8:] if command else str(prof.steps)
-        (ckpt.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": int(step)}))
+        step = int(command_value(command, "steps")) if command else prof.steps
+        (ckpt.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
         return {"checkpoint": str(ckpt), "train_seconds": 1.0, "logged_losses": [], "command": command}
 
     def fake_eval(checkpoint, infer, prof):
@@ -136,7 +139,7 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
         )
         assert f"--policy.path={base_ckpt['result']['checkpoint']}" in command
         assert f"--policy.shortcut_teacher_path={base_ckpt['result']['checkpoint']}" in command
-        assert "--steps=4" in command and "--save_freq=4" in command  # init_steps, at most the profile's
+        assert "--steps=1000" in command and "--save_freq=1000" in command  # its init_steps
     assert [c["row"] for c in outcome["curve"]] == ["flow10", "flow10"]  # one curve point per seed, flow only
     # seed 1's flow checkpoint is gone and its fine-tuning is not cached: flow is retrained for it, and as the
     # retraining logs the same losses, flow's evaluations stay and the fine-tuning starts from the new checkpoint
@@ -169,6 +172,21 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
     assert len(evaluated) == 1  # the fine-tuning only; flow's evaluations are kept
     assert Path(cache.get(flow_spec)["result"]["checkpoint"], "config.json").is_file()
     assert "retrain_seconds" in cache.get(flow_spec)["result"]
+
+    # a retraining killed after an earlier checkpoint leaves "last" there: that is not the base either
+    flow_dir = Path(cache.get(flow_spec)["result"]["checkpoint"]).parents[1]
+    early = flow_dir / "001000" / "pretrained_model"
+    early.mkdir(parents=True)
+    (early / "config.json").write_text("{}")
+    (early.parent / "training_state").mkdir()
+    (early.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": 1000}))
+    shutil.rmtree(flow_dir / "last")
+    (flow_dir / "last").symlink_to("001000")
+    cache.path(train_spec(finetune, 1, profile)).unlink()
+    cache.path(eval_spec(finetune, 1, profile)).unlink()
+    rerun(fake_train)
+    assert [(r, s) for r, s, _ in commands] == [("flow10", 1), ("shortcut_ft2", 1)]
+    assert not (flow_dir / "001000").exists()  # retrained from step 0 in a clean folder
 
     # a retraining that logs other losses is another checkpoint: flow's evaluations go and nothing is fine-tuned
     def other_losses(row, prof, dataset_root, out_dir, seed, command=None):
