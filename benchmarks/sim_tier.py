@@ -179,6 +179,7 @@ def write_report(
     }
     (out / "sim_results.json").write_text(json.dumps(results, indent=1))
     train_minutes = sum(t["result"]["train_seconds"] for t in outcome["trainings"]) / 60
+    resumed = sum(t["result"].get("resumed_from_step") is not None for t in outcome["trainings"])
     eval_minutes = sum(e["result"]["eval_seconds"] for e in outcome["evaluations"]) / 60
     eval_minutes += sum(c["result"]["eval_seconds"] for c in outcome.get("curve", [])) / 60
     curve_lines = []
@@ -215,7 +216,9 @@ def write_report(
         f"{meta['machine']['processor']}, {meta['machine']['cpu_count']} CPUs, torch {meta['torch']}, lerobot "
         f"{meta['lerobot']}. This invocation took {seconds / 60:.1f} min; the {len(outcome['trainings'])} "
         f"trainings behind these results took {train_minutes:.1f} min and the {len(outcome['evaluations'])} "
-        f"evaluations {eval_minutes:.1f} min (cached runs are not redone).",
+        f"evaluations {eval_minutes:.1f} min (cached runs are not redone"
+        + (f"; {resumed} resumed trainings count their last invocation only" if resumed else "")
+        + ").",
         f"Command: `{meta['command']}`",
         f"Training seeds with every row finished: {complete} of {list(profile.seeds)}; the table uses "
         f"{'those seeds' if complete else 'every finished run'} ({len(outcome['evaluations']) - len(compared)} "
