@@ -138,8 +138,9 @@ def run_sim_benchmark(
         """Retrain ``row``'s recorded training whose checkpoint is gone or unfinished; return (record, same).
 
         The cached evaluations were made on the original checkpoint, so the retraining starts from step 0 (a
-        resumed run draws other noise) and must log the record's losses. If it does not (``same`` False), the
-        evaluations of every row sharing the checkpoint are deleted and the new training replaces the record.
+        resumed run does not reproduce the uninterrupted weights) and must log the record's losses. If it does
+        not (``same`` False), the evaluations of every row sharing the checkpoint are deleted and the new training
+        replaces the record.
         """
         spec = train_spec(row, seed, profile)
         out_dir = checkpoint_root(work_dir, spec)

@@ -148,7 +148,8 @@ def run_training(
 
     ``command`` replaces the row's ``train_command`` (e.g. a ``finetune_command``). An ``out_dir`` left by a run
     of the same command that was stopped after saving a checkpoint continues with ``lerobot-train --resume=true``
-    (optimizer, scheduler, RNG state and data order restored); the record's ``resumed_from_step`` says so, and
+    (optimizer, scheduler, RNG state and data order restored, yet the weights are not bit-identical to an
+    uninterrupted run's: tests/benchmarks/test_sim_runner_state.py); the record's ``resumed_from_step`` says so, and
     its ``train_seconds`` counts this invocation only. A run that had already finished is not run again
     (``resumed_from_step`` equals the total, ``train_seconds`` is 0). Any other leftover ``out_dir`` is replaced.
 

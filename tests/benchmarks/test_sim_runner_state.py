@@ -73,7 +73,7 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
 
     flow = next(t for t in outcome["trainings"] if t["row"] == rows[0].train_id)["result"]
     run_dir = Path(flow["checkpoint"]).parents[2]
-    whole = load_file(Path(flow["checkpoint"], "model.safetensors"))
+    step1 = load_file(run_dir / "checkpoints" / "000001" / "pretrained_model" / "model.safetensors")
     shutil.rmtree(run_dir / "checkpoints" / "000002")  # as if stopped after saving step 1
     (run_dir / "checkpoints" / "last").unlink()
     (run_dir / "checkpoints" / "last").symlink_to("000001")
@@ -82,10 +82,9 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
     assert resumed["command"] == flow["command"] and len(resumed["logged_losses"]) == 2
     assert "[sim tier] resuming from step 1" in run_dir.with_name(run_dir.name + ".log").read_text()
     again = load_file(checkpoint_dir(run_dir) / "model.safetensors")
-    assert whole.keys() == again.keys()
-    assert all(torch.equal(whole[k], again[k]) for k in whole), [
-        k for k in whole if not torch.equal(whole[k], again[k])
-    ][:5]
+    assert again.keys() == step1.keys() and any(not torch.equal(again[k], step1[k]) for k in step1)
+    # Not asserted: equality with the uninterrupted step-2 weights. LeRobot restores the data order exactly, but the
+    # resumed weights differ (measured here), which is why a lost base is retrained from step 0, not resumed.
 
 
 def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed(tmp_path):
