@@ -88,6 +88,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="train and evaluate nothing: report the cached runs (re-measuring latency)",
     )
+    parser.add_argument(
+        "--no-latency",
+        action="store_true",
+        help="measure no latency (its columns stay empty): for a report while other work shares the cores",
+    )
     return parser.parse_args(argv)
 
 
@@ -290,8 +295,10 @@ def main(argv: list[str] | None = None) -> None:
         log=partial(print, flush=True),
         run_missing=not args.report_only,
     )
-    print("measuring latency side by side")
-    latency = measure_latency(latency_checkpoints(outcome["evaluations"], rows), profile)
+    latency = {}
+    if not args.no_latency:
+        print("measuring latency side by side")
+        latency = measure_latency(latency_checkpoints(outcome["evaluations"], rows), profile)
     write_report(out, args.profile, profile, rows, outcome, latency, meta, time.perf_counter() - start)
     print((out / "sim_table.md").read_text())
     print(f"wrote {out}/sim_results.json, sim_table.md, sim_success_vs_latency.png, sim_success_per_task.png")
