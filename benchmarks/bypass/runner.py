@@ -32,7 +32,7 @@ from ..sim.dataset import REPO_ID
 from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
 from ..sim.rows import SIM_ROWS_BY_ID, SimRow, policy_fields
-from ..sim.train import finetune_command, run_training, saved_step
+from ..sim.train import finetune_command, finished_training, run_training, same_losses
 
 # 3: the expert branches at a line below the obstacle (BypassGeometry.branch_y) from a fixed start, with
 # balanced routes and, below the branch line, demo noise along the path only; version 1 branched at the start
@@ -248,11 +248,6 @@ def eval_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
     return RunSpec(group="eval", row=row.id, seed=seed, config=config)
 
 
-def finished(record: dict | None, row: SimRow, profile: BypassProfile) -> bool:
-    """A training record whose checkpoint is on disk, saved at the training's last step."""
-    return record is not None and saved_step(record["result"]["checkpoint"]) == row.train_steps(profile.steps)
-
-
 def run_bypass_benchmark(
     profile: BypassProfile,
     rows: list[SimRow],
@@ -282,7 +277,7 @@ def run_bypass_benchmark(
             tspec = train_spec(group[0], seed, profile)
             trained = cache.get(tspec)
             needed = run_missing and any(cache.get(eval_spec(r, seed, profile)) is None for r in group)
-            if needed and not finished(trained, group[0], profile):
+            if needed and not finished_training(trained, group[0], profile.steps):
                 out_dir = Path(work_dir) / "checkpoints" / f"bypass-{tspec.key}-seed{seed}"
                 if trained is not None:  # the same training again, from step 0, to keep its evaluations
                     shutil.rmtree(out_dir, ignore_errors=True)
@@ -295,7 +290,7 @@ def run_bypass_benchmark(
                             f"row {group[0].id} fine-tunes the {group[0].init_from} checkpoint of seed {seed}, "
                             f"which is not trained yet: put {group[0].init_from} before it in --rows."
                         )
-                    if not finished(base, base_row, profile):
+                    if not finished_training(base, base_row, profile.steps):
                         raise RuntimeError(
                             f"row {group[0].id} fine-tunes the {group[0].init_from} checkpoint of seed {seed}, "
                             f"but {base['result']['checkpoint']} is gone or unfinished, and this tier does not "
@@ -313,9 +308,8 @@ def run_bypass_benchmark(
                     )
                 log(f"training {group[0].train_id} seed {seed} ({group[0].train_steps(profile.steps)} steps)")
                 result = train_fn(group[0], profile.sim_profile(), dataset_root, out_dir, seed, **extra)
-                if trained is not None and (
-                    json.loads(json.dumps(result["logged_losses"])) != trained["result"]["logged_losses"]
-                ):  # another checkpoint: the group's cached evaluations no longer describe it
+                if trained is not None and not same_losses(result, trained):
+                    # another checkpoint: the group's cached evaluations no longer describe it
                     for row in group:
                         cache.path(eval_spec(row, seed, profile)).unlink(missing_ok=True)
                 trained = cache.put(tspec, result, **provenance)

@@ -7,7 +7,6 @@ first unfinished item; seeds run one after another, so a partial run holds whole
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -20,7 +19,7 @@ from .dataset import dataset_settings, ensure_dataset
 from .evaluate import evaluate
 from .profile import SimProfile
 from .rows import SIM_ROWS_BY_ID, SimRow, policy_fields
-from .train import checkpoint_dir, finetune_command, run_training, saved_step
+from .train import checkpoint_dir, finetune_command, finished_training, run_training, same_losses
 
 BENCH_VERSION = 1  # bump when a code change changes what a training gives (retrains and re-evaluates all)
 EVAL_VERSION = 2  # bump when a code change changes what an evaluation gives (re-evaluates, keeps trainings)
@@ -128,12 +127,6 @@ def run_sim_benchmark(
         rates = ", ".join(f"{t} {sum(s)}/{len(s)}" for t, s in result["tasks"].items())
         log(f"  {row.id:15s} seed {spec.seed}{when}: {rates} ({result['eval_seconds']:.0f} s)")
 
-    def finished(record: dict | None, row: SimRow) -> bool:
-        """A training record whose checkpoint is on disk, saved at the training's last step."""
-        return record is not None and saved_step(record["result"]["checkpoint"]) == row.train_steps(
-            profile.steps
-        )
-
     def retrain_lost(row: SimRow, seed: int, record: dict) -> tuple[dict, bool]:
         """Retrain ``row``'s recorded training whose checkpoint is gone or unfinished; return (record, same).
 
@@ -150,7 +143,7 @@ def run_sim_benchmark(
             args.append(finetune_command(*args, base_training(row, seed)["result"]["checkpoint"]))
         log(f"the {row.train_id} checkpoint of seed {seed} is gone or unfinished; retraining it")
         again = train_fn(*args)
-        if json.loads(json.dumps(again["logged_losses"])) != record["result"]["logged_losses"]:
+        if not same_losses(again, record):
             group = [r for r in SIM_ROWS_BY_ID.values() if r.train_id == row.train_id]
             stale = [eval_spec(r, seed, profile) for r in group]
             stale += [curve_spec(r, seed, profile, s) for r in group for s in curve_steps(r, profile)]
@@ -182,7 +175,7 @@ def run_sim_benchmark(
                 f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which has no evaluation: "
                 f"put {row.init_from} before it in --rows, so that the base is evaluated first."
             )
-        if finished(base, base_row):
+        if finished_training(base, base_row, profile.steps):
             return base
         base, same = retrain_lost(base_row, seed, base)
         if not same:
@@ -209,7 +202,9 @@ def run_sim_benchmark(
                 args.append(finetune_command(*args, base["result"]["checkpoint"]))
             log(f"training {row.train_id} seed {seed} ({row.train_steps(profile.steps)} steps)")
             trained = cache.put(tspec, train_fn(*args), **provenance)
-        elif not finished(trained, row):  # evaluations missing, checkpoint lost: the same training again
+        elif not finished_training(
+            trained, row, profile.steps
+        ):  # evaluations missing, checkpoint lost: the same training again
             trained, _ = retrain_lost(row, seed, trained)
         final = trained["result"]["checkpoint"]
         for row in group:

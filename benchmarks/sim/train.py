@@ -114,6 +114,16 @@ def command_value(command: list[str], flag: str) -> str | None:
     return next((a[len(prefix) :] for a in command if a.startswith(prefix)), None)
 
 
+def finished_training(record: dict | None, row: SimRow, profile_steps: int) -> bool:
+    """A cached training record whose checkpoint is on disk, saved at the training's last step."""
+    return record is not None and saved_step(record["result"]["checkpoint"]) == row.train_steps(profile_steps)
+
+
+def same_losses(training: dict, record: dict) -> bool:
+    """Whether a new training logged the cached ``record``'s losses (compared as the cache stores them, JSON)."""
+    return json.loads(json.dumps(training["logged_losses"])) == record["result"]["logged_losses"]
+
+
 def resumable_step(out_dir: Path, command: list[str]) -> int | None:
     """The step of ``out_dir``'s last checkpoint when a run of ``command`` left it there, else ``None``.
 
@@ -161,13 +171,14 @@ def run_training(
     log_path = out_dir.with_name(out_dir.name + ".log")
     resumed_from = resumable_step(out_dir, command)
     start = time.perf_counter()
-    if resumed_from != total or not log_path.is_file():
-        if resumed_from is None or resumed_from == total:
+    failed = False
+    if resumed_from != total or not log_path.is_file():  # else: finished before, checkpoint and log are there
+        if resumed_from in (None, total):
             resumed_from = None
             if out_dir.exists():
                 shutil.rmtree(out_dir)  # lerobot-train refuses an existing output_dir without --resume
             out_dir.parent.mkdir(parents=True, exist_ok=True)
-            run, mode = command, "w"
+            run = command
         else:
             config_path = checkpoint_dir(out_dir) / "train_config.json"
             run = [
@@ -176,15 +187,12 @@ def run_training(
                 f"--config_path={config_path}",
                 f"--output_dir={out_dir}",
             ]
-            mode = "a"
-        with log_path.open(mode) as log:
+        with log_path.open("w" if resumed_from is None else "a") as log:
             if resumed_from is not None:
                 log.write(f"\n{RESUME_MARK}{resumed_from}: {' '.join(run)}\n")
                 log.flush()
             proc = subprocess.run(run, stdout=log, stderr=subprocess.STDOUT, text=True, check=False)
         failed = proc.returncode != 0
-    else:
-        failed = False  # finished before: its checkpoint and log are already there
     seconds = time.perf_counter() - start
     text = log_path.read_text()
     if failed or saved_step(checkpoint_dir(out_dir)) != total:
