@@ -5,7 +5,10 @@ Reports, per row and batch size, the action-sampling time (the expert passes aft
 what the paper calls "action sampling latency") and the whole ``predict_action_chunk`` time (prefix + sampling),
 as a markdown table, a JSON file (written after every repeat, so a run cut short keeps what it measured) and a
 PNG. Rows marked "LeRobot's pass" run the plugin's sampler with the exact shortcuts of ``pi05_fast_paths`` off
-(``pi05_read_only_prefix_cache``, ``pi05_reuse_time_conditioning``): the before/after of those switches.
+(``pi05_read_only_prefix_cache``, ``pi05_reuse_time_conditioning``): the before/after of those switches. Rows
+marked "int8 prefix" (``pi05_int8_prefix``, approximate, CPU) run last: converting the prefix drops its float
+weights, so every float row is timed first, then the prefix is converted in place and those rows are timed on the
+same process and inputs; their actions are compared with the float cf chunk from the same noise and seed.
 
     python benchmarks/latency_pi05.py --size tiny --device cpu                 # what CI-size machines can run
     python benchmarks/latency_pi05.py --size full --dtype bfloat16 --repeats 3 --threads 2 --prompt-tokens 200
@@ -27,6 +30,7 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -41,15 +45,27 @@ ROOT = Path(__file__).resolve().parent
 PAPER = {"cf_sampling_ms": 7.81, "flow10_sampling_ms": 29.17, "cf_chunk_ms": 49.55, "flow10_chunk_ms": 70.91}
 LEROBOT_LABEL = "lerobot PI05Policy"
 PLAIN = ", LeRobot's pass"  # label suffix of the rows with the pi05_fast_paths shortcuts off
-# row id -> (label, method, NFE, fast paths on); "lerobot10" is LeRobot's own PI05Policy (method None)
+INT8 = ", int8 prefix"  # label suffix of the rows with pi05_int8_prefix on
+
+
+class Row(NamedTuple):
+    label: str
+    method: str | None  # None: LeRobot's own PI05Policy
+    nfe: int
+    fast: bool  # the pi05_fast_paths shortcuts on
+    int8: bool = False  # the prefix converted to int8 (timed after every float row)
+
+
 ROWS = {
-    "cf2": ("cf", "cf", 2, True),
-    "shortcut2": ("shortcut", "shortcut", 2, True),
-    "flow10": ("flow", "flow", 10, True),
-    "flow2": ("flow", "flow", 2, True),
-    "cf2_plain": ("cf" + PLAIN, "cf", 2, False),
-    "flow10_plain": ("flow" + PLAIN, "flow", 10, False),
-    "lerobot10": (LEROBOT_LABEL, None, 10, False),
+    "cf2": Row("cf", "cf", 2, True),
+    "shortcut2": Row("shortcut", "shortcut", 2, True),
+    "flow10": Row("flow", "flow", 10, True),
+    "flow2": Row("flow", "flow", 2, True),
+    "cf2_plain": Row("cf" + PLAIN, "cf", 2, False),
+    "flow10_plain": Row("flow" + PLAIN, "flow", 10, False),
+    "lerobot10": Row(LEROBOT_LABEL, None, 10, False),
+    "cf2_int8": Row("cf" + INT8, "cf", 2, True, int8=True),
+    "shortcut2_int8": Row("shortcut" + INT8, "shortcut", 2, True, int8=True),
 }
 
 
@@ -323,44 +339,51 @@ class Rows:
         )
         self.context = self.backbone.encode(self.batch)
         self.methods = {
-            row: make_method(replace(policy.config, method=method, num_inference_steps=nfe))
-            for row, (_, method, nfe, _) in ROWS.items()
-            if method is not None
+            row: make_method(replace(policy.config, method=spec.method, num_inference_steps=spec.nfe))
+            for row, spec in ROWS.items()
+            if spec.method is not None
         }
         self.lerobot = lerobot_pi05_policy(policy)
 
     def use(self, row: str) -> None:
         """Point the shared policy at ``row``'s sampler (and the switches of its pass)."""
-        _, method, _, fast = ROWS[row]
+        spec = ROWS[row]
+        if spec.int8 != self.backbone.prefix_is_int8:
+            raise RuntimeError(f"row {row} needs the prefix {'in int8' if spec.int8 else 'in float'}")
         self.policy.method = self.methods.get(row, self.methods["flow10"])
         self.backbone.log_var_head = (
-            self.log_var_head if method == "cf" else None
+            self.log_var_head if spec.method == "cf" else None
         )  # only cf has a variance head
-        self.backbone.read_only_prefix_cache = self.backbone.reuse_time_conditioning = fast
+        self.backbone.read_only_prefix_cache = self.backbone.reuse_time_conditioning = spec.fast
 
     def sampling(self, row: str):
         self.use(row)
-        if ROWS[row][1] is None:
-            return lerobot_sampling(self.backbone.pi05, self.context, self.noise, ROWS[row][2])
+        if ROWS[row].method is None:
+            return lerobot_sampling(self.backbone.pi05, self.context, self.noise, ROWS[row].nfe)
         return self.methods[row].sample(
             self.backbone.expert(self.context), self.noise, self.policy.trained_steps
         )
 
     def chunk(self, row: str) -> torch.Tensor:
         self.use(row)
-        if ROWS[row][1] is None:
-            return self.lerobot.predict_action_chunk(self.batch, noise=self.noise, num_steps=ROWS[row][2])
+        if ROWS[row].method is None:
+            return self.lerobot.predict_action_chunk(self.batch, noise=self.noise, num_steps=ROWS[row].nfe)
         return self.policy.predict_action_chunk(self.batch, noise=self.noise)
 
-    def max_diff(self, row_a: str, row_b: str) -> float:
-        """Largest action difference between two rows' chunks (sampling outputs if only sampling is timed) from the
-        same noise (and the same seed for cf's posterior sample)."""
-        chunks = []
+    def actions(self, row: str) -> torch.Tensor:
+        """The row's chunk (its sampling output if only sampling is timed) from the shared noise and seed 0 (cf's
+        posterior sample), in the real action dims."""
         call = self.chunk if "chunk" in self.args.kinds else self.sampling
-        for row in (row_a, row_b):
-            torch.manual_seed(0)
-            chunks.append(call(row)[..., : self.args.action_dim].float())
-        return float((chunks[0] - chunks[1]).abs().max())
+        torch.manual_seed(0)
+        return call(row)[..., : self.args.action_dim].float()
+
+    def max_diff(self, row_a: str, row_b: str) -> float:
+        """Largest action difference between two rows' chunks from the same noise and seed."""
+        return float((self.actions(row_a) - self.actions(row_b)).abs().max())
+
+    def reencode(self) -> None:
+        """Rebuild the prefix KV cache (after the prefix was converted to int8)."""
+        self.context = self.backbone.encode(self.batch)
 
 
 def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
@@ -372,6 +395,9 @@ def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
         "cf2_over_flow10": ("cf2", "flow10"),
         "cf2_fast_over_plain": ("cf2", "cf2_plain"),
         "flow10_fast_over_plain": ("flow10", "flow10_plain"),
+        "cf2_int8_over_lerobot_pi05": ("cf2_int8", "lerobot10"),
+        "shortcut2_int8_over_lerobot_pi05": ("shortcut2_int8", "lerobot10"),
+        "cf2_int8_over_cf2": ("cf2_int8", "cf2"),
     }
     ratios = {}
     for name, (a, b) in pairs.items():
@@ -387,13 +413,61 @@ def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
     return ratios
 
 
-TARGETS = {"sampling_cf2_over_lerobot_pi05": 0.20, "chunk_cf2_over_lerobot_pi05": 0.65}
+TARGETS = {
+    "sampling_cf2_over_lerobot_pi05": 0.20,
+    "chunk_cf2_over_lerobot_pi05": 0.65,
+    "chunk_cf2_int8_over_lerobot_pi05": 0.65,  # the same target with the approximate int8 prefix
+}
 
 
 def default_out(args: argparse.Namespace) -> Path:
     cameras = "" if args.cameras == 1 else f"_{args.cameras}cam"
     kind = "_dtype_diff" if args.dtype_diff else ""
     return ROOT / "results" / f"latency_{args.size}_{args.device.split(':')[0]}{cameras}{kind}.json"
+
+
+def measure(rows: Rows, names: list[str], report: dict, write) -> None:
+    """Time ``names`` (taking turns) at ``rows``' batch size; results, ratios and agreement go into ``report``."""
+    args, batch_size = rows.args, int(rows.noise.shape[0])
+    fns = {}
+    for row in names:
+        if "sampling" in args.kinds:
+            fns[("sampling", row)] = lambda row=row: rows.sampling(row)
+        if "chunk" in args.kinds:
+            fns[("chunk", row)] = lambda row=row: rows.chunk(row)
+    memory: dict = {}
+
+    def on_repeat(times: dict, done: int) -> None:
+        results = [r for r in report["results"] if not (r["batch_size"] == batch_size and r["row"] in names)]
+        for row in names:
+            results.append(
+                {
+                    "row": row,
+                    "method": ROWS[row].label,
+                    "nfe": ROWS[row].nfe,
+                    "fast_paths": ROWS[row].fast,
+                    "int8_prefix": ROWS[row].int8,
+                    "batch_size": batch_size,
+                    **{f"{kind}_ms": summary(times[(kind, row)]) for kind in args.kinds},
+                }
+            )
+        report["results"] = results
+        by_row = {r["row"]: r for r in results if r["batch_size"] == batch_size}
+        report["ratios"][str(batch_size)] = ratios_of(by_row)
+        report["peak_rss_mb"] = peak_rss_mb()
+        write(report)
+
+    timed(fns, args, on_repeat, memory)
+    report["memory_mb"].setdefault(str(batch_size), {}).update(
+        {f"{kind}_{row}": mb for (kind, row), mb in memory.items()}
+    )
+    agreement = report["agreement"].setdefault(str(batch_size), {})
+    if {"flow10", "lerobot10"} <= set(names):
+        agreement["flow10_vs_lerobot_max_abs_diff"] = rows.max_diff("flow10", "lerobot10")
+    if {"cf2", "cf2_plain"} <= set(names):
+        agreement["cf2_fast_vs_plain_max_abs_diff"] = rows.max_diff("cf2", "cf2_plain")
+    rows.use(names[0])
+    write(report)
 
 
 @torch.no_grad()
@@ -413,7 +487,12 @@ def run(args: argparse.Namespace, write=None) -> dict:
             "parameters": sum(p.numel() for p in policy.parameters()),
             "build_s": build_s,
             "rows": {
-                row: {"label": ROWS[row][0], "nfe": ROWS[row][2], "fast_paths": ROWS[row][3]}
+                row: {
+                    "label": ROWS[row].label,
+                    "nfe": ROWS[row].nfe,
+                    "fast_paths": ROWS[row].fast,
+                    "int8_prefix": ROWS[row].int8,
+                }
                 for row in args.rows
             },
             "lerobot_row": "LeRobot's PI05Policy.predict_action_chunk (sampling: its euler_integrate over "
@@ -429,47 +508,40 @@ def run(args: argparse.Namespace, write=None) -> dict:
         "complete": False,
     }
     write = write or (lambda report: None)
+    float_rows = [row for row in args.rows if not ROWS[row].int8]
+    int8_rows = [row for row in args.rows if ROWS[row].int8]
+    rows_of: dict[int, Rows] = {}
     for batch_size in args.batch_sizes:
         log(f"batch {batch_size}: encoding")
-        rows = Rows(policy, args, batch_size)
-        report["settings"]["prefix_tokens"] = int(rows.context.prefix_pad_masks.shape[1])
-        fns = {}
-        for row in args.rows:
-            if "sampling" in args.kinds:
-                fns[("sampling", row)] = lambda row=row, rows=rows: rows.sampling(row)
-            if "chunk" in args.kinds:
-                fns[("chunk", row)] = lambda row=row, rows=rows: rows.chunk(row)
-        memory: dict = {}
-
-        def on_repeat(times: dict, done: int, batch_size: int = batch_size) -> None:
-            results = [r for r in report["results"] if r["batch_size"] != batch_size]
-            for row in args.rows:
-                results.append(
-                    {
-                        "row": row,
-                        "method": ROWS[row][0],
-                        "nfe": ROWS[row][2],
-                        "fast_paths": ROWS[row][3],
-                        "batch_size": batch_size,
-                        **{f"{kind}_ms": summary(times[(kind, row)]) for kind in args.kinds},
-                    }
-                )
-            report["results"] = results
-            by_row = {r["row"]: r for r in results if r["batch_size"] == batch_size}
-            report["ratios"][str(batch_size)] = ratios_of(by_row)
-            report["peak_rss_mb"] = peak_rss_mb()
+        rows_of[batch_size] = Rows(policy, args, batch_size)
+        report["settings"]["prefix_tokens"] = int(rows_of[batch_size].context.prefix_pad_masks.shape[1])
+        if float_rows:
+            measure(rows_of[batch_size], float_rows, report, write)
+    if int8_rows:
+        # the float cf chunks the int8 rows are compared with, then the conversion (it drops the float weights)
+        reference = {b: rows.actions("cf2") for b, rows in rows_of.items()}
+        rss_before = current_rss_mb()
+        started = time.perf_counter()
+        converted = policy.model.backbone.quantize_prefix()
+        report["int8_prefix"] = {
+            "converted_linear_layers": converted,
+            "conversion_s": time.perf_counter() - started,
+            "rss_before_mb": rss_before,
+            "rss_after_mb": current_rss_mb(),
+            "action_difference": {},
+        }
+        log(f"prefix in int8: {converted} linear layers; RSS {rss_before:.0f} -> {current_rss_mb():.0f} MB")
+        for batch_size, rows in rows_of.items():
+            rows.reencode()
+            measure(rows, int8_rows, report, write)
+            difference = rows.actions("cf2_int8") - reference[batch_size]
+            report["int8_prefix"]["action_difference"][str(batch_size)] = {
+                "cf2_int8_vs_cf2_max_abs": float(difference.abs().max()),
+                "cf2_int8_vs_cf2_mean_abs": float(difference.abs().mean()),
+                "cf2_relative_l2": float(difference.norm() / reference[batch_size].norm()),
+                "cf2_action_std": float(reference[batch_size].std()),
+            }
             write(report)
-
-        timed(fns, args, on_repeat, memory)
-        report["memory_mb"][str(batch_size)] = {f"{kind}_{row}": mb for (kind, row), mb in memory.items()}
-        agreement = {}
-        if {"flow10", "lerobot10"} <= set(args.rows):
-            agreement["flow10_vs_lerobot_max_abs_diff"] = rows.max_diff("flow10", "lerobot10")
-        if {"cf2", "cf2_plain"} <= set(args.rows):
-            agreement["cf2_fast_vs_plain_max_abs_diff"] = rows.max_diff("cf2", "cf2_plain")
-        report["agreement"][str(batch_size)] = agreement
-        rows.use("cf2")
-        write(report)
     report["peak_rss_mb"] = peak_rss_mb()
     report["complete"] = True
     write(report)
@@ -500,7 +572,9 @@ def dtype_diff(args: argparse.Namespace) -> dict:
     policy = build_policy(args)
     log("built in float32")
     rows = Rows(policy, args, args.batch_sizes[0])
-    compared = [row for row in args.rows if ROWS[row][1] is not None and ROWS[row][3]]
+    compared = [
+        row for row in args.rows if ROWS[row].method is not None and ROWS[row].fast and not ROWS[row].int8
+    ]
     fp32 = {row: rows.chunk(row).float() for row in compared}
     to_pi05_bfloat16(policy.model.backbone.pi05.paligemma_with_expert)
     log("converted to bfloat16")
@@ -555,6 +629,18 @@ def table(report: dict) -> str:
     for batch_size, agreement in report["agreement"].items():
         parts = [f"{name} {value:.2e}" for name, value in agreement.items()]
         lines.append(f"batch {batch_size} same-chunk agreement: " + ", ".join(parts))
+    int8 = report.get("int8_prefix")
+    if int8:
+        lines.append(
+            f"int8 prefix: {int8['converted_linear_layers']} linear layers converted in {int8['conversion_s']:.1f} s, "
+            f"RSS {int8['rss_before_mb']:.0f} -> {int8['rss_after_mb']:.0f} MB"
+        )
+        for batch_size, diff in int8["action_difference"].items():
+            lines.append(
+                f"batch {batch_size} int8 vs float cf chunk (same noise and seed): max abs "
+                f"{diff['cf2_int8_vs_cf2_max_abs']:.2e}, mean abs {diff['cf2_int8_vs_cf2_mean_abs']:.2e}, "
+                f"relative L2 {diff['cf2_relative_l2']:.2e} (action std {diff['cf2_action_std']:.2f})"
+            )
     lines.append(
         f"peak RSS {report.get('peak_rss_mb', 0):.0f} MB (one process, one copy of the weights for every row); "
         + ("complete" if report["complete"] else "PARTIAL: the run stopped early")

@@ -337,9 +337,14 @@ def trained_steps(pretrained_dir: Path) -> int:
     return int(load_file(str(pretrained_dir / "model.safetensors"))["model.trained_steps"])
 
 
-def eval_pusht_episode(pretrained_dir: Path, eval_dir: Path, cwd: Path, episode_length: int = 300) -> dict:
-    """``lerobot-eval --policy.path=...`` for one PushT episode; returns eval_info.json's ``overall``."""
-    run_cli(
+def eval_pusht_episode(
+    pretrained_dir: Path, eval_dir: Path, cwd: Path, episode_length: int = 300, extra: tuple[str, ...] = ()
+) -> dict:
+    """``lerobot-eval --policy.path=...`` (plus ``extra`` arguments) for one PushT episode.
+
+    Returns eval_info.json's ``overall``, with the command's output under ``"log"``.
+    """
+    output = run_cli(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={pretrained_dir}",
@@ -351,6 +356,7 @@ def eval_pusht_episode(pretrained_dir: Path, eval_dir: Path, cwd: Path, episode_
             "--eval.use_async_envs=false",
             f"--output_dir={eval_dir}",
             "--seed=0",
+            *extra,
         ],
         cwd,
     )
@@ -359,7 +365,7 @@ def eval_pusht_episode(pretrained_dir: Path, eval_dir: Path, cwd: Path, episode_
     overall = info["overall"]
     assert overall["n_episodes"] == 1 and overall["pc_success"] in (0.0, 100.0)
     assert all(Path(p).is_file() and Path(p).stat().st_size > 0 for p in overall["video_paths"])
-    return overall
+    return {**overall, "log": output}
 
 
 def tiny_pi05_args(tokenizer_dir: Path) -> list[str]:

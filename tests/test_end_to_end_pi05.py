@@ -61,3 +61,16 @@ def test_train_from_a_pi05_checkpoint_checkpoints_and_resumes_across_the_phase_s
 def test_pi05_checkpoint_runs_in_lerobot_eval_on_pusht(pi05_run):
     work, out_dir, *_ = pi05_run
     eval_pusht_episode(out_dir / "checkpoints" / "000004" / "pretrained_model", work / "eval", work)
+
+
+def test_pi05_checkpoint_runs_in_lerobot_eval_with_an_int8_prefix(pi05_run):
+    work, out_dir, *_ = pi05_run
+    overall = eval_pusht_episode(
+        out_dir / "checkpoints" / "000004" / "pretrained_model",
+        work / "eval_int8",
+        work,
+        episode_length=40,
+        extra=("--policy.pi05_int8_prefix=true",),
+    )
+    converted = re.search(r"pi05_int8_prefix: (\d+) prefix linear layers now compute in int8", overall["log"])
+    assert converted and int(converted.group(1)) > 0

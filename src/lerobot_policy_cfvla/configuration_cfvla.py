@@ -226,6 +226,8 @@ class CFVLAConfig(PreTrainedConfig):
     pi05_reuse_time_conditioning: bool = (
         True  # AdaRMS projections of a repeated (t, d) computed once (no-grad)
     )
+    # Approximate, CPU inference only (README, Fast inference): prefix linear layers in dynamic int8
+    pi05_int8_prefix: bool = False
     # --- end pi05 backbone ------------------------------------------------------------------------
 
     # --- Optimisation -----------------------------------------------------------------------------
@@ -413,6 +415,14 @@ class CFVLAConfig(PreTrainedConfig):
         if not 0.0 < self.pi05_min_period < self.pi05_max_period:
             raise ValueError(
                 f"Need 0 < pi05_min_period < pi05_max_period, got {self.pi05_min_period}, {self.pi05_max_period}."
+            )
+        if self.pi05_int8_prefix and self.backbone != "pi05":
+            raise ValueError(f"pi05_int8_prefix applies to backbone=pi05 only, got backbone={self.backbone}.")
+        if self.pi05_int8_prefix and self.device is not None and not str(self.device).startswith("cpu"):
+            raise ValueError(
+                f"pi05_int8_prefix=true runs on a CPU only (PyTorch's int8 kernels), but device={self.device}: "
+                "pass --policy.device=cpu, or leave pi05_int8_prefix off (on a GPU, pi05_dtype=bfloat16 is the "
+                "fast setting)."
             )
         if self.pi05_weights is not None and not str(self.pi05_weights).strip():
             raise ValueError("pi05_weights must be a hub id or a directory of a pi0.5 checkpoint, or null.")

@@ -32,12 +32,19 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
             f"{k}_{row}" for k in ("sampling", "chunk") for row in latency_pi05.ROWS
         }
     assert "one copy of the weights" in report["settings"]["lerobot_row"]
+    # the int8 rows ran after every float row, on the converted prefix: close to the float cf chunk, not equal
+    int8 = report["int8_prefix"]
+    assert int8["converted_linear_layers"] > 0
+    for b in ("1", "2"):
+        assert 0 < int8["action_difference"][b]["cf2_relative_l2"] < 0.05
+        assert report["ratios"][b]["chunk_cf2_int8_over_lerobot_pi05"] > 0
     # a partial report after every repeat of every batch size, then the complete one
     partial = [r for r in written if not r["complete"]]
     assert len(partial) >= 4 and written[-1]["complete"]
     assert {r["sampling_ms"]["n"] for r in partial[0]["results"]} == {1}
     text = latency_pi05.table(report)
     assert "| lerobot PI05Policy | 10 | 1 |" in text and "| shortcut | 2 | 2 |" in text
+    assert "| cf, int8 prefix | 2 | 2 |" in text and "batch 2 int8 vs float cf chunk" in text
     assert "target sampling_cf2_over_lerobot_pi05 <= 0.2" in text and "PARTIAL" not in text
     assert "PARTIAL" in latency_pi05.table(partial[0])
     latency_pi05.plot(report, tmp_path / "latency.png")
@@ -51,7 +58,11 @@ def test_dtype_diff_reports_bf16_against_fp32_on_the_same_weights(monkeypatch, t
     import json
 
     diffs = json.loads(out.read_text())["dtype_diff"]
-    assert set(diffs) == {row for row, spec in latency_pi05.ROWS.items() if spec[1] is not None and spec[3]}
+    assert set(diffs) == {
+        row
+        for row, spec in latency_pi05.ROWS.items()
+        if spec.method is not None and spec.fast and not spec.int8
+    }
     for diff in diffs.values():  # bf16 rounds, so the actions move, but far less than their own spread
         assert 0 < diff["max_abs_diff"] < diff["fp32_action_std"]
 

@@ -49,6 +49,7 @@ from .pi05_fast_paths import (
     install_conditioning_linears,
     reuse_conditioning,
 )
+from .pi05_int8 import INFERENCE_ONLY, quantize_linears
 from .pi05_network import Pi05Sizes, SizedPI05
 
 logger = logging.getLogger(__name__)
@@ -207,6 +208,9 @@ class Pi05Backbone(Backbone):
         self._conditioning_linears = install_conditioning_linears(
             self.pi05.paligemma_with_expert.gemma_expert
         )
+        # Approximate, inference only (pi05_int8): the prefix's linear layers become int8 at the first no-grad encode.
+        self.int8_prefix = config.pi05_int8_prefix
+        self.prefix_is_int8 = False
 
         self._checked_bf16_device = False  # encode warns once about bf16 on a CPU that emulates it
         self._compiled_expert_pass = None
@@ -248,6 +252,22 @@ class Pi05Backbone(Backbone):
         emb = create_sinusoidal_pos_embedding(d, width, self.min_period, self.max_period, device=d.device)
         return self.step_mlp_out(torch.nn.functional.silu(self.step_mlp_in(emb.to(d.dtype))))
 
+    def train(self, mode: bool = True) -> Pi05Backbone:
+        if mode and self.prefix_is_int8:
+            raise RuntimeError(INFERENCE_ONLY.format(what="train"))
+        return super().train(mode)
+
+    def quantize_prefix(self) -> int:
+        """Convert the prefix's linear layers (SigLIP, projector, Gemma-2B) to int8, in place; return how many."""
+        paligemma = self.pi05.paligemma_with_expert.paligemma.model
+        count = sum(
+            quantize_linears(part)
+            for part in (paligemma.vision_tower, paligemma.multi_modal_projector, paligemma.language_model)
+        )
+        self.prefix_is_int8 = True
+        logger.info("pi05_int8_prefix: %d prefix linear layers now compute in int8 (approximate)", count)
+        return count
+
     def forget_cached(self) -> None:
         """Drop the AdaRMS projections kept between chunks (``pi05_reuse_time_conditioning``)."""
         forget_conditioning(self)
@@ -269,6 +289,13 @@ class Pi05Backbone(Backbone):
         if not self._checked_bf16_device and self.pi05.uses_bfloat16:
             warn_if_bf16_is_emulated(self.pi05.action_in_proj.weight.device)
         self._checked_bf16_device = True
+        if self.int8_prefix and not self.prefix_is_int8:
+            if torch.is_grad_enabled() or self.training:
+                raise RuntimeError(
+                    "pi05_int8_prefix=true is for inference (lerobot-eval, serving): it replaces the prefix's "
+                    "float weights by int8 ones, which cannot train. Set --policy.pi05_int8_prefix=false to train."
+                )
+            self.quantize_prefix()
         images, image_masks = preprocess_images(batch, self.image_keys, self.image_size)
         tokens, token_masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
         embs, pad_masks, att_masks = self.pi05.embed_prefix(images, image_masks, tokens, token_masks)

@@ -1,0 +1,109 @@
+"""pi05_int8_prefix: int8 prefix layers close to float, the expert untouched, and inference only by construction."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from helpers import CHUNK, pi05_batch, save_tiny_lerobot_pi05, tiny_pi05_config
+from torch import nn
+
+from lerobot_policy_cfvla import CFVLAPolicy
+from lerobot_policy_cfvla.backbones.pi05_int8 import Int8Linear, quantize_linears
+
+
+@pytest.fixture(scope="module")
+def pi05_dir(tmp_path_factory):
+    return save_tiny_lerobot_pi05(tmp_path_factory.mktemp("pi05_int8") / "checkpoint")
+
+
+def tiny_policy(pi05_dir, **overrides) -> CFVLAPolicy:
+    torch.manual_seed(0)
+    return CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), force_phase=2, **overrides)).eval()
+
+
+def prefix_parts(policy: CFVLAPolicy) -> list[nn.Module]:
+    paligemma = policy.model.backbone.pi05.paligemma_with_expert.paligemma.model
+    return [paligemma.vision_tower, paligemma.multi_modal_projector, paligemma.language_model]
+
+
+def count(modules: list[nn.Module], kind: type) -> int:
+    return sum(type(m) is kind for part in modules for m in part.modules())
+
+
+def test_int8_linear_is_close_to_the_float_layer_and_keeps_the_callers_dtype():
+    torch.manual_seed(0)
+    linear = nn.Linear(96, 80)
+    x = torch.randn(2, 7, 96)
+    expected = linear(x)
+    quantized = Int8Linear(linear)
+    out = quantized(x)
+    error = (out - expected).norm() / expected.norm()
+    assert 0 < error < 0.03  # int8 rounding: not exact, but within a few percent
+    assert out.shape == expected.shape and out.dtype == torch.float32
+    assert quantized(x.bfloat16()).dtype == torch.bfloat16
+    assert quantized.weight.shape == (80, 96) and quantized.weight.device.type == "meta"
+    assert list(quantized.parameters()) == []
+
+
+def test_the_prefix_computes_in_int8_the_expert_in_float_and_actions_stay_close(pi05_dir):
+    reference, policy = tiny_policy(pi05_dir), tiny_policy(pi05_dir, pi05_int8_prefix=True)
+    linears = count(prefix_parts(policy), nn.Linear)
+    expert = policy.model.backbone.pi05.paligemma_with_expert.gemma_expert
+    expert_params = {name: p.clone() for name, p in expert.named_parameters()}
+    batch = pi05_batch(with_actions=False)
+    noise = torch.randn(3, CHUNK, 32, generator=torch.Generator().manual_seed(2))
+    actions = []
+    for p in (reference, policy):
+        torch.manual_seed(1)
+        actions.append(p.predict_action_chunk(batch, noise=noise))
+    assert policy.model.backbone.prefix_is_int8 and not reference.model.backbone.prefix_is_int8
+    assert linears > 0 and count(prefix_parts(policy), Int8Linear) == linears
+    assert count(prefix_parts(policy), nn.Linear) == 0
+    assert count([expert], Int8Linear) == 0
+    assert all(torch.equal(p, expert_params[name]) for name, p in expert.named_parameters())
+    difference = (actions[0] - actions[1]).norm() / actions[0].norm()
+    assert 0 < difference < 0.02
+    torch.manual_seed(1)  # a second chunk reuses the converted layers
+    assert torch.equal(policy.predict_action_chunk(batch, noise=noise), actions[1])
+
+
+def test_a_training_pass_with_the_switch_on_is_refused_before_converting(pi05_dir):
+    policy = tiny_policy(pi05_dir, pi05_int8_prefix=True).train()
+    with pytest.raises(RuntimeError, match="pi05_int8_prefix=false to train"):
+        policy.forward(pi05_batch())
+    assert not policy.model.backbone.prefix_is_int8
+    assert count(prefix_parts(policy), Int8Linear) == 0
+
+
+def test_a_converted_prefix_refuses_training_saving_and_moves(pi05_dir, tmp_path):
+    policy = tiny_policy(pi05_dir, pi05_int8_prefix=True)
+    policy.predict_action_chunk(pi05_batch(with_actions=False))
+    with pytest.raises(RuntimeError, match="cannot train"):
+        policy.train()
+    with pytest.raises(RuntimeError, match="cannot be saved"):
+        policy.save_pretrained(tmp_path / "saved")
+    assert not (tmp_path / "saved" / "model.safetensors").exists()
+    with pytest.raises(RuntimeError, match="CPU only"):
+        policy.to("meta")
+
+
+def test_peft_wrapped_prefix_layers_are_refused():
+    class Wrapped(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.base_layer = nn.Linear(4, 4)
+
+    module = nn.Sequential(nn.Linear(4, 4), Wrapped())
+    with pytest.raises(ValueError, match="merge the adapters"):
+        quantize_linears(module)
+    assert type(module[0]) is nn.Linear  # nothing was converted
+
+
+def test_config_refuses_the_switch_where_it_cannot_run(monkeypatch):
+    # as on a machine with a GPU: LeRobot keeps device=cuda instead of falling back to the CPU
+    monkeypatch.setattr("lerobot.configs.policies.is_torch_device_available", lambda device: True)
+    with pytest.raises(ValueError, match=r"runs on a CPU only.*--policy\.device=cpu"):
+        tiny_pi05_config(pi05_int8_prefix=True, device="cuda")
+    with pytest.raises(ValueError, match="backbone=pi05 only"):
+        tiny_pi05_config(pi05_int8_prefix=True, backbone="lite")
+    assert tiny_pi05_config(pi05_int8_prefix=True, device="cpu").pi05_int8_prefix
