@@ -221,12 +221,12 @@ class CFVLAConfig(PreTrainedConfig):
     pi05_max_period: float = 4.0
     pi05_compile_sampler: bool = False  # torch.compile the expert pass (static shapes)
     pi05_compile_mode: str = "reduce-overhead"  # CUDA graphs on CUDA
-    # Exact sampling shortcuts (same actions as LeRobot's path; README, Fast inference):
+    # Exact sampling shortcuts (same actions as LeRobot's path; README, Every config field):
     pi05_read_only_prefix_cache: bool = True  # expert passes read the prefix KV cache instead of copying it
     pi05_reuse_time_conditioning: bool = (
         True  # AdaRMS projections of a repeated (t, d) computed once (no-grad)
     )
-    # Approximate, CPU inference only (README, Fast inference): prefix linear layers in dynamic int8
+    # Approximate, CPU inference only (README, Every config field): prefix linear layers in dynamic int8
     pi05_int8_prefix: bool = False
     # --- end pi05 backbone ------------------------------------------------------------------------
 
