@@ -426,6 +426,16 @@ def default_out(args: argparse.Namespace) -> Path:
     return ROOT / "results" / f"latency_{args.size}_{args.device.split(':')[0]}{cameras}{kind}.json"
 
 
+def cache_difference(reference, other) -> dict[str, float]:
+    """Relative L2 difference of two prefix KV caches over every layer, keys and values apart."""
+    sums = {"keys": [0.0, 0.0], "values": [0.0, 0.0]}
+    for (keys, values, _), (other_keys, other_values, _) in zip(reference, other, strict=True):
+        for name, a, b in (("keys", keys, other_keys), ("values", values, other_values)):
+            sums[name][0] += float((a.float() - b.float()).pow(2).sum())
+            sums[name][1] += float(a.float().pow(2).sum())
+    return {name: (diff / norm) ** 0.5 for name, (diff, norm) in sums.items()}
+
+
 def measure(rows: Rows, names: list[str], report: dict, write) -> None:
     """Time ``names`` (taking turns) at ``rows``' batch size; results, ratios and agreement go into ``report``."""
     args, batch_size = rows.args, int(rows.noise.shape[0])
@@ -520,6 +530,7 @@ def run(args: argparse.Namespace, write=None) -> dict:
     if int8_rows:
         # the float cf chunks the int8 rows are compared with, then the conversion (it drops the float weights)
         reference = {b: rows.actions("cf2") for b, rows in rows_of.items()}
+        float_caches = {b: rows.context.past_key_values for b, rows in rows_of.items()}
         rss_before = current_rss_mb()
         started = time.perf_counter()
         converted = policy.model.backbone.quantize_prefix()
@@ -529,12 +540,16 @@ def run(args: argparse.Namespace, write=None) -> dict:
             "rss_before_mb": rss_before,
             "rss_after_mb": current_rss_mb(),
             "action_difference": {},
+            "prefix_cache_relative_l2": {},
         }
         log(f"prefix in int8: {converted} linear layers; RSS {rss_before:.0f} -> {current_rss_mb():.0f} MB")
         for batch_size, rows in rows_of.items():
             rows.reencode()
             measure(rows, int8_rows, report, write)
             difference = rows.actions("cf2_int8") - reference[batch_size]
+            report["int8_prefix"]["prefix_cache_relative_l2"][str(batch_size)] = cache_difference(
+                float_caches[batch_size], rows.context.past_key_values
+            )
             report["int8_prefix"]["action_difference"][str(batch_size)] = {
                 "cf2_int8_vs_cf2_max_abs": float(difference.abs().max()),
                 "cf2_int8_vs_cf2_mean_abs": float(difference.abs().mean()),
@@ -635,6 +650,11 @@ def table(report: dict) -> str:
             f"int8 prefix: {int8['converted_linear_layers']} linear layers converted in {int8['conversion_s']:.1f} s, "
             f"RSS {int8['rss_before_mb']:.0f} -> {int8['rss_after_mb']:.0f} MB"
         )
+        for batch_size, diff in int8["prefix_cache_relative_l2"].items():
+            lines.append(
+                f"batch {batch_size} int8 vs float prefix KV cache, relative L2: keys {diff['keys']:.2e}, "
+                f"values {diff['values']:.2e}"
+            )
         for batch_size, diff in int8["action_difference"].items():
             lines.append(
                 f"batch {batch_size} int8 vs float cf chunk (same noise and seed): max abs "
