@@ -590,18 +590,22 @@ def dtype_diff(args: argparse.Namespace) -> dict:
     compared = [
         row for row in args.rows if ROWS[row].method is not None and ROWS[row].fast and not ROWS[row].int8
     ]
-    fp32 = {row: rows.chunk(row).float() for row in compared}
+    # seeded (cf's posterior sample draws noise), in the real action dims
+    fp32 = {row: rows.actions(row) for row in compared}
+    fp32_cache = rows.context.past_key_values
     to_pi05_bfloat16(policy.model.backbone.pi05.paligemma_with_expert)
     log("converted to bfloat16")
-    rows.context = policy.model.backbone.encode(rows.batch)  # the prefix cache is bf16 now
+    rows.reencode()  # the prefix cache is bf16 now
     diffs = {}
     for row in compared:
-        bf16 = rows.chunk(row).float()
+        bf16 = rows.actions(row)
         diffs[row] = {
             "max_abs_diff": float((bf16 - fp32[row]).abs().max()),
             "mean_abs_diff": float((bf16 - fp32[row]).abs().mean()),
+            "relative_l2": float((bf16 - fp32[row]).norm() / fp32[row].norm()),
             "fp32_action_std": float(fp32[row].std()),
         }
+        log(f"  {row}: {diffs[row]}")
     return {
         "settings": {
             **vars(args),
@@ -609,6 +613,7 @@ def dtype_diff(args: argparse.Namespace) -> dict:
         },
         "environment": environment(args),
         "dtype_diff": diffs,
+        "prefix_cache_relative_l2": cache_difference(fp32_cache, rows.context.past_key_values),
         "peak_rss_mb": peak_rss_mb(),
         "complete": True,
     }

@@ -66,6 +66,9 @@ def test_dtype_diff_reports_bf16_against_fp32_on_the_same_weights(monkeypatch, t
     }
     for diff in diffs.values():  # bf16 rounds, so the actions move, but far less than their own spread
         assert 0 < diff["max_abs_diff"] < diff["fp32_action_std"]
+        assert 0 < diff["relative_l2"] < 0.1
+    cache = json.loads(out.read_text())["prefix_cache_relative_l2"]
+    assert set(cache) == {"keys", "values"} and all(0 < error < 0.1 for error in cache.values())
 
 
 def test_sampling_only_runs_skip_the_chunk_and_compare_sampler_outputs():
