@@ -66,6 +66,9 @@ ROWS = {
     "lerobot10": Row(LEROBOT_LABEL, None, 10, False),
     "cf2_int8": Row("cf" + INT8, "cf", 2, True, int8=True),
     "shortcut2_int8": Row("shortcut" + INT8, "shortcut", 2, True, int8=True),
+    "lerobot10_int8": Row(
+        LEROBOT_LABEL + INT8, None, 10, False, int8=True
+    ),  # like for like with the int8 rows
 }
 
 
@@ -398,6 +401,8 @@ def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
         "cf2_int8_over_lerobot_pi05": ("cf2_int8", "lerobot10"),
         "shortcut2_int8_over_lerobot_pi05": ("shortcut2_int8", "lerobot10"),
         "cf2_int8_over_cf2": ("cf2_int8", "cf2"),
+        "cf2_int8_over_lerobot_pi05_int8": ("cf2_int8", "lerobot10_int8"),
+        "lerobot_pi05_int8_over_lerobot_pi05": ("lerobot10_int8", "lerobot10"),
     }
     ratios = {}
     for name, (a, b) in pairs.items():
@@ -416,8 +421,10 @@ def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
 TARGETS = {
     "sampling_cf2_over_lerobot_pi05": 0.20,
     "chunk_cf2_over_lerobot_pi05": 0.65,
-    "chunk_cf2_int8_over_lerobot_pi05": 0.65,  # the same target with the approximate int8 prefix
+    "chunk_cf2_int8_over_lerobot_pi05_int8": 0.65,  # like for like: both with the approximate int8 prefix
 }
+# not a target (int8 cf against float PI05Policy): how much faster than LeRobot's own pi0.5 as it ships
+REPORTED = ("chunk_cf2_int8_over_lerobot_pi05",)
 
 
 def default_out(args: argparse.Namespace) -> Path:
@@ -646,6 +653,11 @@ def table(report: dict) -> str:
             if name in ratios:
                 verdict = "met" if ratios[name] <= target else "MISSED"
                 lines.append(f"- target {name} <= {target}: {ratios[name]:.3f} ({verdict})")
+        for name in REPORTED:
+            if name in ratios:
+                lines.append(
+                    f"- {name}: {ratios[name]:.3f} (not a target: int8 cf against LeRobot's float pi0.5)"
+                )
     for batch_size, agreement in report["agreement"].items():
         parts = [f"{name} {value:.2e}" for name, value in agreement.items()]
         lines.append(f"batch {batch_size} same-chunk agreement: " + ", ".join(parts))

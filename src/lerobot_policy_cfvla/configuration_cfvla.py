@@ -419,11 +419,9 @@ class CFVLAConfig(PreTrainedConfig):
         if self.pi05_int8_prefix and self.backbone != "pi05":
             raise ValueError(f"pi05_int8_prefix applies to backbone=pi05 only, got backbone={self.backbone}.")
         if self.pi05_int8_prefix and self.device is not None and not str(self.device).startswith("cpu"):
-            raise ValueError(
-                f"pi05_int8_prefix=true runs on a CPU only (PyTorch's int8 kernels), but device={self.device}: "
-                "pass --policy.device=cpu, or leave pi05_int8_prefix off (on a GPU, pi05_dtype=bfloat16 is the "
-                "fast setting)."
-            )
+            from .backbones.pi05_int8 import ON_CPU_ONLY
+
+            raise ValueError(ON_CPU_ONLY.format(where=f"device={self.device}"))
         if self.pi05_weights is not None and not str(self.pi05_weights).strip():
             raise ValueError("pi05_weights must be a hub id or a directory of a pi0.5 checkpoint, or null.")
 

@@ -7,6 +7,7 @@ import logging
 import math
 import os
 from collections import deque
+from collections.abc import Callable
 from contextlib import contextmanager
 from contextvars import ContextVar
 from pathlib import Path
@@ -165,6 +166,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         so the run's own schedule (CF's Phase I over ``phase1_steps``) starts from its first step; resuming
         (``--resume=true``) keeps it. A run too short to reach CF's Phase II is warned about here.
         """
+        if mode and (reason := self.model.backbone.inference_only()):
+            raise RuntimeError(reason)
         super().train(mode)
         if not mode or self.__dict__.get("_run_settled", True):
             return self
@@ -199,8 +202,16 @@ class CFVLAPolicy(PreTrainedPolicy):
             "with the method it was trained with (leave --policy.method unset)."
         )
 
+    def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> CFVLAPolicy:
+        """``.to()`` / ``.cuda()`` as nn.Module does, once the backbone has accepted the move (nothing moves else)."""
+        if "model" in self._modules:
+            self.model.backbone.check_move(fn)
+        return super()._apply(fn, recurse)
+
     def _save_pretrained(self, save_directory: Any, state_dict: Any = None) -> None:
         """Save as LeRobot does, with the steps and phase reached written into the config and the phase logged."""
+        if reason := self.model.backbone.inference_only():
+            raise RuntimeError(reason)  # before anything is written
         self._mirror_progress_in_config()
         if self.trained_phase is not None:
             logger.info(

@@ -65,6 +65,7 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
         teacher_config.pi05_weights = str(path)
         teacher_config.pretrained_path = None
         teacher_config.pi05_compile_sampler = False
+        teacher_config.pi05_int8_prefix = False  # the teacher's targets are float, as in training
         teacher = CFVLAPolicy(teacher_config)
     elif saved.get("type") == "cfvla":
         if saved.get("method") != "flow":
@@ -73,7 +74,7 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
                 "be a method=flow checkpoint (its velocity field is integrated over each step)."
             )
         teacher_config = PreTrainedConfig.from_pretrained(
-            str(path), cli_overrides=["--pi05_compile_sampler=false"]
+            str(path), cli_overrides=["--pi05_compile_sampler=false", "--pi05_int8_prefix=false"]
         )
         teacher = CFVLAPolicy.from_pretrained(path, config=teacher_config)
         check_compatible(config, teacher.config, path)

@@ -47,7 +47,7 @@ def test_int8_linear_is_close_to_the_float_layer_and_keeps_the_callers_dtype():
 
 def test_the_prefix_computes_in_int8_the_expert_in_float_and_actions_stay_close(pi05_dir):
     reference, policy = tiny_policy(pi05_dir), tiny_policy(pi05_dir, pi05_int8_prefix=True)
-    linears = count(prefix_parts(policy), nn.Linear)
+    linears = count(prefix_parts(reference), nn.Linear)
     expert = policy.model.backbone.pi05.paligemma_with_expert.gemma_expert
     expert_params = {name: p.clone() for name, p in expert.named_parameters()}
     batch = pi05_batch(with_actions=False)
@@ -68,23 +68,78 @@ def test_the_prefix_computes_in_int8_the_expert_in_float_and_actions_stay_close(
 
 
 def test_a_training_pass_with_the_switch_on_is_refused_before_converting(pi05_dir):
-    policy = tiny_policy(pi05_dir, pi05_int8_prefix=True).train()
+    torch.manual_seed(0)
+    policy = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), pi05_int8_prefix=True))  # training mode
     with pytest.raises(RuntimeError, match="pi05_int8_prefix=false to train"):
         policy.forward(pi05_batch())
+    with pytest.raises(RuntimeError, match=r"Call policy\.eval\(\) before inference"):
+        policy.predict_action_chunk(pi05_batch(with_actions=False))
     assert not policy.model.backbone.prefix_is_int8
     assert count(prefix_parts(policy), Int8Linear) == 0
 
 
-def test_a_converted_prefix_refuses_training_saving_and_moves(pi05_dir, tmp_path):
+def test_eval_converts_once_and_a_converted_prefix_refuses_training_saving_and_moves(pi05_dir, tmp_path):
     policy = tiny_policy(pi05_dir, pi05_int8_prefix=True)
-    policy.predict_action_chunk(pi05_batch(with_actions=False))
-    with pytest.raises(RuntimeError, match="cannot train"):
+    assert policy.model.backbone.prefix_is_int8  # at eval(), before any chunk
+    batch = pi05_batch(with_actions=False)
+    torch.manual_seed(1)
+    before = policy.predict_action_chunk(batch)
+    with pytest.raises(RuntimeError, match="cannot train or be saved"):
         policy.train()
-    with pytest.raises(RuntimeError, match="cannot be saved"):
+    assert not policy.training  # refused before anything switched mode
+    with pytest.raises(RuntimeError, match="cannot train or be saved"):
         policy.save_pretrained(tmp_path / "saved")
-    assert not (tmp_path / "saved" / "model.safetensors").exists()
+    assert not any((tmp_path / "saved").glob("*"))  # refused before anything was written
     with pytest.raises(RuntimeError, match="CPU only"):
         policy.to("meta")
+    policy.to("cpu").eval()  # a move that stays on the CPU changes nothing
+    torch.manual_seed(1)
+    assert torch.equal(policy.predict_action_chunk(batch), before)
+
+
+def test_bf16_weights_with_an_int8_prefix_stay_close_to_bf16_and_survive_a_cpu_move(pi05_dir):
+    reference = tiny_policy(pi05_dir, pi05_dtype="bfloat16")
+    policy = tiny_policy(pi05_dir, pi05_dtype="bfloat16", pi05_int8_prefix=True)
+    policy.to("cpu")
+    assert policy.model.backbone.pi05.uses_bfloat16  # the layers still report pi0.5's bf16 dtype
+    batch = pi05_batch(with_actions=False)
+    noise = torch.randn(3, CHUNK, 32, generator=torch.Generator().manual_seed(2))
+    actions = []
+    for p in (reference, policy):
+        torch.manual_seed(1)
+        actions.append(p.predict_action_chunk(batch, noise=noise).float())
+    assert (actions[0] - actions[1]).norm() / actions[0].norm() < 0.05
+
+
+def test_each_batch_row_is_quantised_on_its_own(pi05_dir):
+    policy = tiny_policy(pi05_dir, pi05_int8_prefix=True)
+    backbone = policy.model.backbone
+    batch = pi05_batch(batch_size=3, with_actions=False)
+    alone = {key: value[:1] for key, value in batch.items()}
+    with torch.no_grad():
+        together = backbone.encode(batch).past_key_values
+        single = backbone.encode(alone).past_key_values
+    for (keys, values, _), (keys_1, values_1, _) in zip(together, single, strict=True):
+        torch.testing.assert_close(keys[:1], keys_1, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(values[:1], values_1, rtol=1e-5, atol=1e-6)
+    # the other rows are far larger: with one scale for the whole batch, row 0 would be rounded coarsely
+    layer = Int8Linear(nn.Linear(32, 16))
+    x = torch.randn(3, 5, 32)
+    x[1:] *= 50
+    torch.testing.assert_close(layer(x)[:1], layer(x[:1]), rtol=0, atol=0)
+
+
+def test_lora_on_a_prefix_layer_is_refused_before_anything_is_converted(pi05_dir):
+    from peft import LoraConfig, inject_adapter_in_model
+
+    torch.manual_seed(0)
+    policy = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), force_phase=2, pi05_int8_prefix=True))
+    language_model = prefix_parts(policy)[2]
+    inject_adapter_in_model(LoraConfig(r=2, target_modules=["q_proj"]), language_model)
+    with pytest.raises(ValueError, match=r"language_model\.layers\.0\.self_attn\.q_proj.*merge_and_unload"):
+        policy.eval()
+    assert not policy.model.backbone.prefix_is_int8
+    assert count(prefix_parts(policy), Int8Linear) == 0  # the vision tower was not converted either
 
 
 def test_peft_wrapped_prefix_layers_are_refused():
@@ -95,7 +150,7 @@ def test_peft_wrapped_prefix_layers_are_refused():
 
     module = nn.Sequential(nn.Linear(4, 4), Wrapped())
     with pytest.raises(ValueError, match="merge the adapters"):
-        quantize_linears(module)
+        quantize_linears({"part": module})
     assert type(module[0]) is nn.Linear  # nothing was converted
 
 

@@ -38,7 +38,7 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
     for b in ("1", "2"):
         assert 0 < int8["action_difference"][b]["cf2_relative_l2"] < 0.05
         assert all(0 < error < 0.05 for error in int8["prefix_cache_relative_l2"][b].values())
-        assert report["ratios"][b]["chunk_cf2_int8_over_lerobot_pi05"] > 0
+        assert report["ratios"][b]["chunk_cf2_int8_over_lerobot_pi05_int8"] > 0
     # a partial report after every repeat of every batch size, then the complete one
     partial = [r for r in written if not r["complete"]]
     assert len(partial) >= 4 and written[-1]["complete"]

@@ -7,6 +7,7 @@ A backbone knows nothing about CF, flow matching, MIP or shortcut models: it bui
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any
 
 from torch import Tensor, nn
@@ -102,6 +103,13 @@ class Backbone(nn.Module, ABC):
     def peft_target_modules(self) -> str | None:
         """Regex over this module's submodule names of the layers LoRA adapts by default (None: no default)."""
         return None
+
+    def inference_only(self) -> str | None:
+        """Why this backbone can no longer train or be saved (None: it can); the policy checks it before either."""
+        return None
+
+    def check_move(self, fn: Callable[[Tensor], Tensor]) -> None:
+        """Raise if the backbone cannot take the move ``fn`` (``.to()``, ``.cuda()``); checked before anything moves."""
 
     def forget_cached(self) -> None:
         """Drop whatever the backbone keeps from one chunk to the next (nothing by default).

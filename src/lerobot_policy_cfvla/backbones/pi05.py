@@ -21,6 +21,8 @@ expert call, traded for checkpointed activation memory. Both give the same loss 
 from __future__ import annotations
 
 import logging
+import time
+from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any
@@ -49,7 +51,7 @@ from .pi05_fast_paths import (
     install_conditioning_linears,
     reuse_conditioning,
 )
-from .pi05_int8 import INFERENCE_ONLY, quantize_linears
+from .pi05_int8 import INFERENCE_ONLY, ON_CPU_ONLY, Int8Linear, quantize_linears
 from .pi05_network import Pi05Sizes, SizedPI05
 
 logger = logging.getLogger(__name__)
@@ -208,7 +210,7 @@ class Pi05Backbone(Backbone):
         self._conditioning_linears = install_conditioning_linears(
             self.pi05.paligemma_with_expert.gemma_expert
         )
-        # Approximate, inference only (pi05_int8): the prefix's linear layers become int8 at the first no-grad encode.
+        # pi05_int8_prefix (approximate, inference only): the prefix's linear layers become int8 at eval()
         self.int8_prefix = config.pi05_int8_prefix
         self.prefix_is_int8 = False
 
@@ -253,19 +255,44 @@ class Pi05Backbone(Backbone):
         return self.step_mlp_out(torch.nn.functional.silu(self.step_mlp_in(emb.to(d.dtype))))
 
     def train(self, mode: bool = True) -> Pi05Backbone:
-        if mode and self.prefix_is_int8:
-            raise RuntimeError(INFERENCE_ONLY.format(what="train"))
-        return super().train(mode)
+        """Switch mode; with ``pi05_int8_prefix`` the first switch to evaluation converts the prefix to int8.
+
+        ``from_pretrained`` (so ``lerobot-eval``) calls ``eval()`` after loading the weights; a converted prefix
+        refuses training.
+        """
+        if mode and (reason := self.inference_only()):
+            raise RuntimeError(reason)
+        super().train(mode)
+        if not mode and self.int8_prefix and not self.prefix_is_int8:
+            self.quantize_prefix()
+        return self
+
+    def inference_only(self) -> str | None:
+        return INFERENCE_ONLY.format(what="train or be saved") if self.prefix_is_int8 else None
+
+    def check_move(self, fn: Callable[[Tensor], Tensor]) -> None:
+        if self.prefix_is_int8:
+            Int8Linear.check_move(fn, self.pi05.action_in_proj.weight.dtype)
 
     def quantize_prefix(self) -> int:
         """Convert the prefix's linear layers (SigLIP, projector, Gemma-2B) to int8, in place; return how many."""
+        device = self.pi05.action_in_proj.weight.device
+        if device.type != "cpu":
+            raise ValueError(ON_CPU_ONLY.format(where=f"the policy is on {device}"))
         paligemma = self.pi05.paligemma_with_expert.paligemma.model
-        count = sum(
-            quantize_linears(part)
-            for part in (paligemma.vision_tower, paligemma.multi_modal_projector, paligemma.language_model)
-        )
+        parts = {
+            "vision_tower": paligemma.vision_tower,
+            "multi_modal_projector": paligemma.multi_modal_projector,
+            "language_model": paligemma.language_model,
+        }
+        started = time.perf_counter()
+        count = quantize_linears(parts)
         self.prefix_is_int8 = True
-        logger.info("pi05_int8_prefix: %d prefix linear layers now compute in int8 (approximate)", count)
+        logger.info(
+            "pi05_int8_prefix: %d prefix linear layers now compute in int8 (approximate; converted in %.1f s)",
+            count,
+            time.perf_counter() - started,
+        )
         return count
 
     def forget_cached(self) -> None:
@@ -289,13 +316,12 @@ class Pi05Backbone(Backbone):
         if not self._checked_bf16_device and self.pi05.uses_bfloat16:
             warn_if_bf16_is_emulated(self.pi05.action_in_proj.weight.device)
         self._checked_bf16_device = True
-        if self.int8_prefix and not self.prefix_is_int8:
-            if torch.is_grad_enabled() or self.training:
-                raise RuntimeError(
-                    "pi05_int8_prefix=true is for inference (lerobot-eval, serving): it replaces the prefix's "
-                    "float weights by int8 ones, which cannot train. Set --policy.pi05_int8_prefix=false to train."
-                )
-            self.quantize_prefix()
+        if self.int8_prefix and not self.prefix_is_int8:  # still in training mode: never put in eval()
+            raise RuntimeError(
+                "pi05_int8_prefix=true is for inference: the prefix becomes int8 when the policy is put in "
+                "evaluation mode (policy.eval(), as from_pretrained and lerobot-eval do), and int8 weights cannot "
+                "train. Call policy.eval() before inference, or set --policy.pi05_int8_prefix=false to train."
+            )
         images, image_masks = preprocess_images(batch, self.image_keys, self.image_size)
         tokens, token_masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
         embs, pad_masks, att_masks = self.pi05.embed_prefix(images, image_masks, tokens, token_masks)

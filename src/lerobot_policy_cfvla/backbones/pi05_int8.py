@@ -3,9 +3,10 @@
 At full size on a CPU the prefix (SigLIP, the projector and the Gemma-2B pass over the prompt) is most of a chunk's
 time, and nearly all of it is in linear layers (~1.8 TFLOP against ~31 GFLOP of attention at 456 tokens).
 ``Int8Linear`` runs such a layer with int8 weights (symmetric, one scale per output channel) and activations
-quantised on every call (one scale and zero point per tensor, the 7-bit range PyTorch's x86 / fbgemm dynamic
-quantisation asks for on CPUs without VNNI), through PyTorch's ``quantized::linear_dynamic`` kernel: int8 products,
-int32 sums, float output.
+quantised on every call (one scale and zero point per batch row, so a row's result does not depend on the other
+rows; the 7-bit range PyTorch's x86 / fbgemm dynamic quantisation asks for on CPUs without VNNI), through PyTorch's
+``quantized::linear_dynamic`` kernel: int8 products, int32 sums, float output. A row's scale covers all of its
+tokens, its padding included, so the prompt's padding length can move the real tokens' rounding.
 
 Inference only, by construction: converting a layer drops its float weights (the int8 copy is a quarter of their
 size, so memory falls too), so a converted model refuses to train and to be saved; reload the checkpoint for either.
@@ -13,6 +14,8 @@ The action expert (every sampler pass) stays in float.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
@@ -24,6 +27,11 @@ REDUCE_RANGE = True
 INFERENCE_ONLY = (
     "the pi05 prefix was converted to int8 for inference (pi05_int8_prefix=true), which drops its float weights: "
     "it cannot {what}. Reload the checkpoint without --policy.pi05_int8_prefix=true to train or save it."
+)
+ON_CPU_ONLY = (
+    "pi05_int8_prefix=true runs on a CPU only (PyTorch's int8 kernels), but {where}: run the policy on the CPU "
+    "(lerobot-eval --policy.device=cpu; lerobot-rollout --device=cpu; robot client --policy_device=cpu) or leave "
+    "pi05_int8_prefix off (on a GPU, pi05_dtype=bfloat16 is the fast setting)."
 )
 
 
@@ -37,10 +45,7 @@ class Int8Linear(nn.Module):
     def __init__(self, linear: nn.Linear) -> None:
         super().__init__()
         if linear.weight.device.type != "cpu":
-            raise ValueError(
-                f"pi05_int8_prefix runs on a CPU only (PyTorch's int8 kernels), but the weights are on "
-                f"{linear.weight.device}: pass --policy.device=cpu or leave pi05_int8_prefix off."
-            )
+            raise ValueError(ON_CPU_ONLY.format(where=f"the weights are on {linear.weight.device}"))
         weight = linear.weight.detach().float()
         scale = (weight.abs().amax(dim=1) / 127.0).clamp_min(1e-12).double()
         quantized = torch.quantize_per_channel(
@@ -53,45 +58,60 @@ class Int8Linear(nn.Module):
 
     @property
     def weight(self) -> Tensor:
+        """A meta tensor with the float layer's shape and dtype (no values)."""
         return torch.empty(self.out_features, self.in_features, dtype=self.float_dtype, device="meta")
 
     def forward(self, x: Tensor) -> Tensor:
-        out = torch.ops.quantized.linear_dynamic(x.float(), self._packed, REDUCE_RANGE)
+        """(..., in_features) -> (..., out_features) in ``x``'s dtype.
+
+        Each index of a 3-D (or more) input's first dim, a batch row, is quantised on its own.
+        """
+        x32 = x.float()
+        if x32.dim() > 2 and x32.shape[0] > 1:
+            out = torch.stack(
+                [torch.ops.quantized.linear_dynamic(row, self._packed, REDUCE_RANGE) for row in x32.unbind(0)]
+            )
+        else:
+            out = torch.ops.quantized.linear_dynamic(x32, self._packed, REDUCE_RANGE)
         return out.to(x.dtype)
 
     def extra_repr(self) -> str:
         return f"in_features={self.in_features}, out_features={self.out_features}, int8 (dynamic)"
 
-    def _save_to_state_dict(self, destination, prefix, keep_vars) -> None:
+    def _save_to_state_dict(self, destination: dict, prefix: str, keep_vars: bool) -> None:
         raise RuntimeError(INFERENCE_ONLY.format(what="be saved (state_dict)"))
 
-    def _apply(self, fn, recurse: bool = True):
-        probe = fn(torch.zeros(()))  # what .to() / .cuda() / .half() would do to a float CPU tensor
+    @staticmethod
+    def check_move(fn: Callable[[Tensor], Tensor], dtype: torch.dtype) -> torch.dtype:
+        """Raise if ``fn`` (what ``.to()`` / ``.cuda()`` apply) leaves the CPU; return the dtype it gives ``dtype``."""
+        probe = fn(torch.zeros((), dtype=dtype))
         if probe.device.type != "cpu":
-            raise RuntimeError(
-                f"an int8 pi05 prefix (pi05_int8_prefix=true) runs on the CPU only; it cannot move to "
-                f"{probe.device}. Reload the checkpoint without pi05_int8_prefix to use that device."
-            )
-        if probe.is_floating_point():
-            self.float_dtype = probe.dtype
+            raise RuntimeError(ON_CPU_ONLY.format(where=f"the policy was moved to {probe.device}"))
+        return probe.dtype
+
+    def _apply(self, fn: Callable[[Tensor], Tensor], recurse: bool = True) -> Int8Linear:
+        self.float_dtype = self.check_move(fn, self.float_dtype)
         return self
 
 
-def quantize_linears(module: nn.Module) -> int:
-    """Replace every ``nn.Linear`` under ``module`` by an ``Int8Linear`` (its float weights are freed); return how many.
+def quantize_linears(parts: dict[str, nn.Module]) -> int:
+    """Replace every ``nn.Linear`` under the named ``parts`` by an ``Int8Linear`` (freeing its float weights).
 
-    A module wrapped by PEFT (a LoRA adapter on a prefix layer) is refused: its adapter would be quantised apart
-    from its base layer, so merge the adapter first (``merge_and_unload``).
+    Returns how many were converted. A layer wrapped by PEFT (a LoRA adapter on a prefix layer) is refused before
+    anything is converted: its adapter would be quantised apart from its base layer.
     """
-    wrapped = [name for name, child in module.named_modules() if hasattr(child, "base_layer")]
-    if wrapped:
-        raise ValueError(
-            f"pi05_int8_prefix cannot convert PEFT-wrapped prefix layers ({wrapped[0]}, ...): merge the adapters "
-            "into the weights first, or leave pi05_int8_prefix off."
-        )
+    for part_name, part in parts.items():
+        wrapped = [name for name, child in part.named_modules() if hasattr(child, "base_layer")]
+        if wrapped:
+            raise ValueError(
+                f"pi05_int8_prefix cannot convert PEFT-wrapped prefix layers ({part_name}.{wrapped[0]}, ...): merge "
+                "the adapters into the weights first (peft's merge_and_unload(), then save and reload), or leave "
+                "pi05_int8_prefix off."
+            )
     targets = [
         (parent, name, child)
-        for parent in module.modules()
+        for part in parts.values()
+        for parent in part.modules()
         for name, child in parent.named_children()
         if type(child) is nn.Linear
     ]
