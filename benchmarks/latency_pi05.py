@@ -549,7 +549,8 @@ def run(args: argparse.Namespace, write=None) -> dict:
             "action_difference": {},
             "prefix_cache_relative_l2": {},
         }
-        log(f"prefix in int8: {converted} linear layers; RSS {rss_before:.0f} -> {current_rss_mb():.0f} MB")
+        rss_after = report["int8_prefix"]["rss_after_mb"]
+        log(f"prefix in int8: {converted} linear layers; RSS {rss_before:.0f} -> {rss_after:.0f} MB")
         for batch_size, rows in rows_of.items():
             rows.reencode()
             measure(rows, int8_rows, report, write)
