@@ -5,7 +5,10 @@ Reports, per row and batch size, the action-sampling time (the expert passes aft
 what the paper calls "action sampling latency") and the whole ``predict_action_chunk`` time (prefix + sampling),
 as a markdown table, a JSON file (written after every repeat, so a run cut short keeps what it measured) and a
 PNG. Rows marked "LeRobot's pass" run the plugin's sampler with the exact shortcuts of ``pi05_fast_paths`` off
-(``pi05_read_only_prefix_cache``, ``pi05_reuse_time_conditioning``): the before/after of those switches. Rows
+(``pi05_read_only_prefix_cache``, ``pi05_reuse_time_conditioning``, ``pi05_drop_prefix_padding``): the
+before/after of those switches. The prompt is ``--prompt-tokens`` real tokens right-padded to the tokenizer's 200,
+as pi0.5's tokenizer pads every prompt; rows with the shortcuts on drop the padding from their prefix pass, while
+``PI05Policy`` and the "LeRobot's pass" rows run all 200 positions (at 200 real tokens there is nothing to drop). Rows
 marked "int8 prefix" (``pi05_int8_prefix``, approximate, CPU) run last: converting the prefix drops its float
 weights, so every float row is timed first, then the prefix is converted in place and those rows are timed on the
 same process and inputs; their actions are compared with the float cf chunk from the same noise and seed.
@@ -340,7 +343,7 @@ class Rows:
         self.noise = torch.randn(
             batch_size, args.chunk_size, self.backbone.chunk_dim, device=args.device, generator=None
         )
-        self.context = self.backbone.encode(self.batch)
+        self.encode()
         self.methods = {
             row: make_method(replace(policy.config, method=spec.method, num_inference_steps=spec.nfe))
             for row, spec in ROWS.items()
@@ -358,14 +361,30 @@ class Rows:
             self.log_var_head if spec.method == "cf" else None
         )  # only cf has a variance head
         self.backbone.read_only_prefix_cache = self.backbone.reuse_time_conditioning = spec.fast
+        self.backbone.drop_prefix_padding = spec.fast and not self.policy.config.pi05_compile_sampler
+
+    @property
+    def context(self):
+        """The prefix cache the fast rows sample from (prompt padding dropped)."""
+        return self.contexts[True]
+
+    def encode(self) -> None:
+        """Build the prefix caches: padding dropped (fast rows) and kept (LeRobot's pass, ``PI05Policy``); one
+        cache serves both when no prompt column is padding in every row."""
+        mask = self.batch["observation.language.attention_mask"]
+        padded = bool((~mask).all(dim=0).any()) and not self.policy.config.pi05_compile_sampler
+        self.contexts = {}
+        for drop in (True, False) if padded else (True,):
+            self.backbone.drop_prefix_padding = drop
+            self.contexts[drop] = self.backbone.encode(self.batch)
+        self.contexts.setdefault(False, self.contexts[True])
 
     def sampling(self, row: str):
         self.use(row)
+        context = self.contexts[ROWS[row].fast]
         if ROWS[row].method is None:
-            return lerobot_sampling(self.backbone.pi05, self.context, self.noise, ROWS[row].nfe)
-        return self.methods[row].sample(
-            self.backbone.expert(self.context), self.noise, self.policy.trained_steps
-        )
+            return lerobot_sampling(self.backbone.pi05, context, self.noise, ROWS[row].nfe)
+        return self.methods[row].sample(self.backbone.expert(context), self.noise, self.policy.trained_steps)
 
     def chunk(self, row: str) -> torch.Tensor:
         self.use(row)
@@ -385,8 +404,8 @@ class Rows:
         return float((self.actions(row_a) - self.actions(row_b)).abs().max())
 
     def reencode(self) -> None:
-        """Rebuild the prefix KV cache (after the prefix was converted to int8)."""
-        self.context = self.backbone.encode(self.batch)
+        """Rebuild the prefix KV caches (after the prefix was converted to int8)."""
+        self.encode()
 
 
 def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
@@ -531,7 +550,9 @@ def run(args: argparse.Namespace, write=None) -> dict:
     for batch_size in args.batch_sizes:
         log(f"batch {batch_size}: encoding")
         rows_of[batch_size] = Rows(policy, args, batch_size)
-        report["settings"]["prefix_tokens"] = int(rows_of[batch_size].context.prefix_pad_masks.shape[1])
+        contexts = rows_of[batch_size].contexts
+        report["settings"]["prefix_tokens"] = int(contexts[False].prefix_pad_masks.shape[1])  # LeRobot's
+        report["settings"]["prefix_tokens_fast_rows"] = int(contexts[True].prefix_pad_masks.shape[1])
         if float_rows:
             measure(rows_of[batch_size], float_rows, report, write)
     if int8_rows:

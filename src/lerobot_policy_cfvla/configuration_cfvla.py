@@ -226,6 +226,8 @@ class CFVLAConfig(PreTrainedConfig):
     pi05_reuse_time_conditioning: bool = (
         True  # AdaRMS projections of a repeated (t, d) computed once (no-grad)
     )
+    # the prefix pass skips prompt positions (and padding cameras) that are padding in every row of the batch
+    pi05_drop_prefix_padding: bool = True
     # Approximate, CPU inference only (README, Every config field): prefix linear layers in dynamic int8
     pi05_int8_prefix: bool = False
     # --- end pi05 backbone ------------------------------------------------------------------------

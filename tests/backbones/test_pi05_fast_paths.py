@@ -11,6 +11,7 @@ from lerobot_policy_cfvla.backbones.pi05_fast_paths import (
     MAX_REMEMBERED,
     ConditioningLinear,
     ReadOnlyPrefixCache,
+    drop_padding_columns,
 )
 
 
@@ -231,3 +232,75 @@ def test_weights_without_a_version_counter_are_never_reused(pi05_dir, monkeypatc
         second = policy.predict_action_chunk(batch, noise=noise)
     assert counter["computed"] == 4 * len(conditioning_linears(policy)) and set(kept(policy)) == {0}
     torch.testing.assert_close(first, second, rtol=0, atol=0)
+
+
+def padded_in_every_row(batch_size: int = 2) -> dict:
+    """pi05_batch's rows 1.. (8 and 4 real prompt tokens of 12): prompt columns 8-11 are padding in every row."""
+    return {key: value[1 : 1 + batch_size] for key, value in pi05_batch(batch_size=batch_size + 1).items()}
+
+
+def test_drop_padding_columns_keeps_every_column_a_row_or_the_block_structure_needs():
+    pad = torch.tensor([[True, False, False, True, False], [True, True, False, False, False]])
+    att = torch.tensor([[0, 0, 0, 0, 1], [0, 0, 0, 0, 1]], dtype=torch.bool)  # column 4 opens a block
+    embs = torch.arange(10.0).reshape(2, 5, 1)
+    kept_embs, kept_pad, kept_att = drop_padding_columns(embs, pad, att)
+    assert kept_embs[..., 0].tolist() == [[0, 1, 3, 4], [5, 6, 8, 9]]  # column 2 is padding in both rows
+    assert torch.equal(kept_pad, pad[:, [0, 1, 3, 4]]) and torch.equal(kept_att, att[:, [0, 1, 3, 4]])
+    real = torch.ones(2, 3, dtype=torch.bool)
+    assert drop_padding_columns(embs[:, :3], real, ~real)[1] is real  # nothing to drop: the inputs come back
+
+
+@pytest.mark.parametrize("empty_cameras", [0, 1])
+def test_dropping_prefix_padding_keeps_the_actions(pi05_dir, empty_cameras):
+    policy = policy_with_live_conditioning(pi05_dir, pi05_empty_cameras=empty_cameras)
+    backbone = policy.model.backbone
+    assert backbone.drop_prefix_padding  # the default
+    batch, noise = padded_in_every_row(), torch.randn(2, CHUNK, 32)
+    with torch.no_grad():
+        dropped = backbone.encode(batch)
+        backbone.drop_prefix_padding = False
+        full = backbone.encode(batch)
+    real_anywhere = full.prefix_pad_masks.any(dim=0)
+    image_tokens = (full.prefix_pad_masks.shape[1] - 12) // (1 + empty_cameras)
+    assert (
+        full.prefix_pad_masks.shape[1] - dropped.prefix_pad_masks.shape[1] == 4 + empty_cameras * image_tokens
+    )
+    assert torch.equal(dropped.prefix_pad_masks, full.prefix_pad_masks[:, real_anywhere])
+    real = dropped.prefix_pad_masks  # (B, L'): a padded position of a row keeps whatever it computed
+    for (k_dropped, v_dropped, _), (k_full, v_full, _) in zip(
+        dropped.past_key_values, full.past_key_values, strict=True
+    ):  # the real tokens' keys and values (B, heads, L, head_dim) are the full prefix's
+        for ours, theirs in ((k_dropped, k_full), (v_dropped, v_full)):
+            theirs = theirs[:, :, real_anywhere]
+            torch.testing.assert_close(
+                ours.transpose(1, 2)[real], theirs.transpose(1, 2)[real], rtol=0, atol=1e-5
+            )
+    reference = policy.predict_action_chunk(batch, noise=noise)
+    backbone.drop_prefix_padding = True
+    torch.testing.assert_close(policy.predict_action_chunk(batch, noise=noise), reference, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("checkpointing", [False, True])
+def test_dropping_prefix_padding_keeps_the_loss_and_gradients(pi05_dir, checkpointing):
+    results = []
+    for on in (True, False):
+        policy = policy_with_live_conditioning(pi05_dir, pi05_gradient_checkpointing=checkpointing).train()
+        policy.model.backbone.drop_prefix_padding = on
+        torch.manual_seed(3)
+        loss, _ = policy.forward(padded_in_every_row())
+        loss.backward()
+        results.append(
+            (loss.detach(), {n: p.grad for n, p in policy.named_parameters() if p.grad is not None})
+        )
+    (loss_on, grads_on), (loss_off, grads_off) = results
+    torch.testing.assert_close(loss_on, loss_off, rtol=0, atol=1e-5)
+    assert grads_on.keys() == grads_off.keys() and any("vision_tower" in n for n in grads_on)
+    for name in grads_on:
+        torch.testing.assert_close(grads_on[name], grads_off[name], rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_a_compiled_sampler_keeps_the_prompt_padded(pi05_dir):
+    policy = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), pi05_compile_sampler=True))
+    assert (
+        not policy.model.backbone.drop_prefix_padding
+    )  # static shapes: one graph, not one per prompt length

@@ -32,6 +32,9 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
             f"{k}_{row}" for k in ("sampling", "chunk") for row in latency_pi05.ROWS
         }
     assert "one copy of the weights" in report["settings"]["lerobot_row"]
+    # half of the prompt positions are padding: the fast rows' prefix pass drops them, LeRobot's runs them all
+    padding = latency_pi05.build_config(args).pi05_tokenizer_max_length // 2
+    assert report["settings"]["prefix_tokens_fast_rows"] == report["settings"]["prefix_tokens"] - padding > 0
     # the int8 rows ran after every float row, on the converted prefix: close to the float cf chunk, not equal
     int8 = report["int8_prefix"]
     assert int8["converted_linear_layers"] > 0

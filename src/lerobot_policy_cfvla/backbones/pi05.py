@@ -47,6 +47,7 @@ from .base import Backbone, camera_images
 from .pi05_checkpoint import load_pi05_weights
 from .pi05_fast_paths import (
     ReadOnlyPrefixCache,
+    drop_padding_columns,
     forget_conditioning,
     install_conditioning_linears,
     reuse_conditioning,
@@ -207,6 +208,8 @@ class Pi05Backbone(Backbone):
         # Exact sampling shortcuts (pi05_fast_paths); plain attributes so a benchmark can time both ways.
         self.read_only_prefix_cache = config.pi05_read_only_prefix_cache
         self.reuse_time_conditioning = config.pi05_reuse_time_conditioning
+        # A compiled expert pass keeps static shapes: the prompt stays padded to its full length.
+        self.drop_prefix_padding = config.pi05_drop_prefix_padding and not config.pi05_compile_sampler
         self._conditioning_linears = install_conditioning_linears(
             self.pi05.paligemma_with_expert.gemma_expert
         )
@@ -325,6 +328,8 @@ class Pi05Backbone(Backbone):
         images, image_masks = preprocess_images(batch, self.image_keys, self.image_size)
         tokens, token_masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
         embs, pad_masks, att_masks = self.pi05.embed_prefix(images, image_masks, tokens, token_masks)
+        if self.drop_prefix_padding:
+            embs, pad_masks, att_masks = drop_padding_columns(embs, pad_masks, att_masks)
         if self.joint_passes:
             if self.pi05.uses_bfloat16:
                 embs = embs.to(torch.bfloat16)

@@ -10,8 +10,13 @@
   (t, d), which a sampler repeats from chunk to chunk (its fixed time grid), so inside ``reuse_conditioning`` each
   one keeps its output per input value and returns it when the same value comes again.
 
-Both are switches (``pi05_read_only_prefix_cache``, ``pi05_reuse_time_conditioning``); the parameter names and
-shapes are unchanged, so checkpoints load as before.
+- ``drop_padding_columns``: the prefix without the columns that are padding in every row. pi0.5's tokenizer pads
+  every prompt to ``tokenizer_max_length`` (200), and LeRobot's prefix pass runs SigLIP's tokens and all 200 prompt
+  positions through Gemma-2B whatever the prompt's length; padded positions are masked out of every attention, and
+  position ids count real tokens only, so dropping them changes no real token's result (up to float rounding).
+
+All are switches (``pi05_read_only_prefix_cache``, ``pi05_reuse_time_conditioning``, ``pi05_drop_prefix_padding``);
+the parameter names and shapes are unchanged, so checkpoints load as before.
 """
 
 from __future__ import annotations
@@ -29,6 +34,19 @@ from transformers.cache_utils import DynamicCache, DynamicLayer
 MAX_REMEMBERED = 16
 # The conditioning value of the expert pass running in this thread / task (None: compute every projection).
 _CURRENT_KEY: ContextVar[Hashable | None] = ContextVar("cfvla_conditioning_key", default=None)
+
+
+def drop_padding_columns(embs: Tensor, pad_masks: Tensor, att_masks: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Drop the prefix columns that are padding in every row: ``embs`` (B, L, D), both masks (B, L).
+
+    Exact: a padded key is masked out of every query's attention (its softmax weight is exactly 0), padded queries
+    feed nothing that is kept, and ``position_ids = cumsum(pad_masks) - 1`` is unchanged for the real tokens. Only
+    columns whose autoregressive mark is 0 are dropped (a 1 would start a new attention block for what follows).
+    """
+    keep = pad_masks.any(dim=0) | att_masks.any(dim=0)
+    if bool(keep.all()):
+        return embs, pad_masks, att_masks
+    return embs[:, keep], pad_masks[:, keep], att_masks[:, keep]
 
 
 class ReadOnlyPrefixCache(DynamicCache):
