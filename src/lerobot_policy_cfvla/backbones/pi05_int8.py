@@ -6,7 +6,9 @@ time, and nearly all of it is in linear layers (~1.8 TFLOP against ~31 GFLOP of 
 quantised on every call (one scale and zero point per batch row, so a row's result does not depend on the other
 rows; the 7-bit range PyTorch's x86 / fbgemm dynamic quantisation asks for on CPUs without VNNI), through PyTorch's
 ``quantized::linear_dynamic`` kernel: int8 products, int32 sums, float output. A row's scale covers all of its
-tokens, its padding included, so the prompt's padding length can move the real tokens' rounding.
+tokens, its padding included, so the prompt's padding length can move the real tokens' rounding; with
+``pi05_drop_prefix_padding`` a row keeps the padding up to the batch's longest prompt, so in a batch of unequal
+prompts a row's rounding can depend on the other rows' prompt lengths (never on their values).
 
 Inference only, by construction: converting a layer drops its float weights (the int8 copy is a quarter of their
 size, so memory falls too), so a converted model refuses to train and to be saved; reload the checkpoint for either.
