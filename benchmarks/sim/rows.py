@@ -43,7 +43,7 @@ FINETUNE_ROWS = tuple(
         init_from="flow10",
         init_steps=FINETUNE_STEPS,
     )
-    for k in (1, 2, 4)
+    for k in (1, 2, 4, 8)  # NFE 8 = shortcut_grid: every step is the flow-matching step (no flow-map step)
 )
 SIM_ROWS: tuple[SimRow, ...] = (
     *(SimRow(r.id, r.label, r.train, r.infer) for r in ROWS),
@@ -63,6 +63,7 @@ PROFILE_ROWS = {
         "shortcut_ft1",
         "shortcut_ft2",
         "shortcut_ft4",
+        "shortcut_ft8",
         "mip",
         "act",
         "diffusion",
