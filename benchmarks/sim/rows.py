@@ -45,11 +45,26 @@ FINETUNE_ROWS = tuple(
     )
     for k in (1, 2, 4, 8)  # NFE 8 = shortcut_grid: every step is the flow-matching step (no flow-map step)
 )
+# The same fine-tuning at a tenth of lite's learning rate (3e-5 after 100 warm-up steps, decaying to 3e-6): does a
+# gentler fine-tuning keep the base's success where the default one lost it (state tier, 2026-12-17)?
+_GENTLE = {**_FINETUNE, "optimizer_lr": 3e-5, "scheduler_warmup_steps": 100, "scheduler_decay_lr": 3e-6}
+GENTLE_FINETUNE_ROWS = tuple(
+    SimRow(
+        f"shortcut_ftlow{k}",
+        f"shortcut fine-tuned from flow ({FINETUNE_STEPS} steps, flow teacher, lr 3e-5), NFE {k}",
+        _GENTLE,
+        {"num_inference_steps": k},
+        init_from="flow10",
+        init_steps=FINETUNE_STEPS,
+    )
+    for k in (2, 8)
+)
 SIM_ROWS: tuple[SimRow, ...] = (
     *(SimRow(r.id, r.label, r.train, r.infer) for r in ROWS),
     SimRow("act", "LeRobot ACT", {}, policy_type="act"),
     SimRow("diffusion", "LeRobot diffusion (DDIM, 10 steps)", {}, policy_type="diffusion"),
     *FINETUNE_ROWS,
+    *GENTLE_FINETUNE_ROWS,
 )
 SIM_ROWS_BY_ID = {row.id: row for row in SIM_ROWS}
 REFERENCE_ROW = "flow10"
@@ -64,6 +79,8 @@ PROFILE_ROWS = {
         "shortcut_ft2",
         "shortcut_ft4",
         "shortcut_ft8",
+        "shortcut_ftlow2",
+        "shortcut_ftlow8",
         "mip",
         "act",
         "diffusion",
