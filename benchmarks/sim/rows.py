@@ -84,11 +84,12 @@ PROFILE_ROWS = {
         "mip",
         "act",
         "diffusion",
-        "cf_release",
-        "cf_no_phase1",
+        # the shortcut from scratch before the two cf ablations: the fine-tuned shortcut lost success on this tier
         "shortcut1",
         "shortcut2",
         "shortcut4",
+        "cf_release",
+        "cf_no_phase1",
     ),
     "state_quick": ("flow10", "cf", "act"),
 }
