@@ -84,7 +84,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--cameras", type=int, default=1)
     parser.add_argument("--chunk-size", type=int, default=50)
     parser.add_argument("--action-dim", type=int, default=7)
-    parser.add_argument("--prompt-tokens", type=int, default=None, help="real (unpadded) prompt tokens")
+    parser.add_argument(
+        "--prompt-tokens",
+        type=int,
+        default=None,
+        help="real prompt tokens, right-padded to pi05_tokenizer_max_length (default: all real, no padding)",
+    )
     parser.add_argument("--rows", nargs="+", choices=list(ROWS), default=list(ROWS))
     parser.add_argument(
         "--kinds",
@@ -175,7 +180,7 @@ def synthetic_batch(
     """A preprocessed batch: images in [0, 1], a right-padded prompt of ``prompt_tokens`` real tokens."""
     g = torch.Generator().manual_seed(0)
     b, length = batch_size, config.pi05_tokenizer_max_length
-    real = args.prompt_tokens or length // 2
+    real = args.prompt_tokens or length
     batch = {
         key: torch.rand(b, *ft.shape, generator=g)
         for key, ft in config.input_features.items()

@@ -248,6 +248,8 @@ def test_drop_padding_columns_keeps_every_column_a_row_or_the_block_structure_ne
     assert torch.equal(kept_pad, pad[:, [0, 1, 3, 4]]) and torch.equal(kept_att, att[:, [0, 1, 3, 4]])
     real = torch.ones(2, 3, dtype=torch.bool)
     assert drop_padding_columns(embs[:, :3], real, ~real)[1] is real  # nothing to drop: the inputs come back
+    _, _, kept_att = drop_padding_columns(embs, torch.zeros_like(pad), att)
+    assert kept_att.shape == (2, 1)  # a padded column that opens a block stays
 
 
 @pytest.mark.parametrize("empty_cameras", [0, 1])
@@ -281,10 +283,13 @@ def test_dropping_prefix_padding_keeps_the_actions(pi05_dir, empty_cameras):
 
 
 @pytest.mark.parametrize("checkpointing", [False, True])
-def test_dropping_prefix_padding_keeps_the_loss_and_gradients(pi05_dir, checkpointing):
+@pytest.mark.parametrize("method", ["cf", "shortcut"])  # shortcut: its map rows select rows of the context
+def test_dropping_prefix_padding_keeps_the_loss_and_gradients(pi05_dir, checkpointing, method):
     results = []
     for on in (True, False):
-        policy = policy_with_live_conditioning(pi05_dir, pi05_gradient_checkpointing=checkpointing).train()
+        policy = policy_with_live_conditioning(
+            pi05_dir, method=method, pi05_gradient_checkpointing=checkpointing
+        ).train()
         policy.model.backbone.drop_prefix_padding = on
         torch.manual_seed(3)
         loss, _ = policy.forward(padded_in_every_row())
@@ -299,8 +304,16 @@ def test_dropping_prefix_padding_keeps_the_loss_and_gradients(pi05_dir, checkpoi
         torch.testing.assert_close(grads_on[name], grads_off[name], rtol=1e-4, atol=1e-5, msg=name)
 
 
-def test_a_compiled_sampler_keeps_the_prompt_padded(pi05_dir):
-    policy = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), pi05_compile_sampler=True))
-    assert (
-        not policy.model.backbone.drop_prefix_padding
-    )  # static shapes: one graph, not one per prompt length
+def prefix_length(policy: CFVLAPolicy, batch: dict) -> int:
+    return policy.model.backbone.encode(batch).prefix_pad_masks.shape[1]
+
+
+def test_a_compiled_sampler_keeps_the_prompt_padded_and_the_switch_turns_it_off(pi05_dir):
+    batch = padded_in_every_row()
+    compiled = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), pi05_compile_sampler=True))
+    trained = prefix_length(compiled.train(), batch)  # training runs eager: the padding is dropped
+    with torch.no_grad():  # compiled sampling: static shapes, one graph rather than one per prompt length
+        assert prefix_length(compiled.eval(), batch) == trained + 4
+    off = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), pi05_drop_prefix_padding=False)).eval()
+    with torch.no_grad():
+        assert prefix_length(off, batch) == trained + 4

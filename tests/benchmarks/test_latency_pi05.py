@@ -12,28 +12,26 @@ from benchmarks import latency_pi05
 
 
 def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(monkeypatch, tmp_path):
-    args = latency_pi05.parse_args(
-        ["--size", "tiny", "--repeats", "2", "--warmup", "1", "--batch-sizes", "1", "2"]
-    )
+    padding = latency_pi05.build_config(latency_pi05.parse_args([])).pi05_tokenizer_max_length // 2
+    argv = ["--size", "tiny", "--repeats", "2", "--warmup", "1", "--batch-sizes", "1", "2"]
+    args = latency_pi05.parse_args([*argv, "--prompt-tokens", str(padding)])
     written = []
     report = latency_pi05.run(args, lambda report: written.append(copy.deepcopy(report)))
     assert {(r["row"], r["batch_size"]) for r in report["results"]} == {
         (row, b) for row in latency_pi05.ROWS for b in (1, 2)
     }
-    # LeRobot's PI05Policy sampled the plugin's own module: flow NFE 10 is the same chunk, to the bit in fp32;
-    # the shortcuts of pi05_fast_paths change no action
+    # LeRobot's PI05Policy sampled the plugin's own module: flow NFE 10 is the same chunk, and the shortcuts of
+    # pi05_fast_paths change no action (dropping the prompt's padding changes the float rounding at most)
     for b in ("1", "2"):
-        assert report["agreement"][b] == {
-            "flow10_vs_lerobot_max_abs_diff": 0.0,
-            "cf2_fast_vs_plain_max_abs_diff": 0.0,
-        }
+        agreement = report["agreement"][b]
+        assert set(agreement) == {"flow10_vs_lerobot_max_abs_diff", "cf2_fast_vs_plain_max_abs_diff"}
+        assert all(0 <= difference <= 1e-5 for difference in agreement.values())
         assert report["ratios"][b]["sampling_cf2_over_lerobot_pi05"] > 0
         assert set(report["memory_mb"][b]) == {
             f"{k}_{row}" for k in ("sampling", "chunk") for row in latency_pi05.ROWS
         }
     assert "one copy of the weights" in report["settings"]["lerobot_row"]
     # half of the prompt positions are padding: the fast rows' prefix pass drops them, LeRobot's runs them all
-    padding = latency_pi05.build_config(args).pi05_tokenizer_max_length // 2
     assert report["settings"]["prefix_tokens_fast_rows"] == report["settings"]["prefix_tokens"] - padding > 0
     # the int8 rows ran after every float row, on the converted prefix: close to the float cf chunk, not equal
     int8 = report["int8_prefix"]

@@ -208,8 +208,7 @@ class Pi05Backbone(Backbone):
         # Exact sampling shortcuts (pi05_fast_paths); plain attributes so a benchmark can time both ways.
         self.read_only_prefix_cache = config.pi05_read_only_prefix_cache
         self.reuse_time_conditioning = config.pi05_reuse_time_conditioning
-        # A compiled expert pass keeps static shapes: the prompt stays padded to its full length.
-        self.drop_prefix_padding = config.pi05_drop_prefix_padding and not config.pi05_compile_sampler
+        self.drop_prefix_padding = config.pi05_drop_prefix_padding
         self._conditioning_linears = install_conditioning_linears(
             self.pi05.paligemma_with_expert.gemma_expert
         )
@@ -302,6 +301,14 @@ class Pi05Backbone(Backbone):
         """Drop the AdaRMS projections kept between chunks (``pi05_reuse_time_conditioning``)."""
         forget_conditioning(self)
 
+    @property
+    def _samples_compiled(self) -> bool:
+        """Whether the expert passes run compiled now (no-grad evaluation with ``pi05_compile_sampler``).
+
+        A compiled pass keeps static shapes, so the prefix then keeps its padding (one graph, not one per prompt).
+        """
+        return self._compiled_expert_pass is not None and not torch.is_grad_enabled() and not self.training
+
     # --- encode -----------------------------------------------------------------------------------
     @property
     def joint_passes(self) -> bool:
@@ -328,7 +335,7 @@ class Pi05Backbone(Backbone):
         images, image_masks = preprocess_images(batch, self.image_keys, self.image_size)
         tokens, token_masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
         embs, pad_masks, att_masks = self.pi05.embed_prefix(images, image_masks, tokens, token_masks)
-        if self.drop_prefix_padding:
+        if self.drop_prefix_padding and not self._samples_compiled:
             embs, pad_masks, att_masks = drop_padding_columns(embs, pad_masks, att_masks)
         if self.joint_passes:
             if self.pi05.uses_bfloat16:
@@ -475,7 +482,7 @@ class Pi05Backbone(Backbone):
             hidden = self._joint_expert_pass(context, x, t, step_cond)
         else:
             expert_pass = self._cached_expert_pass
-            if self._compiled_expert_pass is not None and not torch.is_grad_enabled() and not self.training:
+            if self._samples_compiled:
                 expert_pass = self._compiled_expert_pass
             hidden = expert_pass(context.prefix_pad_masks, context.past_key_values, x, t, step_cond)
         velocity = self.pi05.action_out_proj(hidden)[..., :width]

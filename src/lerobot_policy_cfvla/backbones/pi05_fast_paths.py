@@ -42,11 +42,12 @@ def drop_padding_columns(embs: Tensor, pad_masks: Tensor, att_masks: Tensor) -> 
     Exact: a padded key is masked out of every query's attention (its softmax weight is exactly 0), padded queries
     feed nothing that is kept, and ``position_ids = cumsum(pad_masks) - 1`` is unchanged for the real tokens. Only
     columns whose autoregressive mark is 0 are dropped (a 1 would start a new attention block for what follows).
+    The shapes depend on the masks, so this reads them on the host once (one sync on a GPU).
     """
-    keep = pad_masks.any(dim=0) | att_masks.any(dim=0)
-    if bool(keep.all()):
+    keep = (pad_masks.any(dim=0) | att_masks.any(dim=0)).nonzero().squeeze(1)
+    if keep.numel() == pad_masks.shape[1]:
         return embs, pad_masks, att_masks
-    return embs[:, keep], pad_masks[:, keep], att_masks[:, keep]
+    return embs.index_select(1, keep), pad_masks.index_select(1, keep), att_masks.index_select(1, keep)
 
 
 class ReadOnlyPrefixCache(DynamicCache):
