@@ -94,10 +94,13 @@ def test_pi05_needs_state_and_a_camera_and_adds_empty_cameras():
     torch.manual_seed(0)
     policy = CFVLAPolicy(tiny_pi05_config(pi05_empty_cameras=1)).eval()
     assert "observation.images.empty_camera_0" in policy.config.image_features
-    context = policy.model.backbone.encode(pi05_batch(with_actions=False))
-    tokens_per_camera = (32 // 8) ** 2
-    mask = context.prefix_pad_masks
+    backbone, tokens_per_camera = policy.model.backbone, (32 // 8) ** 2
+    backbone.drop_prefix_padding = False  # the empty slot's image tokens are padding in the prefix ...
+    mask = backbone.encode(pi05_batch(with_actions=False)).prefix_pad_masks
     assert mask[:, :tokens_per_camera].all() and not mask[:, tokens_per_camera : 2 * tokens_per_camera].any()
+    backbone.drop_prefix_padding = True  # ... which the prefix pass drops by default
+    dropped = backbone.encode(pi05_batch(with_actions=False)).prefix_pad_masks
+    assert dropped.shape[1] == mask.shape[1] - tokens_per_camera and dropped[:, :tokens_per_camera].all()
     assert policy.predict_action_chunk(pi05_batch(with_actions=False)).shape == (3, CHUNK, 2)
 
 

@@ -31,7 +31,8 @@ def test_inference_only_rows_share_their_training_and_nothing_else_does():
         ["cf", "cf_nfe1"],
         ["flow10", "flow2"],
         ["shortcut1", "shortcut2", "shortcut4"],
-        ["shortcut_ft1", "shortcut_ft2", "shortcut_ft4"],
+        ["shortcut_ft1", "shortcut_ft2", "shortcut_ft4", "shortcut_ft8"],
+        ["shortcut_ftlow2", "shortcut_ftlow8"],
     ]
 
 
