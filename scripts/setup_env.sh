@@ -40,6 +40,11 @@ fi
 # venvs made by uv have no pip: bootstrap it from the standard library first
 "$VENV/bin/python" -m pip --version >/dev/null 2>&1 || "$VENV/bin/python" -m ensurepip --upgrade >/dev/null
 "$VENV/bin/python" -m pip install --quiet --upgrade pip uv
-# uv resolves and installs LeRobot + torch in seconds; never let it download a Python.
-UV_PYTHON_DOWNLOADS=never "$VENV/bin/uv" pip install --quiet -p "$VENV/bin/python" -e "$ROOT[$EXTRAS]"
+# uv resolves and installs LeRobot + torch in seconds; never let it download a Python. --compile-bytecode writes
+# the .pyc files of the whole site-packages now (~1 min once; later runs only compile what changed): where
+# PYTHONDONTWRITEBYTECODE is set, as on this project's machines, nothing else ever writes them, and every
+# `import lerobot` (each lerobot-train / lerobot-eval) would compile its ~2k modules from source again:
+# 35 s against 16 s per import, measured on a 2-core machine.
+UV_PYTHON_DOWNLOADS=never "$VENV/bin/uv" pip install --quiet --compile-bytecode -p "$VENV/bin/python" \
+    -e "$ROOT[$EXTRAS]"
 "$VENV/bin/python" -c "import lerobot, lerobot_policy_cfvla; print('[setup] lerobot', lerobot.__version__, '| lerobot_policy_cfvla', lerobot_policy_cfvla.__version__)"
