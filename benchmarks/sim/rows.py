@@ -59,12 +59,26 @@ GENTLE_FINETUNE_ROWS = tuple(
     )
     for k in (2, 8)
 )
+# The same fine-tuning with one teacher Euler step per flow-map target: the target of a step d is then the
+# teacher's velocity at its start, so the flow map learns the coarse Euler step of flow NFE 1/d rather than the
+# accurate ODE solution (tests whether the accurate targets, not the fine-tuning, cost the success; 2026-12-17).
+COARSE_TARGET_ROWS = (
+    SimRow(
+        "shortcut_ftcoarse2",
+        f"shortcut fine-tuned from flow ({FINETUNE_STEPS} steps, flow teacher, 1 teacher step per target), NFE 2",
+        {**_FINETUNE, "shortcut_teacher_steps": 1},
+        {"num_inference_steps": 2},
+        init_from="flow10",
+        init_steps=FINETUNE_STEPS,
+    ),
+)
 SIM_ROWS: tuple[SimRow, ...] = (
     *(SimRow(r.id, r.label, r.train, r.infer) for r in ROWS),
     SimRow("act", "LeRobot ACT", {}, policy_type="act"),
     SimRow("diffusion", "LeRobot diffusion (DDIM, 10 steps)", {}, policy_type="diffusion"),
     *FINETUNE_ROWS,
     *GENTLE_FINETUNE_ROWS,
+    *COARSE_TARGET_ROWS,
 )
 SIM_ROWS_BY_ID = {row.id: row for row in SIM_ROWS}
 REFERENCE_ROW = "flow10"
@@ -81,6 +95,7 @@ PROFILE_ROWS = {
         "shortcut_ft8",
         "shortcut_ftlow2",
         "shortcut_ftlow8",
+        "shortcut_ftcoarse2",
         "mip",
         "act",
         "diffusion",
