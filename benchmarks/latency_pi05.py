@@ -366,7 +366,7 @@ class Rows:
             self.log_var_head if spec.method == "cf" else None
         )  # only cf has a variance head
         self.backbone.read_only_prefix_cache = self.backbone.reuse_time_conditioning = spec.fast
-        self.backbone.drop_prefix_padding = spec.fast and not self.policy.config.pi05_compile_sampler
+        self.backbone.drop_prefix_padding = spec.fast  # compiled sampling keeps the padding (the backbone)
 
     @property
     def context(self):
@@ -377,6 +377,7 @@ class Rows:
         """Build the prefix caches: padding dropped (fast rows) and kept (LeRobot's pass, ``PI05Policy``); one
         cache serves both when no prompt column is padding in every row."""
         mask = self.batch["observation.language.attention_mask"]
+        # compiled sampling keeps the padding whatever the switch says: then one cache serves both as well
         padded = bool((~mask).all(dim=0).any()) and not self.policy.config.pi05_compile_sampler
         self.contexts = {}
         for drop in (True, False) if padded else (True,):

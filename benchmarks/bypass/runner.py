@@ -27,11 +27,10 @@ from lerobot_policy_cfvla.bypass import OBSTACLE, BypassEnvConfig, BypassGeometr
 from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
 
 from ..common.results import ResultCache, RunSpec, config_key
-from ..common.rows import FLOW_TEACHER
 from ..sim.dataset import REPO_ID
 from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
-from ..sim.rows import SIM_ROWS_BY_ID, SimRow, policy_fields
+from ..sim.rows import SIM_ROWS_BY_ID, SimRow, finetune_rows, policy_fields
 from ..sim.train import finetune_command, finished_training, run_training, same_losses
 
 # 3: the expert branches at a line below the obstacle (BypassGeometry.branch_y) from a fixed start, with
@@ -65,19 +64,9 @@ BYPASS_ROWS = {
         {"num_inference_steps": 8},
     ),
 }
-# The plugin's flow -> shortcut recipe: the flow row's checkpoint fine-tuned as a shortcut model for
-# FINETUNE_STEPS more steps, distilled from that flow checkpoint as a frozen teacher.
+# The plugin's flow -> shortcut recipe (sim.rows.finetune_rows) with this tier's budget: FINETUNE_STEPS more steps.
 FINETUNE_STEPS = 500
-_FINETUNE = {"method": "shortcut", "num_inference_steps": 2, "shortcut_teacher_path": FLOW_TEACHER}
-for _k in (1, 2, 4):
-    BYPASS_ROWS[f"shortcut_ft{_k}"] = SimRow(
-        f"shortcut_ft{_k}",
-        f"shortcut fine-tuned from flow ({FINETUNE_STEPS} steps, flow teacher), NFE {_k}",
-        _FINETUNE,
-        {"num_inference_steps": _k},
-        init_from="flow10",
-        init_steps=FINETUNE_STEPS,
-    )
+BYPASS_ROWS.update({row.id: row for row in finetune_rows("shortcut_ft", (1, 2, 4), steps=FINETUNE_STEPS)})
 ROW_IDS = (
     "cf",
     "flow10",

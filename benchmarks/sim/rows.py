@@ -33,44 +33,46 @@ class SimRow(Row):
 # The plugin's flow -> shortcut recipe (README, Shortcut): the flow row's checkpoint fine-tuned as a shortcut model
 # for FINETUNE_STEPS more steps, distilled from that flow checkpoint as a frozen teacher.
 FINETUNE_STEPS = 1000
-_FINETUNE = {"method": "shortcut", "num_inference_steps": 2, "shortcut_teacher_path": FLOW_TEACHER}
-FINETUNE_ROWS = tuple(
-    SimRow(
-        f"shortcut_ft{k}",
-        f"shortcut fine-tuned from flow ({FINETUNE_STEPS} steps, flow teacher), NFE {k}",
-        _FINETUNE,
-        {"num_inference_steps": k},
-        init_from="flow10",
-        init_steps=FINETUNE_STEPS,
+FINETUNE = {"method": "shortcut", "num_inference_steps": 2, "shortcut_teacher_path": FLOW_TEACHER}
+
+
+def finetune_rows(
+    name: str,
+    nfes: tuple[int, ...],
+    train: dict[str, Any] = FINETUNE,
+    steps: int = FINETUNE_STEPS,
+    detail: str = "",
+) -> tuple[SimRow, ...]:
+    """Rows ``<name><k>`` for each NFE k: the flow10 row's checkpoint fine-tuned with ``train`` for ``steps`` steps
+    (one training), sampled with k steps; ``detail`` names what differs from the recipe in the label."""
+    return tuple(
+        SimRow(
+            f"{name}{k}",
+            f"shortcut fine-tuned from flow ({steps} steps, flow teacher{detail}), NFE {k}",
+            train,
+            {"num_inference_steps": k},
+            init_from="flow10",
+            init_steps=steps,
+        )
+        for k in nfes
     )
-    for k in (1, 2, 4, 8)  # NFE 8 = shortcut_grid: every step is the flow-matching step (no flow-map step)
-)
+
+
+# NFE 8 = shortcut_grid: every step is the flow-matching step (no flow-map step)
+FINETUNE_ROWS = finetune_rows("shortcut_ft", (1, 2, 4, 8))
 # The same fine-tuning at a tenth of lite's learning rate (3e-5 after 100 warm-up steps, decaying to 3e-6): does a
 # gentler fine-tuning keep the base's success where the default one lost it (state tier, 2026-12-17)?
-_GENTLE = {**_FINETUNE, "optimizer_lr": 3e-5, "scheduler_warmup_steps": 100, "scheduler_decay_lr": 3e-6}
-GENTLE_FINETUNE_ROWS = tuple(
-    SimRow(
-        f"shortcut_ftlow{k}",
-        f"shortcut fine-tuned from flow ({FINETUNE_STEPS} steps, flow teacher, lr 3e-5), NFE {k}",
-        _GENTLE,
-        {"num_inference_steps": k},
-        init_from="flow10",
-        init_steps=FINETUNE_STEPS,
-    )
-    for k in (2, 8)
+GENTLE_FINETUNE_ROWS = finetune_rows(
+    "shortcut_ftlow",
+    (2, 8),
+    {**FINETUNE, "optimizer_lr": 3e-5, "scheduler_warmup_steps": 100, "scheduler_decay_lr": 3e-6},
+    detail=", lr 3e-5",
 )
 # The same fine-tuning with one teacher Euler step per flow-map target: the target of a step d is then the
 # teacher's velocity at its start, so the flow map learns the coarse Euler step of flow NFE 1/d rather than the
 # accurate ODE solution (tests whether the accurate targets, not the fine-tuning, cost the success; 2026-12-17).
-COARSE_TARGET_ROWS = (
-    SimRow(
-        "shortcut_ftcoarse2",
-        f"shortcut fine-tuned from flow ({FINETUNE_STEPS} steps, flow teacher, 1 teacher step per target), NFE 2",
-        {**_FINETUNE, "shortcut_teacher_steps": 1},
-        {"num_inference_steps": 2},
-        init_from="flow10",
-        init_steps=FINETUNE_STEPS,
-    ),
+COARSE_TARGET_ROWS = finetune_rows(
+    "shortcut_ftcoarse", (2,), {**FINETUNE, "shortcut_teacher_steps": 1}, detail=", 1 teacher step per target"
 )
 SIM_ROWS: tuple[SimRow, ...] = (
     *(SimRow(r.id, r.label, r.train, r.infer) for r in ROWS),
