@@ -41,7 +41,7 @@ fi
 "$VENV/bin/python" -m pip --version >/dev/null 2>&1 || "$VENV/bin/python" -m ensurepip --upgrade >/dev/null
 "$VENV/bin/python" -m pip install --quiet --upgrade pip uv
 # uv resolves and installs LeRobot + torch in seconds; never let it download a Python. --compile-bytecode writes
-# the .pyc files of the whole site-packages now (~1 min once; later runs only compile what changed): where
+# the .pyc files of the whole site-packages now (once; compileall took 75 s for the same tree here): where
 # PYTHONDONTWRITEBYTECODE is set, as on this project's machines, nothing else ever writes them, and every
 # `import lerobot` (each lerobot-train / lerobot-eval) would compile its ~2k modules from source again:
 # 35 s against 16 s per import, measured on a 2-core machine.
