@@ -116,11 +116,22 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--seeds", default=None, help="comma-separated training seeds (default: the profile's)"
     )
+    parser.add_argument("--steps", type=int, default=None, help="training steps (overrides the profile's)")
+    parser.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=None,
+        help="evaluation episodes per seed (overrides the profile's)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     profile = PROFILES[args.profile]
     if args.seeds:
         profile = replace(profile, seeds=tuple(int(x) for x in args.seeds.split(",")))
+    if args.steps:
+        profile = replace(profile, steps=args.steps)
+    if args.eval_episodes:
+        profile = replace(profile, eval_episodes=args.eval_episodes)
     rows = [tier_row(r.strip()) for r in args.rows.split(",")]
     out = args.out or Path(f"benchmarks/results/bypass_{args.profile}")
     out.mkdir(parents=True, exist_ok=True)
