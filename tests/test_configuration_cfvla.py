@@ -129,3 +129,21 @@ def test_optimizer_defaults_follow_the_backbone_and_explicit_values_win():
     assert CFVLAConfig(device="cpu", backbone="pi05", optimizer_lr=1e-5).optimizer_lr == 1e-5
     with pytest.raises(ValueError, match="optimizer_lr"):
         CFVLAConfig(device="cpu", backbone="lite", optimizer_lr=0.0)
+
+
+@pytest.mark.parametrize("scale", [-0.5, float("nan"), float("inf")])
+def test_sampling_noise_scale_must_be_finite_and_non_negative(scale):
+    with pytest.raises(ValueError, match="sampling_noise_scale must be a finite number >= 0"):
+        tiny_config(method="flow", sampling_noise_scale=scale)
+
+
+@pytest.mark.parametrize("method", ["cf", "mip"])
+def test_sampling_noise_scale_is_refused_where_it_means_nothing(method):
+    with pytest.raises(ValueError, match=f"sampling_noise_scale=0.5 has no meaning for method={method}"):
+        tiny_config(method=method, sampling_noise_scale=0.5)
+    assert tiny_config(method=method).sampling_noise_scale == 1.0  # the default is accepted everywhere
+
+
+@pytest.mark.parametrize("method", ["flow", "shortcut"])
+def test_sampling_noise_scale_is_accepted_for_the_samplers_that_start_from_noise(method):
+    assert tiny_config(method=method, sampling_noise_scale=0.0).sampling_noise_scale == 0.0

@@ -201,6 +201,29 @@ def test_inference_settings_may_change_at_load(make_policy, tmp_path):
     assert loaded.predict_action_chunk(pre(raw_batch(2, with_actions=False))).shape == (2, CHUNK, 2)
 
 
+@pytest.mark.parametrize("method", ["flow", "shortcut"])
+def test_sampling_noise_scale_scales_the_drawn_noise_and_may_change_at_load(make_policy, tmp_path, method):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, pre, _ = make_policy(method=method)
+    policy.eval()
+    policy.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--sampling_noise_scale=0.5"])
+    cooled = CFVLAPolicy.from_pretrained(tmp_path, config=config)
+    batch = pre(raw_batch(2, with_actions=False))
+    torch.manual_seed(3)
+    noise = torch.randn(2, CHUNK, policy.model.backbone.chunk_dim)
+    torch.manual_seed(3)
+    drawn = cooled.predict_action_chunk(batch)
+    torch.testing.assert_close(
+        drawn, policy.predict_action_chunk(batch, noise=0.5 * noise), rtol=0, atol=1e-6
+    )
+    assert not torch.allclose(drawn, policy.predict_action_chunk(batch, noise=noise), atol=1e-3)
+    # noise passed in is used as given
+    given = cooled.predict_action_chunk(batch, noise=noise)
+    torch.testing.assert_close(given, policy.predict_action_chunk(batch, noise=noise), rtol=0, atol=1e-6)
+
+
 def test_another_policy_types_checkpoint_is_named(tmp_path):
     import json
 

@@ -30,7 +30,7 @@ from ..common.results import ResultCache, RunSpec, config_key
 from ..sim.dataset import REPO_ID
 from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
-from ..sim.rows import SIM_ROWS_BY_ID, SimRow, finetune_rows, policy_fields
+from ..sim.rows import SIM_ROWS_BY_ID, SimRow, finetune_rows, noise_scale_rows, policy_fields
 from ..sim.train import finetune_command, finished_training, run_training, same_losses
 
 # 3: the expert branches at a line below the obstacle (BypassGeometry.branch_y) from a fixed start, with
@@ -67,6 +67,14 @@ BYPASS_ROWS = {
 # The plugin's flow -> shortcut recipe (sim.rows.finetune_rows) with this tier's budget: FINETUNE_STEPS more steps.
 FINETUNE_STEPS = 500
 BYPASS_ROWS.update({row.id: row for row in finetune_rows("shortcut_ft", (1, 2, 4), steps=FINETUNE_STEPS)})
+# A sweep of the sampling temperature (sampling_noise_scale) on the flow and shortcut checkpoints above: smaller
+# starting noise samples nearer each route's centre; 0 would run the sampler from the noise mean.
+NOISE_SCALES = (0.25, 0.5, 0.75)
+_NOISE_BASES = tuple(
+    BYPASS_ROWS.get(i) or SIM_ROWS_BY_ID[i] for i in ("flow10", "flow2", "shortcut2", "shortcut_ft2")
+)
+NOISE_SCALE_ROW_IDS = tuple(row.id for row in noise_scale_rows(_NOISE_BASES, NOISE_SCALES))
+BYPASS_ROWS.update({row.id: row for row in noise_scale_rows(_NOISE_BASES, NOISE_SCALES)})
 ROW_IDS = (
     "cf",
     "flow10",
@@ -84,6 +92,7 @@ ROW_IDS = (
     "shortcut_ft4",
     "act",
     "diffusion",
+    *NOISE_SCALE_ROW_IDS,
 )
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from ..common.rows import FLOW_TEACHER, ROWS, Row
@@ -18,6 +18,8 @@ class SimRow(Row):
     # ``init_steps`` steps; FLOW_TEACHER in ``train`` then names that checkpoint too.
     init_from: str | None = None
     init_steps: int | None = None
+    # Evaluate the training's earlier checkpoints for the learning curve (a fine-tuning never: its base has them).
+    curve: bool = True
 
     def train_steps(self, profile_steps: int) -> int:
         """Steps this row trains: the profile's, or ``init_steps`` of a fine-tuning when fewer (smoke profiles)."""
@@ -74,13 +76,43 @@ GENTLE_FINETUNE_ROWS = finetune_rows(
 COARSE_TARGET_ROWS = finetune_rows(
     "shortcut_ftcoarse", (2,), {**FINETUNE, "shortcut_teacher_steps": 1}, detail=", 1 teacher step per target"
 )
+
+
+def noise_scale_rows(rows: tuple[SimRow, ...], scales: tuple[float, ...]) -> tuple[SimRow, ...]:
+    """Each row's checkpoint sampled from scaled starting noise: ``<id>_noise<100 x scale>``, the evaluation
+    override ``sampling_noise_scale`` (flow and shortcut rows; 1 is the trained distribution), final checkpoint
+    only (no learning curve of its own)."""
+    return tuple(
+        replace(
+            row,
+            id=f"{row.id}_noise{round(100 * scale):03d}",
+            label=f"{row.label}, noise scale {scale:g}",
+            infer={**row.infer, "sampling_noise_scale": scale},
+            curve=False,
+        )
+        for row in rows
+        for scale in scales
+    )
+
+
+# One learning curve per shortcut training, its NFE 2 row's (the tier's main shortcut row).
+_BASE_ROWS = tuple(
+    SimRow(r.id, r.label, r.train, r.infer, curve=r.id not in ("shortcut1", "shortcut4")) for r in ROWS
+)
+_BY_ID = {row.id: row for row in (*_BASE_ROWS, *FINETUNE_ROWS)}
+# Half-scale starting noise (a sampling temperature): on the bypass tier it lifted flow NFE 10 and the
+# fine-tuned shortcut (seed 2, 2026-12-17); does it on the state tier, whose demos carry action noise?
+NOISE_SCALE_ROWS = noise_scale_rows(
+    tuple(_BY_ID[i] for i in ("flow10", "flow2", "shortcut2", "shortcut_ft2")), (0.5,)
+)
 SIM_ROWS: tuple[SimRow, ...] = (
-    *(SimRow(r.id, r.label, r.train, r.infer) for r in ROWS),
+    *_BASE_ROWS,
     SimRow("act", "LeRobot ACT", {}, policy_type="act"),
     SimRow("diffusion", "LeRobot diffusion (DDIM, 10 steps)", {}, policy_type="diffusion"),
     *FINETUNE_ROWS,
     *GENTLE_FINETUNE_ROWS,
     *COARSE_TARGET_ROWS,
+    *NOISE_SCALE_ROWS,
 )
 SIM_ROWS_BY_ID = {row.id: row for row in SIM_ROWS}
 REFERENCE_ROW = "flow10"
@@ -105,6 +137,11 @@ PROFILE_ROWS = {
         "shortcut1",
         "shortcut2",
         "shortcut4",
+        # the noise-scale rows evaluate checkpoints above (no training of their own)
+        "flow10_noise050",
+        "flow2_noise050",
+        "shortcut2_noise050",
+        "shortcut_ft2_noise050",
         "cf_release",
         "cf_no_phase1",
     ),

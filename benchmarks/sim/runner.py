@@ -54,8 +54,9 @@ def train_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
 
 
 def curve_steps(row: SimRow, profile: SimProfile) -> tuple[int, ...]:
-    """The learning-curve steps evaluated before the last (none for a fine-tuning: its base row has them)."""
-    return () if row.init_from else profile.curve_steps[:-1]
+    """The learning-curve steps evaluated before the last (none for a fine-tuning, whose base row has them, or a
+    row without a curve of its own)."""
+    return () if row.init_from or not row.curve else profile.curve_steps[:-1]
 
 
 def eval_spec(row: SimRow, seed: int, profile: SimProfile) -> RunSpec:
@@ -210,9 +211,9 @@ def run_sim_benchmark(
         for row in group:
             evaluate_once(eval_spec(row, seed, profile), row, final, profile, "")
         run_dir = Path(final).parents[2]
-        for step in curve_steps(group[0], profile):
+        for step in sorted({s for r in group for s in curve_steps(r, profile)}):
             checkpoint = str(checkpoint_dir(run_dir, step, profile.steps))
-            for row in group:
+            for row in (r for r in group if step in curve_steps(r, profile)):
                 spec = curve_spec(row, seed, profile, step)
                 evaluate_once(spec, row, checkpoint, curve_profile(profile), f" at step {step}")
         elapsed = time.perf_counter() - start

@@ -6,6 +6,7 @@ Time convention (shared with pi0 / pi0.5): ``x_t = t * noise + (1 - t) * action`
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
@@ -133,6 +134,9 @@ class CFVLAConfig(PreTrainedConfig):
     # --- Method -----------------------------------------------------------------------------------
     method: str = "cf"
     num_inference_steps: int | None = None  # flow: 10, shortcut: 2 when unset
+    # flow / shortcut: the sampler starts from N(0, sampling_noise_scale^2) noise; 1 is the trained distribution,
+    # below 1 a temperature that samples nearer the centre of each mode (README, Every config field)
+    sampling_noise_scale: float = 1.0
     recipe: str = "paper"
     # Real-time chunking (LeRobot's RTC guidance of the Euler sampler), method=flow only; set by lerobot-rollout's
     # RTC inference (policy.config.rtc_config = ...; policy.init_rtc_processor()) or by hand. None: off.
@@ -312,6 +316,7 @@ class CFVLAConfig(PreTrainedConfig):
             )
         if self.num_inference_steps < 1:
             raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}.")
+        self._validate_noise_scale()
         self._validate_shortcut()
         if self.phase1_steps < 0:
             raise ValueError(f"phase1_steps must be >= 0 (0 skips the warm-up), got {self.phase1_steps}.")
@@ -347,6 +352,20 @@ class CFVLAConfig(PreTrainedConfig):
         if self.task_when_missing is not None and not self.task_when_missing.strip():
             raise ValueError("task_when_missing must be a non-empty instruction or null.")
         self._validate_pi05()
+
+    def _validate_noise_scale(self) -> None:
+        scale = self.sampling_noise_scale
+        if not (math.isfinite(scale) and scale >= 0.0):
+            raise ValueError(
+                f"sampling_noise_scale must be a finite number >= 0 (1 samples as trained), got {scale}."
+            )
+        if scale != 1.0 and self.method not in ("flow", "shortcut"):
+            raise ValueError(
+                f"sampling_noise_scale={scale} has no meaning for method={self.method}: it scales the starting "
+                "noise of the flow and shortcut samplers; cf's coarse pass reads the noise as an input of the "
+                "distribution it was trained on and draws its start from its posterior, and mip starts from "
+                "zeros. Leave it at 1."
+            )
 
     def _validate_shortcut(self) -> None:
         _choice("shortcut_targets", self.shortcut_targets, SHORTCUT_TARGETS)

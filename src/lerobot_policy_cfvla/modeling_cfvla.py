@@ -383,7 +383,8 @@ class CFVLAPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
         """Encode the observation once, then run the method's sampler: (B, chunk_size, action_dim).
 
-        ``noise`` (B, H, A) replaces the sampled starting noise. With real-time chunking on (method=flow,
+        ``noise`` (B, H, A) replaces the sampled starting noise (used as given: ``sampling_noise_scale`` scales
+        only the noise drawn here). With real-time chunking on (method=flow,
         ``init_rtc_processor``), ``inference_delay``, ``prev_chunk_left_over`` and ``execution_horizon`` guide the
         sampler as LeRobot's RTC does for pi0.5.
         """
@@ -399,6 +400,8 @@ class CFVLAPolicy(PreTrainedPolicy):
             batch_size = next(v for v in batch.values() if isinstance(v, Tensor)).shape[0]
             shape = (batch_size, self.config.chunk_size, dim)
             noise = torch.randn(shape, device=self.model.trained_steps.device, dtype=torch.float32)
+            if self.config.sampling_noise_scale != 1.0:
+                noise = noise * self.config.sampling_noise_scale
         noise = F.pad(noise, (0, dim - noise.shape[-1]))
         # sampled as trained: with the phase of the last step taken (a run of exactly phase1_steps is Phase I)
         step = max(self.trained_steps - 1, 0)

@@ -34,6 +34,12 @@ def test_rows_and_cache_keys():
     assert train_spec(tier_row("shortcut8"), 0, profile).key == a.key
     f25 = train_spec(tier_row("shortcut_f25_2"), 0, profile)
     assert f25.key != a.key and f25.key == train_spec(tier_row("shortcut_f25_8"), 0, profile).key
+    # the noise-scale sweep evaluates the flow, shortcut and fine-tuned checkpoints (the tier's 500-step one)
+    for base, scaled in (("flow2", "flow2_noise025"), ("shortcut2", "shortcut2_noise075")):
+        assert train_spec(tier_row(scaled), 0, profile).key == train_spec(tier_row(base), 0, profile).key
+        assert eval_spec(tier_row(scaled), 0, profile).key != eval_spec(tier_row(base), 0, profile).key
+    ft = tier_row("shortcut_ft2_noise050")
+    assert (ft.init_steps, ft.infer) == (500, {"num_inference_steps": 2, "sampling_noise_scale": 0.5})
 
 
 def test_aggregate_shares_and_table():

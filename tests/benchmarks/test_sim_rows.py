@@ -29,11 +29,15 @@ def test_inference_only_rows_share_their_training_and_nothing_else_does():
     shared = sorted(sorted(ids) for ids in by_training.values() if len(ids) > 1)
     assert shared == [
         ["cf", "cf_nfe1"],
-        ["flow10", "flow2"],
-        ["shortcut1", "shortcut2", "shortcut4"],
-        ["shortcut_ft1", "shortcut_ft2", "shortcut_ft4", "shortcut_ft8"],
+        ["flow10", "flow10_noise050", "flow2", "flow2_noise050"],
+        ["shortcut1", "shortcut2", "shortcut2_noise050", "shortcut4"],
+        ["shortcut_ft1", "shortcut_ft2", "shortcut_ft2_noise050", "shortcut_ft4", "shortcut_ft8"],
         ["shortcut_ftlow2", "shortcut_ftlow8"],
     ]
+    noise = SIM_ROWS_BY_ID["shortcut_ft2_noise050"]
+    assert noise.infer == {"num_inference_steps": 2, "sampling_noise_scale": 0.5} and not noise.curve
+    assert noise.init_from == "flow10" and SIM_ROWS_BY_ID["shortcut2"].curve
+    assert not SIM_ROWS_BY_ID["shortcut1"].curve  # one curve per shortcut training: its NFE 2 row's
 
 
 def test_cli_values_are_what_draccus_parses():

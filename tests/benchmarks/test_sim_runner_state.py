@@ -43,10 +43,11 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
         num_workers=0,
         eval_async_envs=False,
     )
-    rows = [SIM_ROWS_BY_ID[r] for r in ("flow10", "act", "diffusion")]
+    # flow10_noise050 samples flow10's checkpoint at half the noise: its final checkpoint only, no curve
+    rows = [SIM_ROWS_BY_ID[r] for r in ("flow10", "flow10_noise050", "act", "diffusion")]
     cache = ResultCache(tmp_path / "out" / "runs")
     outcome, trainings, evaluations = counted_run(profile, rows, cache, tmp_path)
-    assert (trainings, evaluations) == (3, 6)  # 3 final evaluations + one at step 1 per row
+    assert (trainings, evaluations) == (3, 7)  # 4 final evaluations + one at step 1 per row with a curve
     dataset = outcome["dataset"]["root"]
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
@@ -58,7 +59,12 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
         assert len(record["result"]["tasks"][TASK]) == 1  # curve_eval_episodes
     assert cache.get(curve_spec(rows[0], 0, profile, 1)) is not None
     curves = learning_curves(outcome["evaluations"], outcome["curve"], rows, profile.tasks, profile.steps)
-    assert {r: [p["step"] for p in pts] for r, pts in curves.items()} == {r.id: [1, 2] for r in rows}
+    steps = {r.id: [1, 2] for r in rows} | {"flow10_noise050": [2]}
+    assert {r: [p["step"] for p in pts] for r, pts in curves.items()} == steps
+    noise_eval = next(e for e in outcome["evaluations"] if e["row"] == "flow10_noise050")
+    flow_eval = next(e for e in outcome["evaluations"] if e["row"] == "flow10")
+    assert noise_eval["result"]["checkpoint"] == flow_eval["result"]["checkpoint"]
+    assert noise_eval["config"]["infer"]["sampling_noise_scale"] == 0.5
     command = eval_command(outcome["evaluations"][0]["result"]["checkpoint"], {}, profile, "<out>")
     assert f"--env.obs_type={STATE_OBS}" in command
     again, trainings, evaluations = counted_run(profile, rows, cache, tmp_path)
