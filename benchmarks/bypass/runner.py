@@ -193,8 +193,11 @@ def classify(states: np.ndarray, success: bool, geometry: BypassGeometry | None 
     return {"outcome": outcome, "route": route}
 
 
-def evaluate(checkpoint: str | Path, overrides: dict[str, Any], profile: BypassProfile) -> dict[str, Any]:
-    """``eval_policy`` on the bypass env: successes and each episode's outcome and route."""
+def evaluate(
+    checkpoint: str | Path, overrides: dict[str, Any], profile: BypassProfile, keep_states: bool = False
+) -> dict[str, Any]:
+    """``eval_policy`` on the bypass env: successes and each episode's outcome and route (and with
+    ``keep_states`` its agent positions, ``states``: one (T, 2) array per episode)."""
     n_envs = min(profile.eval_batch_size, profile.eval_episodes)
     envs, policy, pre, post, env_pre, env_post = prepare_evaluation(
         checkpoint, overrides, profile.env_config(), profile.eval_start_seed, n_envs, use_async=False
@@ -219,8 +222,10 @@ def evaluate(checkpoint: str | Path, overrides: dict[str, Any], profile: BypassP
     index = episodes["episode_index"].numpy()
     states = episodes["observation.state"].numpy()
     successes = [bool(e["success"]) for e in info["per_episode"]]
-    outcomes = [classify(states[index == i], successes[i]) for i in range(len(successes))]
-    return {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
+    per_episode = [states[index == i] for i in range(len(successes))]
+    outcomes = [classify(s, success) for s, success in zip(per_episode, successes, strict=True)]
+    result = {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
+    return result | ({"states": per_episode} if keep_states else {})
 
 
 def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
