@@ -1,7 +1,8 @@
 """Each closed-loop episode of one bypass checkpoint: outcome, route, length, where it ended, how near the goal came.
 
-For reading a row of the bypass tier: a time-out whose agent passed within a few tenths of the goal and ended at
-the top wall is a near miss of the goal (imprecise actions), one that never passed the obstacle is a stall.
+For reading a row of the bypass tier: a time-out whose agent flew above the goal's height, with its closest approach
+a few tenths from the goal, is a near miss of the goal (imprecise actions); one that never passed the obstacle is a
+stall.
 
     python benchmarks/bypass_episodes.py <checkpoint> --policy num_inference_steps=2 --episodes 50
 """
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 
 from benchmarks.bypass.runner import PROFILES, evaluate
-from lerobot_policy_cfvla.bypass import GOAL
+from lerobot_policy_cfvla.bypass import GOAL, BypassGeometry
 
 
 def describe(states: np.ndarray, episode: dict) -> dict:
@@ -28,7 +29,7 @@ def describe(states: np.ndarray, episode: dict) -> dict:
         "steps": len(states),
         "end": [round(float(v), 3) for v in states[-1]],
         "closest_to_goal": round(float(distance.min()), 3),
-        "passed_the_goal": bool(states[:, 1].max() > GOAL[1]),
+        "passed_goal_height": bool(states[:, 1].max() > GOAL[1]),
     }
 
 
@@ -59,10 +60,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     timeouts = [r for r in rows if r["outcome"] == "timeout"]
     if timeouts:
-        near = sum(r["passed_the_goal"] for r in timeouts)
+        above = sum(r["passed_goal_height"] for r in timeouts)
         closest = np.median([r["closest_to_goal"] for r in timeouts])
         print(
-            f"time-outs: {len(timeouts)}, {near} of them flew past the goal; median closest approach {closest:.2f}"
+            f"time-outs: {len(timeouts)}, {above} of them flew above the goal's height; median closest approach "
+            f"{closest:.2f} (goal radius {BypassGeometry().goal_radius})"
         )
 
 

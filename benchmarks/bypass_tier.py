@@ -133,7 +133,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.eval_episodes:
         profile = replace(profile, eval_episodes=args.eval_episodes)
     rows = [tier_row(r.strip()) for r in args.rows.split(",")]
-    out = args.out or Path(f"benchmarks/results/bypass_{args.profile}")
+    # a run with the profile's budget overridden reports into a folder of its own, not over the profile's table
+    suffix = (f"_steps{args.steps}" if args.steps else "") + (
+        f"_episodes{args.eval_episodes}" if args.eval_episodes else ""
+    )
+    out = args.out or Path(f"benchmarks/results/bypass_{args.profile}{suffix}")
     out.mkdir(parents=True, exist_ok=True)
     meta = run_metadata()
     start = time.perf_counter()

@@ -224,6 +224,13 @@ def test_sampling_noise_scale_scales_the_drawn_noise_and_may_change_at_load(make
     torch.testing.assert_close(given, policy.predict_action_chunk(batch, noise=noise), rtol=0, atol=1e-6)
 
 
+def test_a_noise_scale_set_on_a_cf_policys_config_after_validation_is_refused_at_sampling(make_policy):
+    policy, pre, _ = make_policy(method="cf")
+    policy.config.sampling_noise_scale = 0.5  # bypasses the config's own check
+    with pytest.raises(ValueError, match="applies to method=flow and shortcut only, not cf"):
+        policy.predict_action_chunk(pre(raw_batch(1, with_actions=False)))
+
+
 def test_another_policy_types_checkpoint_is_named(tmp_path):
     import json
 

@@ -200,10 +200,13 @@ def learning_curves(
 
     The intermediate points come from the learning-curve evaluations (``curve_step`` in their config), the
     last from the final evaluations at ``final_step`` (or ``final_step[row]``: a fine-tuning ends later); each
-    pools its tasks' episodes over the seeds present.
+    pools its tasks' episodes over the seeds present. Rows without a curve of their own (``SimRow.curve`` off:
+    evaluation-only variants) are left out; a fine-tuning keeps its final point, where its base's curve continues.
     """
     out: dict[str, list[dict[str, Any]]] = {}
     for row in rows:
+        if not row.curve and not row.init_from:
+            continue
         by_step: dict[int, list[dict]] = {}
         for record in curve:
             if record["row"] == row.id:

@@ -82,6 +82,8 @@ def noise_scale_rows(rows: tuple[SimRow, ...], scales: tuple[float, ...]) -> tup
     """Each row's checkpoint sampled from scaled starting noise: ``<id>_noise<100 x scale>``, the evaluation
     override ``sampling_noise_scale`` (flow and shortcut rows; 1 is the trained distribution), final checkpoint
     only (no learning curve of its own)."""
+    if any(abs(100 * scale - round(100 * scale)) > 1e-9 for scale in scales):
+        raise ValueError(f"noise scales name their rows in hundredths: {scales} must be multiples of 0.01")
     return tuple(
         replace(
             row,
@@ -100,8 +102,8 @@ _BASE_ROWS = tuple(
     SimRow(r.id, r.label, r.train, r.infer, curve=r.id not in ("shortcut1", "shortcut4")) for r in ROWS
 )
 _BY_ID = {row.id: row for row in (*_BASE_ROWS, *FINETUNE_ROWS)}
-# Half-scale starting noise (a sampling temperature): on the bypass tier it lifted flow NFE 10 and the
-# fine-tuned shortcut (seed 2, 2026-12-17); does it on the state tier, whose demos carry action noise?
+# Half-scale starting noise (a sampling temperature) on the state tier, whose demos carry action noise. On the
+# bypass tier's seed 2 it lifted flow NFE 10 and the fine-tuned shortcut; seeds 0-1 did not repeat it (2026-12-17).
 NOISE_SCALE_ROWS = noise_scale_rows(
     tuple(_BY_ID[i] for i in ("flow10", "flow2", "shortcut2", "shortcut_ft2")), (0.5,)
 )

@@ -364,7 +364,8 @@ class CFVLAConfig(PreTrainedConfig):
                 f"sampling_noise_scale={scale} has no meaning for method={self.method}: it scales the starting "
                 "noise of the flow and shortcut samplers; cf's coarse pass reads the noise as an input of the "
                 "distribution it was trained on and draws its start from its posterior, and mip starts from "
-                "zeros. Leave it at 1."
+                "zeros. Leave it at 1 (a value saved in a checkpoint's config.json is reset with "
+                "--policy.sampling_noise_scale=1)."
             )
 
     def _validate_shortcut(self) -> None:

@@ -101,9 +101,9 @@ from lerobot_policy_cfvla import CFVLAPolicy
 policy = CFVLAPolicy.from_pretrained("{{ repo_id }}")
 ```
 
-Settings that may change at evaluation (the NFE of flow and shortcut, `coarse_inference`, `refinement`, the
-device) are `--policy.<field>=...` overrides; settings the weights were trained for are refused with the saved
-value named. Train your own:
+Settings that may change at evaluation (the NFE of flow and shortcut, their `sampling_noise_scale`,
+`coarse_inference`, `refinement`, the device) are `--policy.<field>=...` overrides; settings the weights were
+trained for are refused with the saved value named. Train your own:
 
 ```bash
 lerobot-train --policy.type=cfvla --policy.method={{ method }} {{ train_init -}}

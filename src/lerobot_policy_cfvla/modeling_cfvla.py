@@ -400,8 +400,14 @@ class CFVLAPolicy(PreTrainedPolicy):
             batch_size = next(v for v in batch.values() if isinstance(v, Tensor)).shape[0]
             shape = (batch_size, self.config.chunk_size, dim)
             noise = torch.randn(shape, device=self.model.trained_steps.device, dtype=torch.float32)
-            if self.config.sampling_noise_scale != 1.0:
-                noise = noise * self.config.sampling_noise_scale
+            scale = self.config.sampling_noise_scale
+            if scale != 1.0:
+                if self.config.method not in ("flow", "shortcut"):  # set on the config after it was validated
+                    raise ValueError(
+                        f"sampling_noise_scale={scale} applies to method=flow and shortcut only, not "
+                        f"{self.config.method}: set policy.config.sampling_noise_scale = 1.0."
+                    )
+                noise = noise * scale
         noise = F.pad(noise, (0, dim - noise.shape[-1]))
         # sampled as trained: with the phase of the last step taken (a run of exactly phase1_steps is Phase I)
         step = max(self.trained_steps - 1, 0)

@@ -9,9 +9,9 @@ for. Three kinds of field:
 * ``TRAINED_FOR_FIELDS`` change what the trained network's outputs mean to the sampler (the CF times, the
   coarse input, the phase schedule, ...). A checkpoint sampled with another value samples garbage, so a policy
   loaded with one refuses to sample until it has been trained with it (fine-tuning with new values is fine).
-* Every other field may change at load: the inference settings (``num_inference_steps``, ``coarse_inference``,
-  ``fine_step_size``, ``refinement``, ``n_action_steps``, ``device``, compilation), and the training-only
-  settings (optimiser, loss weights, shortcut targets) that a fine-tuning run may set anew.
+* Every other field may change at load: the inference settings (``num_inference_steps``, ``sampling_noise_scale``,
+  ``coarse_inference``, ``fine_step_size``, ``refinement``, ``n_action_steps``, ``device``, compilation), and the
+  training-only settings (optimiser, loss weights, shortcut targets) that a fine-tuning run may set anew.
 
 ``method`` is handled by the policy: another method fine-tunes the checkpoint's shared weights (see
 ``CFVLAPolicy._adopt``) and refuses to sample until trained.

@@ -9,8 +9,8 @@ def test_a_time_out_that_flew_past_the_goal_is_told_from_a_collision():
     past = np.array([[0.0, -0.8], [-0.5, -0.1], [-0.5, 0.1], [-0.15, 0.8], [-0.15, 1.0], [-0.15, 1.0]])
     row = describe(past, classify(past, success=False))
     assert row["outcome"] == "timeout" and row["route"] == -1
-    assert row["passed_the_goal"] and row["closest_to_goal"] == 0.15
+    assert row["passed_goal_height"] and row["closest_to_goal"] == 0.15
     assert row["end"] == [-0.15, 1.0] and row["steps"] == 6
     crash = np.array([[0.0, -0.8], [0.0, -0.5], [0.05, -0.2]])
     row = describe(crash, classify(crash, success=False))
-    assert row["outcome"] == "collision" and row["route"] == 0 and not row["passed_the_goal"]
+    assert row["outcome"] == "collision" and row["route"] == 0 and not row["passed_goal_height"]

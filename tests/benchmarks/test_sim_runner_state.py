@@ -43,8 +43,9 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
         num_workers=0,
         eval_async_envs=False,
     )
-    # flow10_noise050 samples flow10's checkpoint at half the noise: its final checkpoint only, no curve
-    rows = [SIM_ROWS_BY_ID[r] for r in ("flow10", "flow10_noise050", "act", "diffusion")]
+    # flow10_noise050 samples flow10's checkpoint at half the noise: its final checkpoint only, no curve. It comes
+    # first in its training's group, so that flow10's curve must still be evaluated after it.
+    rows = [SIM_ROWS_BY_ID[r] for r in ("flow10_noise050", "flow10", "act", "diffusion")]
     cache = ResultCache(tmp_path / "out" / "runs")
     outcome, trainings, evaluations = counted_run(profile, rows, cache, tmp_path)
     assert (trainings, evaluations) == (3, 7)  # 4 final evaluations + one at step 1 per row with a curve
@@ -57,10 +58,10 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
     for record in outcome["curve"]:
         assert "/checkpoints/000001/pretrained_model" in record["result"]["checkpoint"]
         assert len(record["result"]["tasks"][TASK]) == 1  # curve_eval_episodes
-    assert cache.get(curve_spec(rows[0], 0, profile, 1)) is not None
+    assert cache.get(curve_spec(rows[1], 0, profile, 1)) is not None
     curves = learning_curves(outcome["evaluations"], outcome["curve"], rows, profile.tasks, profile.steps)
-    steps = {r.id: [1, 2] for r in rows} | {"flow10_noise050": [2]}
-    assert {r: [p["step"] for p in pts] for r, pts in curves.items()} == steps
+    # rows without a curve of their own are left out of the curves
+    assert {r: [p["step"] for p in pts] for r, pts in curves.items()} == {r.id: [1, 2] for r in rows[1:]}
     noise_eval = next(e for e in outcome["evaluations"] if e["row"] == "flow10_noise050")
     flow_eval = next(e for e in outcome["evaluations"] if e["row"] == "flow10")
     assert noise_eval["result"]["checkpoint"] == flow_eval["result"]["checkpoint"]
@@ -77,13 +78,13 @@ def test_state_mode_with_a_learning_curve_for_cfvla_act_and_diffusion(tmp_path):
 
     from benchmarks.sim.train import saved_step
 
-    flow = next(t for t in outcome["trainings"] if t["row"] == rows[0].train_id)["result"]
+    flow = next(t for t in outcome["trainings"] if t["row"] == rows[1].train_id)["result"]
     run_dir = Path(flow["checkpoint"]).parents[2]
     step1 = load_file(run_dir / "checkpoints" / "000001" / "pretrained_model" / "model.safetensors")
     shutil.rmtree(run_dir / "checkpoints" / "000002")  # as if stopped after saving step 1
     (run_dir / "checkpoints" / "last").unlink()
     (run_dir / "checkpoints" / "last").symlink_to("000001")
-    resumed = run_training(rows[0], profile, Path(dataset), run_dir, 0)
+    resumed = run_training(rows[1], profile, Path(dataset), run_dir, 0)
     assert resumed["resumed_from_step"] == 1 and saved_step(checkpoint_dir(run_dir)) == 2
     assert resumed["command"] == flow["command"] and len(resumed["logged_losses"]) == 2
     assert "[sim tier] resuming from step 1" in run_dir.with_name(run_dir.name + ".log").read_text()
