@@ -125,13 +125,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    profile = PROFILES[args.profile]
-    if args.seeds:
-        profile = replace(profile, seeds=tuple(int(x) for x in args.seeds.split(",")))
-    if args.steps:
-        profile = replace(profile, steps=args.steps)
-    if args.eval_episodes:
-        profile = replace(profile, eval_episodes=args.eval_episodes)
+    overrides = {"seeds": tuple(int(x) for x in args.seeds.split(",")) if args.seeds else None}
+    overrides |= {"steps": args.steps, "eval_episodes": args.eval_episodes}
+    profile = replace(PROFILES[args.profile], **{k: v for k, v in overrides.items() if v})
     rows = [tier_row(r.strip()) for r in args.rows.split(",")]
     # a run with the profile's budget overridden reports into a folder of its own, not over the profile's table
     suffix = (f"_steps{args.steps}" if args.steps else "") + (

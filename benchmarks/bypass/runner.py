@@ -73,8 +73,9 @@ NOISE_SCALES = (0.25, 0.5, 0.75)
 _NOISE_BASES = tuple(
     BYPASS_ROWS.get(i) or SIM_ROWS_BY_ID[i] for i in ("flow10", "flow2", "shortcut2", "shortcut_ft2")
 )
-NOISE_SCALE_ROW_IDS = tuple(row.id for row in noise_scale_rows(_NOISE_BASES, NOISE_SCALES))
-BYPASS_ROWS.update({row.id: row for row in noise_scale_rows(_NOISE_BASES, NOISE_SCALES)})
+_NOISE_SCALE_ROWS = noise_scale_rows(_NOISE_BASES, NOISE_SCALES)
+NOISE_SCALE_ROW_IDS = tuple(row.id for row in _NOISE_SCALE_ROWS)
+BYPASS_ROWS.update({row.id: row for row in _NOISE_SCALE_ROWS})
 ROW_IDS = (
     "cf",
     "flow10",

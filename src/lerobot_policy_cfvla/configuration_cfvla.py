@@ -29,6 +29,8 @@ BACKBONES = ("lite", "pi05")
 COARSE_INPUTS = ("gaussian", "zeros")
 COARSE_INFERENCE = ("sample", "mean")
 RECIPES = ("paper", "release")
+# the methods whose sampler starts from the drawn noise, so that sampling_noise_scale means something
+NOISE_SCALED_METHODS = ("flow", "shortcut")
 EMPTY_CAMERA_TAG = (
     "empty_camera"  # pi05_empty_cameras adds observation.images.empty_camera_<i> (always padding)
 )
@@ -359,7 +361,7 @@ class CFVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"sampling_noise_scale must be a finite number >= 0 (1 samples as trained), got {scale}."
             )
-        if scale != 1.0 and self.method not in ("flow", "shortcut"):
+        if scale != 1.0 and self.method not in NOISE_SCALED_METHODS:
             raise ValueError(
                 f"sampling_noise_scale={scale} has no meaning for method={self.method}: it scales the starting "
                 "noise of the flow and shortcut samplers; cf's coarse pass reads the noise as an input of the "

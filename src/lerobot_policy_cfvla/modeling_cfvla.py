@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from .backbones import Backbone, adopt_initialisation_checkpoint, loading_checkpoint, make_backbone
 from .backbones.pi05_checkpoint import checkpoint_config
-from .configuration_cfvla import CFVLAConfig
+from .configuration_cfvla import NOISE_SCALED_METHODS, CFVLAConfig
 from .methods import ExpertSpec, Method, make_method
 from .reload import TRAINED_FOR_FIELDS, changed_fields, check_processor_settings, check_structure, describe
 from .teacher import load_teacher, rows_of
@@ -402,7 +402,7 @@ class CFVLAPolicy(PreTrainedPolicy):
             noise = torch.randn(shape, device=self.model.trained_steps.device, dtype=torch.float32)
             scale = self.config.sampling_noise_scale
             if scale != 1.0:
-                if self.config.method not in ("flow", "shortcut"):  # set on the config after it was validated
+                if self.config.method not in NOISE_SCALED_METHODS:  # set on the config after it was validated
                     raise ValueError(
                         f"sampling_noise_scale={scale} applies to method=flow and shortcut only, not "
                         f"{self.config.method}: set policy.config.sampling_noise_scale = 1.0."
