@@ -147,3 +147,10 @@ def test_sampling_noise_scale_is_refused_where_it_means_nothing(method):
 @pytest.mark.parametrize("method", ["flow", "shortcut"])
 def test_sampling_noise_scale_is_accepted_for_the_samplers_that_start_from_noise(method):
     assert tiny_config(method=method, sampling_noise_scale=0.0).sampling_noise_scale == 0.0
+
+
+@pytest.mark.parametrize("decay", [0.0, 1.0, -0.5, 1.5])
+def test_ema_decay_must_lie_strictly_between_zero_and_one(decay):
+    with pytest.raises(ValueError, match="ema_decay must lie in \\(0, 1\\)"):
+        tiny_config(ema_decay=decay)
+    assert tiny_config(ema_decay=0.99).ema_decay == 0.99 and tiny_config().ema_decay is None

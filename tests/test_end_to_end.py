@@ -29,6 +29,7 @@ def trained_run(tmp_path_factory):
     train = [
         str(BIN / "lerobot-train"),
         *TINY_LITE_ARGS,
+        "--policy.ema_decay=0.9",
         *train_args(work / "dataset", out_dir, 2, 2, batch_size=4),
     ]
     first = run_cli(train, work)
@@ -48,6 +49,7 @@ def test_train_writes_checkpoints_logs_phases_and_resumes_across_the_switch(trai
         ):
             assert (pretrained / name).is_file(), name
         assert trained_steps(pretrained) == expected_counter
+        assert ema_updates(pretrained) == expected_counter  # the EMA is saved and continues on resume
         assert json.loads((pretrained / "config.json").read_text())["type"] == "cfvla"
     # Phase I for optimizer steps 0..2, Phase II from step 3 on (phase1_steps=3), split across the resume.
     assert "loss_endpoint" in first and "loss_proxy" in first and "loss_fine" not in first
@@ -96,9 +98,18 @@ def test_multi_process_training_with_accelerate(tmp_path):
             "--dynamo_backend=no",
             str(BIN / "lerobot-train"),
             *[arg.replace("phase1_steps=3", "phase1_steps=2") for arg in TINY_LITE_ARGS],
+            "--policy.ema_decay=0.9",  # its buffers are left out of DDP's broadcasts
             *train_args(tmp_path / "dataset", out_dir, 4, 4, batch_size=2, seed=None),
         ],
         tmp_path,
     )
     assert "loss_proxy" in log and "loss_fine" in log
     assert trained_steps(out_dir / "checkpoints" / "000004" / "pretrained_model") == 4
+    assert ema_updates(out_dir / "checkpoints" / "000004" / "pretrained_model") == 4
+
+
+def ema_updates(pretrained) -> int:
+    """Optimizer steps averaged into the checkpoint's EMA of the weights."""
+    from safetensors.torch import load_file
+
+    return int(load_file(pretrained / "model.safetensors")["model.ema.updates"])

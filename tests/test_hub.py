@@ -70,6 +70,10 @@ def test_card_says_what_loading_needs_and_the_method_and_nfe(make_policy, monkey
     assert "random initialisation" in text and "--policy.path=someone/cfvla_test" in text
     flow, _, _ = make_policy(method="flow", num_inference_steps=10)
     assert "# cfvla (flow, NFE 10)" in str(_card(flow))
+    assert "Sampled weights" not in text
+    averaged, _, _ = make_policy(ema_decay=0.99)
+    averaged.update()
+    assert "EMA of the trained weights (`ema_decay=0.99`, 1 steps averaged)" in str(_card(averaged))
 
 
 def test_card_names_the_pi05_checkpoint_it_started_from(tmp_path, monkeypatch):

@@ -581,3 +581,99 @@ def test_frames_of_another_size_than_in_training_are_warned_about_once(make_poli
     assert (
         caplog.text.count("observation.image frames are 48x40, but this checkpoint was trained on 32x32") == 1
     )
+
+
+def _train_steps(policy, pre, steps: int) -> None:
+    """Take optimizer steps as lerobot-train does (loss, step, update())."""
+    optimizer = torch.optim.SGD(policy.parameters(), lr=0.05)
+    policy.train()
+    for seed in range(steps):
+        loss, _ = policy.forward(pre(raw_batch(4, seed=seed)))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+
+
+def _sample(policy, batch, seed: int = 7):
+    torch.manual_seed(seed)
+    return policy.predict_action_chunk(batch)
+
+
+@pytest.mark.parametrize("method", ["flow", "shortcut"])
+def test_ema_samples_with_the_average_and_trains_and_saves_the_trained_weights(make_policy, tmp_path, method):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, pre, _ = make_policy(method=method, ema_decay=0.5)
+    _train_steps(policy, pre, 4)
+    trained = {k: v.clone() for k, v in policy.model.backbone.state_dict().items()}
+    ema = policy.model.ema
+    averages = {name: ema.get_buffer(name.replace(".", "__")).clone() for name in ema.names}
+    assert any(not torch.equal(trained[n], averages[n]) for n in ema.names)
+    batch = pre(raw_batch(2, with_actions=False))
+    policy.eval()
+    for name in ema.names:  # evaluation mode holds the average
+        torch.testing.assert_close(policy.model.backbone.get_parameter(name).detach(), averages[name])
+    sampled = _sample(policy, batch)
+    # saving in evaluation mode writes the trained weights as the weights, and the average beside them
+    policy.save_pretrained(tmp_path)
+    saved = policy.state_dict()
+    for name in ema.names:
+        torch.testing.assert_close(saved[f"model.backbone.{name}"], trained[name])
+        torch.testing.assert_close(saved[f"model.ema.{name.replace('.', '__')}"], averages[name])
+    loaded = CFVLAPolicy.from_pretrained(tmp_path)
+    torch.testing.assert_close(_sample(loaded, batch), sampled, rtol=0, atol=0)
+    # training mode puts the trained weights back (what the optimizer steps)
+    policy.train()
+    for name, value in policy.model.backbone.state_dict().items():
+        torch.testing.assert_close(value, trained[name])
+    # the same checkpoint without the EMA samples with the trained weights
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--ema_decay=null"])
+    raw = CFVLAPolicy.from_pretrained(tmp_path, config=config)
+    assert raw.model.ema is None
+    without = _sample(raw, batch)
+    assert not torch.allclose(without, sampled, atol=1e-4)
+    policy.eval()
+    with policy.model.trained_weights():
+        torch.testing.assert_close(_sample(policy, batch), without, rtol=0, atol=1e-6)
+
+
+def test_ema_continues_on_resume_and_restarts_on_fine_tuning(make_policy, tmp_path, monkeypatch):
+    import sys
+
+    policy, pre, _ = make_policy(ema_decay=0.9)
+    _train_steps(policy, pre, 3)
+    policy.save_pretrained(tmp_path)
+    resumed = tmp_path / "train_config.json"
+    resumed.write_text('{"resume": true, "steps": 10}')
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", f"--config_path={resumed}", "--resume=true"])
+    loaded = CFVLAPolicy.from_pretrained(tmp_path)
+    loaded.train()
+    assert int(loaded.model.ema.updates) == 3
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", f"--policy.path={tmp_path}"])
+    tuned = CFVLAPolicy.from_pretrained(tmp_path)
+    tuned.train()
+    assert int(tuned.model.ema.updates) == 0 and tuned.trained_steps == 0
+
+
+def test_a_checkpoint_without_ema_loaded_with_one_samples_with_its_weights_until_trained(
+    make_policy, tmp_path, caplog
+):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, pre, _ = make_policy()
+    _train_steps(policy, pre, 2)
+    policy.eval()
+    policy.save_pretrained(tmp_path)
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--ema_decay=0.99"])
+    with caplog.at_level(logging.WARNING):
+        loaded = CFVLAPolicy.from_pretrained(tmp_path, config=config)
+    assert "holds no EMA" in caplog.text and not loaded.model.ema.ready
+    batch = pre(raw_batch(2, with_actions=False))
+    torch.testing.assert_close(_sample(loaded, batch), _sample(policy, batch), rtol=0, atol=0)
+
+
+def test_ema_refuses_a_peft_run(make_policy):
+    policy, _, _ = make_policy(ema_decay=0.99)
+    with pytest.raises(ValueError, match=r"ema_decay.*--peft"):
+        policy.wrap_with_peft()

@@ -67,6 +67,34 @@ BYPASS_ROWS = {
 # The plugin's flow -> shortcut recipe (sim.rows.finetune_rows) with this tier's budget: FINETUNE_STEPS more steps.
 FINETUNE_STEPS = 500
 BYPASS_ROWS.update({row.id: row for row in finetune_rows("shortcut_ft", (1, 2, 4), steps=FINETUNE_STEPS)})
+# An EMA of the weights (ema_decay; its warm-up makes the horizon ~150 steps at the end of 1500) on flow and on
+# the shortcut from scratch; each checkpoint is also sampled with its trained weights (ema_decay=null at
+# evaluation), so the average is compared with the weights it averages on one training.
+EMA_DECAY = 0.999
+
+
+def ema_rows() -> dict[str, SimRow]:
+    """``<method><k>_ema`` (sampled with the average) and ``<method><k>_ema_raw`` (its trained weights)."""
+    rows = {}
+    for method, label, nfes in (
+        ("flow", "flow", (10, 2)),
+        ("shortcut", "shortcut (distil, own d_min)", (2, 4)),
+    ):
+        train = {"method": method, "ema_decay": EMA_DECAY}
+        for k in nfes:
+            name, text = f"{method}{k}_ema", f"{label} + EMA {EMA_DECAY}, NFE {k}"
+            rows[name] = SimRow(name, text, train, {"num_inference_steps": k})
+            rows[f"{name}_raw"] = SimRow(
+                f"{name}_raw",
+                f"{text}, its trained weights",
+                train,
+                {"num_inference_steps": k, "ema_decay": None},
+            )
+    return rows
+
+
+EMA_ROWS = ema_rows()
+BYPASS_ROWS.update(EMA_ROWS)
 # A sweep of the sampling temperature (sampling_noise_scale) on the flow and shortcut checkpoints above: smaller
 # starting noise samples nearer each route's centre; 0 would run the sampler from the noise mean.
 NOISE_SCALES = (0.25, 0.5, 0.75)
@@ -94,6 +122,7 @@ ROW_IDS = (
     "act",
     "diffusion",
     *NOISE_SCALE_ROW_IDS,
+    *EMA_ROWS,
 )
 
 

@@ -27,6 +27,11 @@ _PEERS = ("flow10", "flow2", "mip", "act")
 MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     *(("cf", peer) for peer in _PEERS),
     *((shortcut, peer) for shortcut in _SHORTCUTS for peer in ("cf", *_PEERS)),
+    # the EMA of the weights (bypass tier): against the same checkpoint's trained weights, and against flow
+    ("flow10_ema", "flow10_ema_raw"),
+    ("shortcut2_ema", "shortcut2_ema_raw"),
+    ("shortcut2_ema", "flow10_ema"),
+    ("shortcut2_ema", "flow10"),
 )
 
 

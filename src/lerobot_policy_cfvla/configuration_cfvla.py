@@ -248,6 +248,9 @@ class CFVLAConfig(PreTrainedConfig):
     scheduler_warmup_steps: int | None = None
     scheduler_decay_steps: int | None = None
     scheduler_decay_lr: float | None = None
+    # EMA of the trained weights, used for sampling (null: none). b_n = min(ema_decay, n / (n + 10)) at step n;
+    # it keeps a second copy of the trained weights in memory and in model.safetensors (README, Every config field)
+    ema_decay: float | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -353,6 +356,11 @@ class CFVLAConfig(PreTrainedConfig):
             )
         if self.task_when_missing is not None and not self.task_when_missing.strip():
             raise ValueError("task_when_missing must be a non-empty instruction or null.")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(
+                f"ema_decay must lie in (0, 1) (the average's horizon is 1 / (1 - ema_decay) steps, e.g. 0.99 for "
+                f"100) or be null for no EMA, got {self.ema_decay}."
+            )
         self._validate_pi05()
 
     def _validate_noise_scale(self) -> None:

@@ -58,7 +58,9 @@ pip install {{ plugin }}=={{ plugin_version }}   # built on lerobot {{ lerobot_v
 | Action chunk | {{ chunk_size }} steps, {{ n_action_steps }} executed per chunk |
 | Trained | {{ trained_steps }} optimizer steps
 {%- if trained_phase %} (last step in CF phase {{ trained_phase }}){% endif %} |
-| Initialised from | {{ init_from }} |
+{% if ema_decay %}| Sampled weights | EMA of the trained weights (`ema_decay={{ ema_decay }}`, {{ ema_updates }} steps \
+averaged); `--policy.ema_decay=null` samples the trained weights |
+{% endif %}| Initialised from | {{ init_from }} |
 
 {% if input_features or output_features %}## Inputs and outputs
 
@@ -102,8 +104,8 @@ policy = CFVLAPolicy.from_pretrained("{{ repo_id }}")
 ```
 
 Settings that may change at evaluation (the NFE of flow and shortcut, their `sampling_noise_scale`,
-`coarse_inference`, `refinement`, the device) are `--policy.<field>=...` overrides; settings the weights were
-trained for are refused with the saved value named. Train your own:
+`coarse_inference`, `refinement`, `ema_decay`, the device) are `--policy.<field>=...` overrides; settings the
+weights were trained for are refused with the saved value named. Train your own:
 
 ```bash
 lerobot-train --policy.type=cfvla --policy.method={{ method }} {{ train_init -}}
@@ -169,6 +171,8 @@ def card_fields(policy: CFVLAPolicy) -> dict[str, Any]:
         "n_action_steps": config.n_action_steps,
         "trained_steps": policy.trained_steps,
         "trained_phase": policy.trained_phase,
+        "ema_decay": config.ema_decay,
+        "ema_updates": int(policy.model.ema.updates) if policy.model.ema is not None else 0,
         "base_model": base_model,
         "init_from": init_from,
         "train_init": train_init,

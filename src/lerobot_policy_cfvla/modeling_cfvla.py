@@ -7,7 +7,7 @@ import logging
 import math
 import os
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
 from pathlib import Path
@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from .backbones import Backbone, adopt_initialisation_checkpoint, loading_checkpoint, make_backbone
 from .backbones.pi05_checkpoint import checkpoint_config
 from .configuration_cfvla import NOISE_SCALED_METHODS, CFVLAConfig
+from .ema import WeightAverage
 from .methods import ExpertSpec, Method, make_method
 from .reload import TRAINED_FOR_FIELDS, changed_fields, check_processor_settings, check_structure, describe
 from .teacher import load_teacher, rows_of
@@ -86,12 +87,22 @@ def load_device(map_location: str | None) -> str:
 
 
 class CFVLAModel(nn.Module):
-    """Everything saved in ``model.safetensors``: the backbone and the optimizer-step counter."""
+    """Everything saved in ``model.safetensors``: the backbone, the optimizer-step counter and the weights' EMA."""
 
     def __init__(self, config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> None:
         super().__init__()
         self.backbone: Backbone = make_backbone(config, action_dim, spec)
         self.register_buffer("trained_steps", torch.zeros((), dtype=torch.int64))
+        self.ema = None if config.ema_decay is None else WeightAverage(self.backbone, config.ema_decay)
+
+    @contextmanager
+    def trained_weights(self) -> Iterator[None]:
+        """Hold the trained weights (not the EMA) in the backbone for the block; a no-op without an EMA."""
+        if self.ema is None or self.backbone.inference_only():  # an int8 prefix keeps what it was built from
+            yield
+            return
+        with self.ema.trained_weights(self.backbone):
+            yield
 
 
 class CFVLAPolicy(PreTrainedPolicy):
@@ -114,6 +125,12 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.action_dim = config.output_features[ACTION].shape[0]
         self.method: Method = make_method(config)
         self.model = CFVLAModel(config, self.action_dim, self.method.spec)
+        if (
+            self.model.ema is not None
+        ):  # identical on every process (updated from the synced weights): not sent
+            nn.parallel.DistributedDataParallel._set_params_and_buffers_to_ignore_for_model(
+                self, [f"model.ema.{name}" for name, _ in self.model.ema.named_buffers()]
+            )
         self._queue: deque[Tensor] = deque(maxlen=config.n_action_steps)
         # Not submodules: the teacher is never saved with the policy, and is read only when training starts.
         self.__dict__["_teacher"] = None
@@ -168,6 +185,9 @@ class CFVLAPolicy(PreTrainedPolicy):
         """
         if mode and (reason := self.model.backbone.inference_only()):
             raise RuntimeError(reason)
+        ema = self.model.ema if "model" in self._modules else None
+        if ema is not None and not self.model.backbone.inference_only():
+            ema.use_average(self.model.backbone, not mode)  # before the backbone's own switch (int8 prefix)
         super().train(mode)
         if not mode or self.__dict__.get("_run_settled", True):
             return self
@@ -181,6 +201,8 @@ class CFVLAPolicy(PreTrainedPolicy):
                 "step counter starts at 0 (--resume=true continues a run instead)."
             )
             self.model.trained_steps.zero_()
+            if self.model.ema is not None:
+                self.model.ema.updates.zero_()  # the average restarts from the weights this run starts from
         phase1 = self.config.phase1_steps
         cf_schedule = self.config.method == "cf" and self.config.force_phase is None
         if cf_schedule and run["steps"] <= phase1:  # --steps: the step the run ends at
@@ -220,18 +242,30 @@ class CFVLAPolicy(PreTrainedPolicy):
         super()._save_pretrained(save_directory, state_dict=state_dict)
 
     def update(self) -> None:
-        """Advance the step counter (lerobot-train calls this after every optimizer step).
+        """Advance the step counter and the weights' EMA (lerobot-train calls this after every optimizer step).
 
         The config mirrors it (``trained_steps``, ``trained_phase``), as a PEFT checkpoint saves only the config
         and the adapter.
         """
         before = self.method.stage(self.trained_steps)
         self.model.trained_steps += 1
+        if self.model.ema is not None:
+            self.model.ema.update(self.model.backbone)
         self._mirror_progress_in_config()
         self.__dict__["_untrained_refusal"] = None
         after = self.method.stage(self.trained_steps)
         if after != before:
             logger.info(f"CF-VLA: {before} done after {self.trained_steps} steps; {after} starts.")
+
+    def state_dict(self, *args: Any, **kwargs: Any) -> Any:
+        """Return the state with the trained weights as the weights and the EMA as its own entries, in any mode."""
+        with self.model.trained_weights():
+            return super().state_dict(*args, **kwargs)
+
+    def load_state_dict(self, state_dict: Any, *args: Any, **kwargs: Any) -> Any:
+        """Load the trained weights and the EMA into their places, in any mode."""
+        with self.model.trained_weights():
+            return super().load_state_dict(state_dict, *args, **kwargs)
 
     def _mirror_progress_in_config(self) -> None:
         """Write the steps taken and the phase reached into the config (what config.json records)."""
@@ -242,6 +276,11 @@ class CFVLAPolicy(PreTrainedPolicy):
         """LeRobot's PEFT wrapping, with the adapter's base named even for a run started from pi0.5."""
         from .peft_adapters import adapted_checkpoint
 
+        if self.config.ema_decay is not None:
+            raise ValueError(
+                f"ema_decay={self.config.ema_decay} cannot train with --peft: an adapter checkpoint holds no EMA "
+                "of the weights. Unset ema_decay (--policy.ema_decay=null) for a LoRA run."
+            )
         self.name_or_path = adapted_checkpoint(self)  # PEFT's base_model_name_or_path
         return super().wrap_with_peft(peft_config=peft_config, peft_cli_overrides=peft_cli_overrides)
 
@@ -543,6 +582,7 @@ class CFVLAPolicy(PreTrainedPolicy):
                 "model.safetensors (as written by lerobot-train under checkpoints/<step>/pretrained_model)."
             )
         missing, unexpected = load_model(model, model_file, strict=False, device=load_device(map_location))
+        missing, unexpected = model._check_average(missing, unexpected, model_file)
         saved_method = _ADOPTING_METHOD.get()
         if saved_method is not None:
             missing, unexpected = model._check_adoption(missing, unexpected, saved_method, model_file)
@@ -553,6 +593,27 @@ class CFVLAPolicy(PreTrainedPolicy):
                 "--policy.path=<checkpoint dir>, which reuses the sizes saved in its config.json."
             )
         return model
+
+    def _check_average(
+        self, missing: list[str], unexpected: list[str], model_file: str
+    ) -> tuple[list[str], list[str]]:
+        """Allow a checkpoint's EMA (``model.ema.*``) to be absent or unused; log which. Returns the other keys."""
+        prefix = "model.ema."
+        absent = [key for key in missing if key.startswith(prefix)]
+        unused = [key for key in unexpected if key.startswith(prefix)]
+        if absent:  # none saved (trained without ema_decay) or only some (another method's): start it afresh
+            self.model.ema.updates.zero_()
+            logger.warning(
+                f"ema_decay={self.config.ema_decay}: {model_file} holds no EMA of {len(absent)} of the weights, so "
+                "the average starts at the next training step; until then this policy samples with the trained "
+                "weights."
+            )
+        if unused:
+            logger.info(
+                f"{model_file} holds an EMA of its weights; ema_decay is unset, so this policy samples with the "
+                "trained weights (the EMA is not loaded)."
+            )
+        return [k for k in missing if k not in absent], [k for k in unexpected if k not in unused]
 
     def _check_adoption(
         self, missing: list[str], unexpected: list[str], saved_method: str, model_file: str

@@ -12,6 +12,7 @@ for. Three kinds of field:
 * Every other field may change at load: the inference settings (``num_inference_steps``, ``sampling_noise_scale``,
   ``coarse_inference``, ``fine_step_size``, ``refinement``, ``n_action_steps``, ``device``, compilation), and the
   training-only settings (optimiser, loss weights, shortcut targets) that a fine-tuning run may set anew.
+  ``ema_decay=null`` samples a checkpoint trained with an EMA with its trained weights.
 
 ``method`` is handled by the policy: another method fine-tunes the checkpoint's shared weights (see
 ``CFVLAPolicy._adopt``) and refuses to sample until trained.

@@ -564,3 +564,9 @@ def test_cpu_bf16_detection_reads_the_cpu_flags(tmp_path):
     assert cpu_has_bf16_matmul(cpuinfo("fpu avx2 avx512f avx512_bf16")) is True
     assert cpu_has_bf16_matmul(cpuinfo("fpu avx2 amx_tile amx_bf16")) is True
     assert cpu_has_bf16_matmul(str(tmp_path / "absent")) is None
+
+
+def test_ema_needs_float32_weights(pi05_dir):
+    with pytest.raises(ValueError, match=r"ema_decay needs float32 trained weights.*pi05_dtype=float32"):
+        cfvla_from(pi05_dir, pi05_dtype="bfloat16", ema_decay=0.999)
+    assert cfvla_from(pi05_dir, ema_decay=0.999).model.ema is not None

@@ -162,3 +162,33 @@ def test_config_refuses_the_switch_where_it_cannot_run(monkeypatch):
     with pytest.raises(ValueError, match="backbone=pi05 only"):
         tiny_pi05_config(pi05_int8_prefix=True, backbone="lite")
     assert tiny_pi05_config(pi05_int8_prefix=True, device="cpu").pi05_int8_prefix
+
+
+def test_an_ema_checkpoint_converts_its_average_not_its_trained_weights(pi05_dir, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    trained = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), force_phase=2, ema_decay=0.9))
+    trained.update()  # the first update copies the weights into the average
+    with torch.no_grad():  # then the trained weights move far from it
+        for part in prefix_parts(trained):
+            for p in part.parameters():
+                p.add_(0.5 * torch.randn_like(p))
+    trained.save_pretrained(tmp_path)
+    batch = pi05_batch(with_actions=False)
+    noise = torch.randn(3, CHUNK, 32, generator=torch.Generator().manual_seed(2))
+    actions = {}
+    for name, overrides in (
+        ("average", []),
+        ("int8", ["--pi05_int8_prefix=true"]),
+        ("trained", ["--ema_decay=null"]),
+    ):
+        config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=overrides)
+        policy = CFVLAPolicy.from_pretrained(tmp_path, config=config)
+        torch.manual_seed(1)
+        actions[name] = policy.predict_action_chunk(batch, noise=noise)
+    assert policy.model.ema is None
+
+    def relative(a: str, b: str) -> float:
+        return float((actions[a] - actions[b]).norm() / actions[a].norm())
+
+    assert relative("average", "int8") < 0.02 < relative("average", "trained")

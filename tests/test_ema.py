@@ -1,0 +1,61 @@
+import pytest
+import torch
+from torch import nn
+
+from lerobot_policy_cfvla.ema import WARMUP_STEPS, WeightAverage
+
+
+def _net() -> nn.Module:
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(3, 4), nn.Linear(4, 2))
+    net[0].bias.requires_grad_(False)  # untracked: not trained
+    return net
+
+
+def test_the_average_follows_its_equation_with_the_warm_up():
+    net = _net()
+    ema = WeightAverage(net, decay=0.5)
+    assert ema.names == ["0.weight", "1.weight", "1.bias"]
+    expected = {name: net.get_parameter(name).detach().clone() for name in ema.names}
+    for n in range(5):
+        with torch.no_grad():
+            for p in net.parameters():
+                p.add_(torch.randn_like(p))
+        keep = min(0.5, n / (n + WARMUP_STEPS))
+        for name in ema.names:
+            expected[name] = keep * expected[name] + (1 - keep) * net.get_parameter(name).detach()
+        ema.update(net)
+    assert int(ema.updates) == 5
+    for name in ema.names:
+        torch.testing.assert_close(ema.get_buffer(name.replace(".", "__")), expected[name])
+    # the first update copied the weights (b_0 = 0): not the initial values
+    assert not torch.allclose(expected["0.weight"], _net()[0].weight)
+
+
+def test_swapping_exchanges_weights_and_averages_and_the_trained_weights_come_back():
+    net = _net()
+    ema = WeightAverage(net, decay=0.9)
+    ema.use_average(net, True)  # nothing averaged yet: stays on the trained weights
+    assert not ema.swapped
+    ema.update(net)
+    with torch.no_grad():
+        net[1].weight.add_(1.0)
+    trained = net[1].weight.detach().clone()
+    average = ema.get_buffer("1__weight").clone()
+    parameter = net[1].weight
+    ema.use_average(net, True)
+    assert ema.swapped and net[1].weight is parameter  # same Parameter (the optimizer's), other storage
+    torch.testing.assert_close(net[1].weight.detach(), average)
+    with ema.trained_weights(net):
+        torch.testing.assert_close(net[1].weight.detach(), trained)
+    torch.testing.assert_close(net[1].weight.detach(), average)
+    with pytest.raises(RuntimeError, match="training mode"):
+        ema.update(net)
+    ema.use_average(net, False)
+    torch.testing.assert_close(net[1].weight.detach(), trained)
+
+
+def test_low_precision_weights_are_refused():
+    net = _net().to(torch.bfloat16)
+    with pytest.raises(ValueError, match="float32"):
+        WeightAverage(net, decay=0.9)
