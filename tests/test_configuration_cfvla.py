@@ -154,3 +154,8 @@ def test_ema_decay_must_lie_strictly_between_zero_and_one(decay):
     with pytest.raises(ValueError, match="ema_decay must lie in \\(0, 1\\)"):
         tiny_config(ema_decay=decay)
     assert tiny_config(ema_decay=0.99).ema_decay == 0.99 and tiny_config().ema_decay is None
+
+
+def test_ema_decay_is_refused_for_a_peft_adapter():
+    with pytest.raises(ValueError, match=r"ema_decay=0\.99 with a PEFT adapter"):
+        tiny_config(ema_decay=0.99, use_peft=True)

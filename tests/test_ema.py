@@ -59,3 +59,37 @@ def test_low_precision_weights_are_refused():
     net = _net().to(torch.bfloat16)
     with pytest.raises(ValueError, match="float32"):
         WeightAverage(net, decay=0.9)
+
+
+def test_a_swap_inside_autocast_samples_the_weights_it_swapped_in():
+    net = _net()
+    ema = WeightAverage(net, decay=0.9)
+    ema.update(net)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(torch.randn_like(p))
+    x = torch.randn(5, 3)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        net(x)  # autocast caches bf16 casts of the trained weights
+        ema.use_average(net, True)
+        averaged = net(x)
+    with torch.autocast("cpu", dtype=torch.bfloat16, cache_enabled=False):
+        expected = net(x)
+    torch.testing.assert_close(averaged, expected, rtol=0, atol=0)
+
+
+def test_sharded_weights_are_refused_at_the_first_update(tmp_path):
+    import torch.distributed as dist
+    from torch.distributed.device_mesh import init_device_mesh
+    from torch.distributed.tensor import distribute_tensor
+
+    dist.init_process_group("gloo", init_method=f"file://{tmp_path / 'pg'}", rank=0, world_size=1)
+    try:
+        net = nn.Linear(3, 4)
+        mesh = init_device_mesh("cpu", (1,))
+        net.weight = nn.Parameter(distribute_tensor(net.weight.detach(), mesh))
+        ema = WeightAverage(net, decay=0.9)
+        with pytest.raises(NotImplementedError, match="FSDP"):
+            ema.update(net)
+    finally:
+        dist.destroy_process_group()

@@ -677,3 +677,64 @@ def test_ema_refuses_a_peft_run(make_policy):
     policy, _, _ = make_policy(ema_decay=0.99)
     with pytest.raises(ValueError, match=r"ema_decay.*--peft"):
         policy.wrap_with_peft()
+
+
+@pytest.mark.parametrize(("saved", "new"), [("mip", "flow"), ("flow", "shortcut")])
+def test_fine_tuning_into_another_method_restarts_the_ema_from_the_trained_weights(
+    make_policy, tmp_path, monkeypatch, saved, new
+):
+    import sys
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, pre, _ = make_policy(method=saved, ema_decay=0.9)
+    _train_steps(policy, pre, 3)
+    trained = {k: v.clone() for k, v in policy.model.backbone.state_dict().items()}
+    policy.save_pretrained(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["lerobot-train", f"--policy.path={tmp_path}", f"--policy.method={new}"])
+    overrides = [f"--method={new}", *(["--num_inference_steps=2"] if new == "shortcut" else [])]
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=overrides)
+    adopted = CFVLAPolicy.from_pretrained(tmp_path, config=config)
+    assert int(adopted.model.ema.updates) == 0 and not adopted.model.ema.swapped
+    for name, value in adopted.model.backbone.state_dict().items():
+        if name in trained:
+            torch.testing.assert_close(value, trained[name])  # the trained weights, not the average
+    adopted.train()
+    adopted.update()
+    for name in adopted.model.ema.names:  # the restarted average is a copy of the weights it starts from
+        torch.testing.assert_close(
+            adopted.model.ema.get_buffer(name.replace(".", "__")), adopted.model.backbone.get_parameter(name)
+        )
+
+
+def test_a_load_through_a_parent_module_keeps_weights_and_average_in_their_places(make_policy):
+    policy, pre, _ = make_policy(ema_decay=0.5)
+    _train_steps(policy, pre, 3)
+    state = {k: v.clone() for k, v in policy.state_dict().items()}
+    policy.eval()  # the average is in the weights now
+    parent = torch.nn.ModuleDict({"policy": policy})
+    parent.load_state_dict({f"policy.{k}": v for k, v in state.items()})
+    assert policy.model.ema.swapped  # still sampling with the average
+    policy.train()
+    for key, value in policy.state_dict().items():
+        torch.testing.assert_close(value, state[key])
+    weights = dict(policy.named_parameters())
+    for key, value in state.items():
+        if key in weights:
+            torch.testing.assert_close(weights[key].detach(), value)
+
+
+def test_a_teacher_trained_with_an_ema_teaches_with_its_average(make_policy, tmp_path):
+    from lerobot_policy_cfvla.teacher import load_teacher
+
+    flow, pre, _ = make_policy(method="flow", ema_decay=0.5)
+    _train_steps(flow, pre, 3)
+    flow.save_pretrained(tmp_path / "teacher")
+    pre.save_pretrained(tmp_path / "teacher")
+    ema = flow.model.ema
+    averages = {name: ema.get_buffer(name.replace(".", "__")).clone() for name in ema.names}
+    config = tiny_config(method="shortcut", shortcut_teacher_path=str(tmp_path / "teacher"), ema_decay=0.5)
+    teacher = load_teacher(config, torch.device("cpu"), tiny_stats())
+    assert teacher.model.ema is None  # the trained copy is freed
+    for name, value in averages.items():
+        torch.testing.assert_close(teacher.model.backbone.get_parameter(name).detach(), value)

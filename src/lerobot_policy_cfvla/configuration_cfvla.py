@@ -361,6 +361,11 @@ class CFVLAConfig(PreTrainedConfig):
                 f"ema_decay must lie in (0, 1) (the average's horizon is 1 / (1 - ema_decay) steps, e.g. 0.99 for "
                 f"100) or be null for no EMA, got {self.ema_decay}."
             )
+        if self.ema_decay is not None and self.use_peft:
+            raise ValueError(
+                f"ema_decay={self.ema_decay} with a PEFT adapter: the adapter holds no EMA of the weights, and an "
+                "average of the frozen base would change nothing. Unset ema_decay (--policy.ema_decay=null)."
+            )
         self._validate_pi05()
 
     def _validate_noise_scale(self) -> None:

@@ -17,6 +17,7 @@ from collections.abc import Iterator
 
 import torch
 from torch import nn
+from torch.distributed.tensor import DTensor
 
 WARMUP_STEPS = 10  # b_n = n / (n + WARMUP_STEPS)
 
@@ -38,8 +39,9 @@ class WeightAverage(nn.Module):
             raise ValueError(
                 f"ema_decay needs float32 trained weights, but {len(not_float32)} are not (e.g. {not_float32[0]}: "
                 f"{module.get_parameter(not_float32[0]).dtype}); an average kept in low precision rounds its small "
-                "updates away and stops moving. Train in float32 (for pi05: --policy.pi05_dtype=float32, which "
-                "still allows --policy.use_amp=true), or unset ema_decay."
+                "updates away and stops moving. Train with float32 weights (for pi05: --policy.pi05_dtype=float32, "
+                "which also computes in float32, as lerobot-train takes pi05's mixed precision from pi05_dtype; "
+                "lite may add --policy.use_amp=true), or unset ema_decay."
             )
         for name in self.names:
             self.register_buffer(_key(name), module.get_parameter(name).detach().clone())
@@ -64,8 +66,15 @@ class WeightAverage(nn.Module):
             )
         n = int(self.updates.item())
         keep = min(self.decay, n / (n + WARMUP_STEPS))
-        for param, key in self._pairs(module):
-            getattr(self, key).lerp_(param.detach(), 1.0 - keep)
+        params, shadows = zip(
+            *((p.detach(), self._buffers[key]) for p, key in self._pairs(module)), strict=True
+        )
+        if n == 0 and any(isinstance(p, DTensor) for p in params):
+            raise NotImplementedError(
+                "ema_decay does not support sharded (FSDP) training: its averages are whole copies of the weights. "
+                "Unset ema_decay for an FSDP run, or train with DDP."
+            )
+        torch._foreach_lerp_(list(shadows), list(params), 1.0 - keep)
         self.updates += 1
 
     def swap(self, module: nn.Module) -> None:
@@ -74,6 +83,7 @@ class WeightAverage(nn.Module):
             shadow = self._buffers[key]
             self._buffers[key], param.data = param.data, shadow
         self.swapped = not self.swapped
+        torch.clear_autocast_cache()  # autocast keeps casts per parameter object: they hold the other weights
 
     def use_average(self, module: nn.Module, on: bool) -> None:
         """Put the averages (``on``) or the trained weights into ``module``; the averages only once ``ready``."""

@@ -58,8 +58,8 @@ pip install {{ plugin }}=={{ plugin_version }}   # built on lerobot {{ lerobot_v
 | Action chunk | {{ chunk_size }} steps, {{ n_action_steps }} executed per chunk |
 | Trained | {{ trained_steps }} optimizer steps
 {%- if trained_phase %} (last step in CF phase {{ trained_phase }}){% endif %} |
-{% if ema_decay %}| Sampled weights | EMA of the trained weights (`ema_decay={{ ema_decay }}`, {{ ema_updates }} steps \
-averaged); `--policy.ema_decay=null` samples the trained weights |
+{% if ema_decay and ema_updates %}| Sampled weights | EMA of the trained weights (`ema_decay={{ ema_decay }}`, \
+{{ ema_updates }} steps averaged); `--policy.ema_decay=null` samples the trained weights |
 {% endif %}| Initialised from | {{ init_from }} |
 
 {% if input_features or output_features %}## Inputs and outputs

@@ -87,22 +87,56 @@ def load_device(map_location: str | None) -> str:
 
 
 class CFVLAModel(nn.Module):
-    """Everything saved in ``model.safetensors``: the backbone, the optimizer-step counter and the weights' EMA."""
+    """Everything saved in ``model.safetensors``: the backbone, the optimizer-step counter and the weights' EMA.
+
+    With an EMA, the saved and loaded state always holds the trained weights as the backbone's weights and the
+    average as ``ema.*``, whichever of the two the backbone holds at the time (also when a parent module saves or
+    loads it).
+    """
 
     def __init__(self, config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> None:
         super().__init__()
         self.backbone: Backbone = make_backbone(config, action_dim, spec)
         self.register_buffer("trained_steps", torch.zeros((), dtype=torch.int64))
         self.ema = None if config.ema_decay is None else WeightAverage(self.backbone, config.ema_decay)
+        if self.ema is not None:
+            self.register_load_state_dict_pre_hook(_hold_trained_weights_for_loading)
+            self.register_load_state_dict_post_hook(_restore_weights_after_loading)
 
     @contextmanager
     def trained_weights(self) -> Iterator[None]:
         """Hold the trained weights (not the EMA) in the backbone for the block; a no-op without an EMA."""
-        if self.ema is None or self.backbone.inference_only():  # an int8 prefix keeps what it was built from
+        if self.ema is None:
             yield
             return
         with self.ema.trained_weights(self.backbone):
             yield
+
+    def state_dict(self, *args: Any, **kwargs: Any) -> Any:
+        """Return the state with the trained weights as the weights and the EMA as its own entries, in any mode."""
+        with self.trained_weights():
+            return super().state_dict(*args, **kwargs)
+
+    def restart_average(self) -> None:
+        """Put the trained weights back and restart the EMA from the next training step (a new run's weights)."""
+        if self.ema is not None:
+            self.ema.use_average(self.backbone, False)
+            self.ema.updates.zero_()
+
+    def keep_only_average(self) -> None:
+        """Sample with the average for good and free the trained copy (a frozen teacher, an int8 prefix)."""
+        if self.ema is not None:
+            self.ema.use_average(self.backbone, True)
+            self.ema = None
+
+
+def _hold_trained_weights_for_loading(model: CFVLAModel, *_: Any) -> None:
+    model.__dict__["_average_was_in"] = model.ema.swapped
+    model.ema.use_average(model.backbone, False)
+
+
+def _restore_weights_after_loading(model: CFVLAModel, _incompatible: Any) -> None:
+    model.ema.use_average(model.backbone, model.__dict__.pop("_average_was_in", False))
 
 
 class CFVLAPolicy(PreTrainedPolicy):
@@ -186,9 +220,11 @@ class CFVLAPolicy(PreTrainedPolicy):
         if mode and (reason := self.model.backbone.inference_only()):
             raise RuntimeError(reason)
         ema = self.model.ema if "model" in self._modules else None
-        if ema is not None and not self.model.backbone.inference_only():
+        if ema is not None:
             ema.use_average(self.model.backbone, not mode)  # before the backbone's own switch (int8 prefix)
         super().train(mode)
+        if ema is not None and self.model.backbone.inference_only():  # converted from the average: for good
+            self.model.keep_only_average()
         if not mode or self.__dict__.get("_run_settled", True):
             return self
         self.__dict__["_run_settled"] = True
@@ -201,8 +237,7 @@ class CFVLAPolicy(PreTrainedPolicy):
                 "step counter starts at 0 (--resume=true continues a run instead)."
             )
             self.model.trained_steps.zero_()
-            if self.model.ema is not None:
-                self.model.ema.updates.zero_()  # the average restarts from the weights this run starts from
+            self.model.restart_average()  # from the weights this run starts from
         phase1 = self.config.phase1_steps
         cf_schedule = self.config.method == "cf" and self.config.force_phase is None
         if cf_schedule and run["steps"] <= phase1:  # --steps: the step the run ends at
@@ -256,16 +291,6 @@ class CFVLAPolicy(PreTrainedPolicy):
         after = self.method.stage(self.trained_steps)
         if after != before:
             logger.info(f"CF-VLA: {before} done after {self.trained_steps} steps; {after} starts.")
-
-    def state_dict(self, *args: Any, **kwargs: Any) -> Any:
-        """Return the state with the trained weights as the weights and the EMA as its own entries, in any mode."""
-        with self.model.trained_weights():
-            return super().state_dict(*args, **kwargs)
-
-    def load_state_dict(self, state_dict: Any, *args: Any, **kwargs: Any) -> Any:
-        """Load the trained weights and the EMA into their places, in any mode."""
-        with self.model.trained_weights():
-            return super().load_state_dict(state_dict, *args, **kwargs)
 
     def _mirror_progress_in_config(self) -> None:
         """Write the steps taken and the phase reached into the config (what config.json records)."""
@@ -564,6 +589,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         with loading_checkpoint(), _adopting(saved_method):
             policy = super().from_pretrained(path, **kwargs)
         policy.model.trained_steps.zero_()
+        policy.model.restart_average()  # an average of the other method's training is not this policy's
         policy._refuse_sampling_untrained_adoption(f"method={saved_method} checkpoint {path}")
         return policy
 
@@ -601,19 +627,30 @@ class CFVLAPolicy(PreTrainedPolicy):
         prefix = "model.ema."
         absent = [key for key in missing if key.startswith(prefix)]
         unused = [key for key in unexpected if key.startswith(prefix)]
-        if absent:  # none saved (trained without ema_decay) or only some (another method's): start it afresh
-            self.model.ema.updates.zero_()
-            logger.warning(
-                f"ema_decay={self.config.ema_decay}: {model_file} holds no EMA of {len(absent)} of the weights, so "
-                "the average starts at the next training step; until then this policy samples with the trained "
-                "weights."
-            )
-        if unused:
+        others = [k for k in missing if k not in absent], [k for k in unexpected if k not in unused]
+        if not absent and not unused:
+            return others
+        if self.model.ema is None:
             logger.info(
                 f"{model_file} holds an EMA of its weights; ema_decay is unset, so this policy samples with the "
                 "trained weights (the EMA is not loaded)."
             )
-        return [k for k in missing if k not in absent], [k for k in unexpected if k not in unused]
+            return others
+        # The saved average does not cover exactly the weights this policy trains (none saved, another method's
+        # parameters, other frozen parts): a part-average would mix two models, so it restarts.
+        self.model.ema.updates.zero_()
+        saved = (
+            "holds no EMA of its weights"
+            if f"{prefix}updates" in absent
+            else f"holds an EMA of other weights than this policy trains ({len(absent)} missing, {len(unused)} "
+            "not trained here)"
+        )
+        log = logger.info if _ADOPTING_METHOD.get() is not None else logger.warning
+        log(
+            f"ema_decay={self.config.ema_decay}: {model_file} {saved}, so the average restarts at the next "
+            "training step; until then this policy samples with the trained weights."
+        )
+        return others
 
     def _check_adoption(
         self, missing: list[str], unexpected: list[str], saved_method: str, model_file: str

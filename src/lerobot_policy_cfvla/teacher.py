@@ -66,6 +66,7 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
         teacher_config.pretrained_path = None
         teacher_config.pi05_compile_sampler = False
         teacher_config.pi05_int8_prefix = False  # the teacher's targets are float, as in training
+        teacher_config.ema_decay = None  # the student's setting: a frozen teacher has nothing to average
         teacher = CFVLAPolicy(teacher_config)
     elif saved.get("type") == "cfvla":
         if saved.get("method") != "flow":
@@ -84,6 +85,7 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
         )
     check_statistics(config, dataset_stats, path)
     teacher.to(device).eval()
+    teacher.model.keep_only_average()  # a teacher trained with an EMA teaches with it, as it is evaluated
     teacher.requires_grad_(False)
     if hasattr(teacher.model.backbone, "reuse_time_conditioning"):
         teacher.model.backbone.reuse_time_conditioning = (

@@ -186,7 +186,7 @@ def test_an_ema_checkpoint_converts_its_average_not_its_trained_weights(pi05_dir
         policy = CFVLAPolicy.from_pretrained(tmp_path, config=config)
         torch.manual_seed(1)
         actions[name] = policy.predict_action_chunk(batch, noise=noise)
-    assert policy.model.ema is None
+        assert (policy.model.ema is None) == (name != "average")  # int8 frees the trained copy
 
     def relative(a: str, b: str) -> float:
         return float((actions[a] - actions[b]).norm() / actions[a].norm())
