@@ -30,7 +30,7 @@ from ..common.results import ResultCache, RunSpec, config_key
 from ..sim.dataset import REPO_ID
 from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
-from ..sim.rows import SIM_ROWS_BY_ID, SimRow, finetune_rows, noise_scale_rows, policy_fields
+from ..sim.rows import FINETUNE, SIM_ROWS_BY_ID, SimRow, finetune_rows, noise_scale_rows, policy_fields
 from ..sim.train import finetune_command, finished_training, run_training, same_losses
 
 # 3: the expert branches at a line below the obstacle (BypassGeometry.branch_y) from a fixed start, with
@@ -94,6 +94,24 @@ def ema_rows() -> dict[str, SimRow]:
 
 
 EMA_ROWS = ema_rows()
+# The flow -> shortcut recipe with the EMA throughout: flow10_ema's checkpoint fine-tuned (from its trained weights,
+# its average as the teacher) with an EMA of its own; _raw samples the student's trained weights.
+_FT_EMA_ROWS = finetune_rows(
+    "shortcut_ft_ema",
+    (2, 4),
+    {**FINETUNE, "ema_decay": EMA_DECAY},
+    FINETUNE_STEPS,
+    ", EMA",
+    base="flow10_ema",
+)
+for _row in _FT_EMA_ROWS:
+    EMA_ROWS[_row.id] = _row
+    EMA_ROWS[f"{_row.id}_raw"] = replace(
+        _row,
+        id=f"{_row.id}_raw",
+        label=f"{_row.label}, its trained weights",
+        infer={**_row.infer, "ema_decay": None},
+    )
 BYPASS_ROWS.update(EMA_ROWS)
 # A sweep of the sampling temperature (sampling_noise_scale) on the flow and shortcut checkpoints above: smaller
 # starting noise samples nearer each route's centre; 0 would run the sampler from the noise mean.

@@ -115,3 +115,18 @@ def test_the_flow_to_shortcut_fine_tuning_rows_start_from_the_flow_checkpoint(tm
     assert (
         f"--steps={profile.steps}" in quick
     )  # a smoke profile shorter than the fine-tuning runs its own steps
+
+
+def test_the_ema_rows_pair_each_average_with_its_own_trained_weights():
+    profile = PROFILES["quick"]
+    for row_id in ("flow10_ema", "shortcut2_ema", "shortcut_ft_ema2"):
+        row, raw = tier_row(row_id), tier_row(f"{row_id}_raw")
+        assert row.train["ema_decay"] == raw.train["ema_decay"] == 0.999
+        assert train_spec(row, 0, profile).key == train_spec(raw, 0, profile).key  # one training
+        assert raw.infer == {**row.infer, "ema_decay": None} and "ema_decay" not in row.infer
+    # the EMA trains a checkpoint of its own; the fine-tuning starts from it
+    assert (
+        train_spec(tier_row("flow10_ema"), 0, profile).key != train_spec(tier_row("flow10"), 0, profile).key
+    )
+    ft = train_spec(tier_row("shortcut_ft_ema2"), 0, profile)
+    assert ft.config["init_from"] == train_spec(tier_row("flow10_ema"), 0, profile).key
