@@ -159,3 +159,10 @@ def test_ema_decay_must_lie_strictly_between_zero_and_one(decay):
 def test_ema_decay_is_refused_for_a_peft_adapter():
     with pytest.raises(ValueError, match=r"ema_decay=0\.99 with a PEFT adapter"):
         tiny_config(ema_decay=0.99, use_peft=True)
+
+
+def test_shortcut_ema_targets_are_refused_with_a_teacher_checkpoint():
+    with pytest.raises(ValueError, match=r"shortcut_ema_targets .* unset one"):
+        tiny_config(
+            method="shortcut", num_inference_steps=2, shortcut_teacher_path="t", shortcut_ema_targets=True
+        )

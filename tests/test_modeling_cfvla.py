@@ -738,3 +738,44 @@ def test_a_teacher_trained_with_an_ema_teaches_with_its_average(make_policy, tmp
     assert teacher.model.ema is None  # the trained copy is freed
     for name, value in averages.items():
         torch.testing.assert_close(teacher.model.backbone.get_parameter(name).detach(), value)
+
+
+def test_shortcut_ema_targets_are_the_averaged_networks_own_targets(make_policy):
+    from lerobot_policy_cfvla.methods.shortcut import consistency_target
+    from lerobot_policy_cfvla.teacher import rows_of
+
+    policy, pre, _ = make_policy(
+        method="shortcut",
+        num_inference_steps=2,
+        shortcut_targets="consistency",
+        shortcut_map_fraction=0.75,
+        ema_decay=0.5,
+        shortcut_ema_targets=True,
+    )
+    _train_steps(policy, pre, 3)  # an average that differs from the trained weights
+    recorded = {}
+    original = policy.method._targets
+
+    def recording(expert, x_t, t, d, rows, teacher, average):
+        recorded.update(x_t=x_t, t=t, d=d, rows=rows, out=original(expert, x_t, t, d, rows, teacher, average))
+        return recorded["out"]
+
+    policy.method._targets = recording
+    batch = pre(raw_batch(4, seed=11))
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert not policy.model.ema.swapped  # the trained weights are back for the backward pass and the step
+    backbone = policy.model.backbone
+
+    def own_targets():
+        with torch.no_grad():
+            expert = backbone.expert(backbone.encode(rows_of(batch, recorded["rows"], 4)))
+            return consistency_target(expert, recorded["x_t"], recorded["t"], recorded["d"])
+
+    trained_targets = own_targets()
+    policy.eval()  # the average in the weights
+    torch.testing.assert_close(recorded["out"], own_targets(), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(recorded["out"], trained_targets, atol=1e-4)
+    without, _, _ = make_policy(method="shortcut", num_inference_steps=2, shortcut_ema_targets=True)
+    with pytest.raises(ValueError, match="ema_decay is unset"):
+        without.forward(pre(raw_batch(4)))

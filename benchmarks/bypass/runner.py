@@ -74,15 +74,22 @@ EMA_DECAY = 0.999
 
 
 def ema_rows() -> dict[str, SimRow]:
-    """``<method><k>_ema`` (sampled with the average) and ``<method><k>_ema_raw`` (its trained weights)."""
+    """``<prefix><k>_ema`` (sampled with the average) and ``<prefix><k>_ema_raw`` (its trained weights)."""
     rows = {}
-    for method, label, nfes in (
-        ("flow", "flow", (10, 2)),
-        ("shortcut", "shortcut (distil, own d_min)", (2, 4)),
+    ema = {"ema_decay": EMA_DECAY}
+    for prefix, label, train, nfes in (
+        ("flow", "flow", {"method": "flow", **ema}, (10, 2)),
+        ("shortcut", "shortcut (distil, own d_min)", {"method": "shortcut", **ema}, (2, 4)),
+        # Frans et al.'s reference code computes the network's own targets with its EMA too
+        (
+            "shortcut_emat",
+            "shortcut (distil, own d_min, targets from the EMA)",
+            {"method": "shortcut", **ema, "shortcut_ema_targets": True},
+            (2, 4),
+        ),
     ):
-        train = {"method": method, "ema_decay": EMA_DECAY}
         for k in nfes:
-            name, text = f"{method}{k}_ema", f"{label} + EMA {EMA_DECAY}, NFE {k}"
+            name, text = f"{prefix}{k}_ema", f"{label} + EMA {EMA_DECAY}, NFE {k}"
             rows[name] = SimRow(name, text, train, {"num_inference_steps": k})
             rows[f"{name}_raw"] = SimRow(
                 f"{name}_raw",

@@ -184,6 +184,8 @@ class CFVLAConfig(PreTrainedConfig):
     shortcut_grid: int = SHORTCUT.shortcut_grid
     shortcut_teacher_path: str | None = SHORTCUT.shortcut_teacher_path
     shortcut_teacher_steps: int = SHORTCUT.shortcut_teacher_steps
+    # the network's own flow-map targets computed with the EMA of its weights (needs ema_decay; Frans et al.)
+    shortcut_ema_targets: bool = SHORTCUT.shortcut_ema_targets
 
     # --- lite backbone ----------------------------------------------------------------------------
     lite_dim: int = 192
@@ -419,6 +421,11 @@ class CFVLAConfig(PreTrainedConfig):
         if self.shortcut_teacher_path is not None and self.shortcut_targets != "distill":
             raise ValueError(
                 "shortcut_teacher_path is only read with shortcut_targets=distill; set one or unset the other."
+            )
+        if self.shortcut_teacher_path is not None and self.shortcut_ema_targets:
+            raise ValueError(
+                "shortcut_ema_targets computes the network's own targets with its EMA, but shortcut_teacher_path "
+                "makes the frozen teacher compute them: unset one."
             )
 
     def _validate_pi05(self) -> None:

@@ -91,14 +91,18 @@ class WeightAverage(nn.Module):
             self.swap(module)
 
     @contextlib.contextmanager
-    def trained_weights(self, module: nn.Module) -> Iterator[None]:
-        """Hold the trained weights in ``module`` for the block (saving, loading), then restore the state."""
+    def holding(self, module: nn.Module, average: bool) -> Iterator[None]:
+        """Hold the averages (``average``) or the trained weights in ``module`` for the block, then restore."""
         was = self.swapped
-        self.use_average(module, False)
+        self.use_average(module, average)
         try:
             yield
         finally:
             self.use_average(module, was)
+
+    def trained_weights(self, module: nn.Module) -> contextlib.AbstractContextManager[None]:
+        """Hold the trained weights in ``module`` for the block (saving, loading), then restore the state."""
+        return self.holding(module, average=False)
 
 
 __all__ = ["WARMUP_STEPS", "WeightAverage"]

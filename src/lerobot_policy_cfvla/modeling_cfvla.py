@@ -360,7 +360,10 @@ class CFVLAPolicy(PreTrainedPolicy):
         backbone = self.model.backbone
         expert = backbone.expert(backbone.encode(batch))
         teacher = self._teacher_factory(batch, actions.shape[0]) if self.method.needs_teacher else None
-        out = self.method.loss(expert, actions, noise, mask, self.trained_steps, teacher)
+        average = {}
+        if getattr(self.method, "needs_average", False):
+            average["average"] = self._average_factory(batch, actions.shape[0])
+        out = self.method.loss(expert, actions, noise, mask, self.trained_steps, teacher, **average)
         if not torch.isfinite(out.per_sample).all():
             self._raise_not_finite(batch, out.logs)
         loss = out.per_sample if reduction == "none" else out.per_sample.mean()
@@ -381,6 +384,33 @@ class CFVLAPolicy(PreTrainedPolicy):
             f"{inputs or 'none'}; parameters with NaN/inf: {weights[:5] or 'none'}. Clean the dataset entries "
             "named, or lower --policy.optimizer_lr if the parameters diverged."
         )
+
+    def _average_factory(self, batch: dict[str, Tensor], size: int):
+        """Return a function of batch rows -> the network with its EMA weights on them.
+
+        Until the first update has been averaged, the trained weights stand in for the average.
+        """
+        ema, backbone = self.model.ema, self.model.backbone
+        if ema is None:
+            raise ValueError(
+                "shortcut_ema_targets=true computes the flow-map targets with the EMA of the weights, but "
+                "ema_decay is unset: set --policy.ema_decay (e.g. 0.999) or --policy.shortcut_ema_targets=false."
+            )
+
+        def on_rows(index: Tensor):
+            if not ema.ready:  # nothing averaged yet (the run's first step): the trained weights
+                return backbone.expert(backbone.encode(rows_of(batch, index, size)))
+            with torch.no_grad(), ema.holding(backbone, average=True):
+                context = backbone.encode(rows_of(batch, index, size))
+            inner = backbone.expert(context)
+
+            def averaged(*args: Any) -> Any:
+                with ema.holding(backbone, average=True):
+                    return inner(*args)
+
+            return averaged
+
+        return on_rows
 
     def _teacher_factory(self, batch: dict[str, Tensor], size: int):
         """Return a function of batch rows -> the frozen teacher's expert on them (the teacher is read once)."""

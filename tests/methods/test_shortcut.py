@@ -107,9 +107,9 @@ def test_loss_equals_hand_computed_terms_for_a_linear_expert():
     recorded = {}
     original = method._targets
 
-    def recording(expert_, x_t, t, d, rows, teacher):
+    def recording(expert_, x_t, t, d, rows, teacher, average):
         recorded.update(x_t=x_t, t=t, d=d, rows=rows)
-        return original(expert_, x_t, t, d, rows, teacher)
+        return original(expert_, x_t, t, d, rows, teacher, average)
 
     method._targets = recording
     torch.manual_seed(3)
@@ -167,6 +167,29 @@ def test_distill_with_a_teacher_uses_the_teacher_not_the_student():
     assert bool((out.per_sample[map_rows] > 0).all())
     with pytest.raises(RuntimeError, match="teacher"):
         method.loss(student, a, torch.randn_like(a), torch.ones_like(a))
+
+
+@pytest.mark.parametrize("targets", ["consistency", "distill"])
+def test_ema_targets_come_from_the_averaged_network_not_the_trained_one(targets):
+    a = _target(batch=8)
+    settings = ShortcutSettings(
+        shortcut_targets=targets, shortcut_map_fraction=0.5, shortcut_ema_targets=True
+    )
+    method = ShortcutMethod(settings)
+    assert method.needs_average and not method.needs_teacher
+    trained = StepOracle(torch.zeros_like(a))  # wrong trained weights: the targets must not come from them
+    asked = []
+
+    def average(rows):
+        asked.append(rows.clone())
+        return StepOracle(a[rows])  # the average is the exact flow map
+
+    out = method.loss(trained, a, torch.randn_like(a), torch.ones_like(a), average=average)
+    assert len(asked) == 1 and len(trained.steps) == 1  # the trained network ran the gradient pass only
+    assert bool((out.per_sample[asked[0]] > 0).all())
+    assert not ShortcutMethod(
+        ShortcutSettings(shortcut_teacher_path="t", shortcut_ema_targets=True)
+    ).needs_average
 
 
 def test_flow_rows_are_trained_at_the_smallest_step():

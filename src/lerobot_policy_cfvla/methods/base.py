@@ -65,7 +65,8 @@ class Method(Protocol):
 
     ``step`` is the number of optimizer steps taken so far (a method with stages, such as CF's Phase I / II,
     reads its stage from it; the others ignore it). ``teacher`` is a frozen expert on the same observations,
-    given to methods whose ``needs_teacher`` is true.
+    given to methods whose ``needs_teacher`` is true. A method whose ``needs_average`` is true (an optional
+    attribute) also takes ``average=``: rows -> the same network with the EMA of its weights on those rows.
     """
 
     spec: ExpertSpec

@@ -41,6 +41,9 @@ class ShortcutSettings:
     shortcut_grid: int = 8  # d_min = 1 / grid; flow-map steps d = 2/grid, 4/grid, ..., 1 (powers of two)
     shortcut_teacher_path: str | None = None  # distill: frozen flow checkpoint; None = own d_min prediction
     shortcut_teacher_steps: int = 8  # distill: Euler steps of the teacher per flow-map target
+    shortcut_ema_targets: bool = (
+        False  # own targets (consistency, distill without teacher) from the weights' EMA
+    )
     flow_time_beta_alpha: float = 1.5  # flow-matching part: t = Beta(alpha, beta) * 0.999 + 0.001 (pi0.5)
     flow_time_beta_beta: float = 1.0
 
@@ -106,6 +109,8 @@ class ShortcutMethod:
         self.needs_teacher = (
             settings.shortcut_targets == "distill" and settings.shortcut_teacher_path is not None
         )
+        # the targets come from the network itself, through the given average of its weights (Frans et al.)
+        self.needs_average = settings.shortcut_ema_targets and not self.needs_teacher
 
     @property
     def min_step(self) -> float:
@@ -116,10 +121,17 @@ class ShortcutMethod:
         return sample_time_beta(n, device, alpha=alpha, beta=beta, scale=0.999, offset=0.001)
 
     def _targets(
-        self, expert: Expert, x_t: Tensor, t: Tensor, d: Tensor, rows: Tensor, teacher: TeacherFactory | None
+        self,
+        expert: Expert,
+        x_t: Tensor,
+        t: Tensor,
+        d: Tensor,
+        rows: Tensor,
+        teacher: TeacherFactory | None,
+        average: TeacherFactory | None,
     ) -> Tensor:
         """Flow-map targets for the rows ``rows`` of the batch (their contexts only)."""
-        own = _rows(expert, rows)
+        own = _rows(expert, rows) if average is None else average(rows)
         if self.s.shortcut_targets == "consistency":
             return consistency_target(own, x_t, t, d)
         if self.needs_teacher:
@@ -147,11 +159,13 @@ class ShortcutMethod:
         mask: Tensor,
         step: int = 0,
         teacher: TeacherFactory | None = None,
+        average: TeacherFactory | None = None,
     ) -> LossOutput:
         """``|s(x_t, t, d_min) - (eps - a)|^2`` on the flow rows, ``|s(x_t, t, d) - sg(s_tgt)|^2`` on the map rows.
 
         One gradient pass of the expert over the whole batch (each row at its own t and d); the flow-map
-        targets cost 2 (consistency) or N (distill) no-grad passes over the map rows only.
+        targets cost 2 (consistency) or N (distill) no-grad passes over the map rows only. ``average`` (rows ->
+        the network with its EMA weights on them) computes the targets the network makes itself, when given.
         """
         batch, device = actions.shape[0], actions.device
         num_map = map_rows_count(batch, self.s.shortcut_map_fraction, device)
@@ -165,7 +179,7 @@ class ShortcutMethod:
         x_t = time[:, None, None] * noise + (1.0 - time[:, None, None]) * actions
         if num_map:
             with torch.no_grad():  # the targets, and the context rows they are computed on, carry no gradient
-                map_target = self._targets(expert, x_t[map_rows], map_t, map_d, map_rows, teacher)
+                map_target = self._targets(expert, x_t[map_rows], map_t, map_d, map_rows, teacher, average)
             target = target.index_copy(0, map_rows, map_target)
         per_element = flow_map_loss(expert(x_t, time, d).velocity, target)
         per_sample = masked_mean(per_element, mask)
