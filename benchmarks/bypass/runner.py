@@ -67,6 +67,12 @@ BYPASS_ROWS = {
 # The plugin's flow -> shortcut recipe (sim.rows.finetune_rows) with this tier's budget: FINETUNE_STEPS more steps.
 FINETUNE_STEPS = 500
 BYPASS_ROWS.update({row.id: row for row in finetune_rows("shortcut_ft", (1, 2, 4), steps=FINETUNE_STEPS)})
+# The same recipe three times as long (1500 steps, the flow row's own budget; LeRobot fits lite's schedule to the
+# run: a warm-up of 1/60 of the steps, then a cosine decay to 3e-5 at the last step).
+LONG_FINETUNE_STEPS = 1500
+BYPASS_ROWS.update(
+    {row.id: row for row in finetune_rows("shortcut_ftlong", (2, 4), steps=LONG_FINETUNE_STEPS)}
+)
 # An EMA of the weights (ema_decay; its warm-up makes the horizon ~150 steps at the end of 1500) on flow and on
 # the shortcut from scratch; each checkpoint is also sampled with its trained weights (ema_decay=null at
 # evaluation), so the average is compared with the weights it averages on one training.
@@ -144,6 +150,8 @@ ROW_IDS = (
     "shortcut_ft1",
     "shortcut_ft2",
     "shortcut_ft4",
+    "shortcut_ftlong2",
+    "shortcut_ftlong4",
     "act",
     "diffusion",
     *NOISE_SCALE_ROW_IDS,

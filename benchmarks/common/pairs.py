@@ -32,6 +32,8 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     ("shortcut2_ema", "shortcut2_ema_raw"),
     ("shortcut2_ema", "flow10_ema"),
     ("shortcut2_ema", "flow10"),
+    ("shortcut_ftlong2", "shortcut_ft2"),
+    ("shortcut_ftlong2", "flow10"),
     ("shortcut_emat2_ema", "shortcut2_ema"),
     ("shortcut_emat2_ema", "flow10_ema"),
     ("shortcut_ft_ema2", "shortcut_ft_ema2_raw"),
