@@ -35,6 +35,7 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     ("shortcut_ftlong2", "shortcut_ft2"),
     ("shortcut_ftlong2", "flow10"),
     ("shortcut_emat2_ema", "shortcut2_ema"),
+    ("shortcut_emat2_ema_raw", "shortcut2_ema_raw"),  # what the EMA targets did to the trained weights
     ("shortcut_emat2_ema", "flow10_ema"),
     ("shortcut_ft_ema2", "shortcut_ft_ema2_raw"),
     ("shortcut_ft_ema2", "flow10_ema"),
