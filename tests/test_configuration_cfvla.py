@@ -166,3 +166,14 @@ def test_shortcut_ema_targets_are_refused_with_a_teacher_checkpoint():
         tiny_config(
             method="shortcut", num_inference_steps=2, shortcut_teacher_path="t", shortcut_ema_targets=True
         )
+
+
+def test_shortcut_ema_targets_are_refused_where_nothing_reads_them():
+    with pytest.raises(ValueError, match="shortcut_ema_targets is only read by method=shortcut"):
+        tiny_config(method="flow", shortcut_ema_targets=True)
+    with pytest.raises(
+        ValueError, match="shortcut_map_fraction=0 trains no flow-map rows, so shortcut_ema_targets"
+    ):
+        tiny_config(
+            method="shortcut", num_inference_steps=2, shortcut_map_fraction=0.0, shortcut_ema_targets=True
+        )

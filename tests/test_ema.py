@@ -93,3 +93,11 @@ def test_sharded_weights_are_refused_at_the_first_update(tmp_path):
             ema.update(net)
     finally:
         dist.destroy_process_group()
+
+
+def test_weights_of_another_shape_than_their_averages_are_refused():
+    net = _net()
+    ema = WeightAverage(net, decay=0.9)
+    net[1].weight = nn.Parameter(torch.zeros(1, 4))  # e.g. a flat shard of FSDP1
+    with pytest.raises(NotImplementedError, match="FSDP"):
+        ema.update(net)

@@ -779,3 +779,34 @@ def test_shortcut_ema_targets_are_the_averaged_networks_own_targets(make_policy)
     without, _, _ = make_policy(method="shortcut", num_inference_steps=2, shortcut_ema_targets=True)
     with pytest.raises(ValueError, match="ema_decay is unset"):
         without.forward(pre(raw_batch(4)))
+
+
+def test_ema_targets_leave_batchnorm_statistics_to_the_gradient_pass(make_policy):
+    policy, pre, _ = make_policy(
+        method="shortcut",
+        num_inference_steps=2,
+        lite_vision_encoder="resnet18",
+        shortcut_map_fraction=0.75,
+        ema_decay=0.5,
+        shortcut_ema_targets=True,
+    )
+    norms = [m for m in policy.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert norms
+    policy.train()
+    policy.forward(
+        pre(raw_batch(4))
+    )  # the first step: nothing averaged yet, the trained weights make the targets
+    assert all(int(m.num_batches_tracked) == 1 for m in norms)
+    policy.update()
+    policy.forward(pre(raw_batch(4, seed=1)))  # now through the average
+    assert all(int(m.num_batches_tracked) == 2 and m.training for m in norms)
+
+
+def test_a_kept_average_survives_a_later_load(make_policy):
+    policy, pre, _ = make_policy(ema_decay=0.5)
+    _train_steps(policy, pre, 2)
+    policy.eval()
+    state = {k: v for k, v in policy.state_dict().items() if not k.startswith("model.ema.")}
+    policy.model.keep_only_average()
+    policy.load_state_dict(state)  # the load hooks have no average to move any more
+    assert policy.model.ema is None

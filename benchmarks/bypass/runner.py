@@ -79,6 +79,16 @@ BYPASS_ROWS.update(
 EMA_DECAY = 0.999
 
 
+def with_trained_weights(row: SimRow) -> SimRow:
+    """``<id>_raw``: an EMA row's checkpoint sampled with its trained weights (``ema_decay=null`` at evaluation)."""
+    return replace(
+        row,
+        id=f"{row.id}_raw",
+        label=f"{row.label}, its trained weights",
+        infer={**row.infer, "ema_decay": None},
+    )
+
+
 def ema_rows() -> dict[str, SimRow]:
     """``<prefix><k>_ema`` (sampled with the average) and ``<prefix><k>_ema_raw`` (its trained weights)."""
     rows = {}
@@ -95,14 +105,11 @@ def ema_rows() -> dict[str, SimRow]:
         ),
     ):
         for k in nfes:
-            name, text = f"{prefix}{k}_ema", f"{label} + EMA {EMA_DECAY}, NFE {k}"
-            rows[name] = SimRow(name, text, train, {"num_inference_steps": k})
-            rows[f"{name}_raw"] = SimRow(
-                f"{name}_raw",
-                f"{text}, its trained weights",
-                train,
-                {"num_inference_steps": k, "ema_decay": None},
+            name = f"{prefix}{k}_ema"
+            rows[name] = SimRow(
+                name, f"{label} + EMA {EMA_DECAY}, NFE {k}", train, {"num_inference_steps": k}
             )
+            rows[f"{name}_raw"] = with_trained_weights(rows[name])
     return rows
 
 
@@ -118,13 +125,7 @@ _FT_EMA_ROWS = finetune_rows(
     base="flow10_ema",
 )
 for _row in _FT_EMA_ROWS:
-    EMA_ROWS[_row.id] = _row
-    EMA_ROWS[f"{_row.id}_raw"] = replace(
-        _row,
-        id=f"{_row.id}_raw",
-        label=f"{_row.label}, its trained weights",
-        infer={**_row.infer, "ema_decay": None},
-    )
+    EMA_ROWS[_row.id], EMA_ROWS[f"{_row.id}_raw"] = _row, with_trained_weights(_row)
 BYPASS_ROWS.update(EMA_ROWS)
 # A sweep of the sampling temperature (sampling_noise_scale) on the flow and shortcut checkpoints above: smaller
 # starting noise samples nearer each route's centre; 0 would run the sampler from the noise mean.

@@ -45,17 +45,15 @@ def finetune_rows(
     steps: int = FINETUNE_STEPS,
     detail: str = "",
     base: str = "flow10",
-    infer: dict[str, Any] | None = None,
 ) -> tuple[SimRow, ...]:
     """Rows ``<name><k>`` for each NFE k: the ``base`` row's checkpoint fine-tuned with ``train`` for ``steps``
-    steps (one training), sampled with k steps (and ``infer``); ``detail`` names what differs from the recipe in
-    the label."""
+    steps (one training), sampled with k steps; ``detail`` names what differs from the recipe in the label."""
     return tuple(
         SimRow(
             f"{name}{k}",
             f"shortcut fine-tuned from flow ({steps} steps, flow teacher{detail}), NFE {k}",
             train,
-            {"num_inference_steps": k, **(infer or {})},
+            {"num_inference_steps": k},
             init_from=base,
             init_steps=steps,
         )

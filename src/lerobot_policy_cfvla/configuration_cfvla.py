@@ -402,16 +402,18 @@ class CFVLAConfig(PreTrainedConfig):
         if self.shortcut_teacher_path is not None and not str(self.shortcut_teacher_path).strip():
             raise ValueError("shortcut_teacher_path must be a checkpoint (directory or hub id) or null.")
         if self.method != "shortcut":
-            if self.shortcut_teacher_path is not None:
-                raise ValueError(
-                    f"shortcut_teacher_path is only read by method=shortcut (method={self.method}): unset it."
-                )
+            for name in ("shortcut_teacher_path", "shortcut_ema_targets"):
+                if getattr(self, name) not in (None, False):
+                    raise ValueError(
+                        f"{name} is only read by method=shortcut (method={self.method}): unset it."
+                    )
             return
-        if self.shortcut_teacher_path is not None and self.shortcut_map_fraction == 0:
-            raise ValueError(
-                "shortcut_map_fraction=0 trains no flow-map rows, so the teacher would never be used: raise "
-                "shortcut_map_fraction or unset shortcut_teacher_path."
-            )
+        for name in ("shortcut_teacher_path", "shortcut_ema_targets"):
+            if getattr(self, name) not in (None, False) and self.shortcut_map_fraction == 0:
+                raise ValueError(
+                    f"shortcut_map_fraction=0 trains no flow-map rows, so {name} would never be used: raise "
+                    f"shortcut_map_fraction or unset {name}."
+                )
         k = self.num_inference_steps
         if k & (k - 1) or k > grid:
             raise ValueError(

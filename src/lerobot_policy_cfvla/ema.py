@@ -69,10 +69,10 @@ class WeightAverage(nn.Module):
         params, shadows = zip(
             *((p.detach(), self._buffers[key]) for p, key in self._pairs(module)), strict=True
         )
-        if n == 0 and any(isinstance(p, DTensor) for p in params):
+        if any(isinstance(p, DTensor) or p.shape != s.shape for p, s in zip(params, shadows, strict=True)):
             raise NotImplementedError(
-                "ema_decay does not support sharded (FSDP) training: its averages are whole copies of the weights. "
-                "Unset ema_decay for an FSDP run, or train with DDP."
+                "ema_decay does not support sharded (FSDP) training: its averages are whole copies of the weights, "
+                "and these weights are sharded. Unset ema_decay for an FSDP run, or train with DDP."
             )
         torch._foreach_lerp_(list(shadows), list(params), 1.0 - keep)
         self.updates += 1

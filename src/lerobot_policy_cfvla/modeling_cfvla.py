@@ -25,6 +25,7 @@ from .backbones.pi05_checkpoint import checkpoint_config
 from .configuration_cfvla import NOISE_SCALED_METHODS, CFVLAConfig
 from .ema import WeightAverage
 from .methods import ExpertSpec, Method, make_method
+from .methods.base import ExpertFactory
 from .reload import TRAINED_FOR_FIELDS, changed_fields, check_processor_settings, check_structure, describe
 from .teacher import load_teacher, rows_of
 
@@ -131,12 +132,14 @@ class CFVLAModel(nn.Module):
 
 
 def _hold_trained_weights_for_loading(model: CFVLAModel, *_: Any) -> None:
-    model.__dict__["_average_was_in"] = model.ema.swapped
-    model.ema.use_average(model.backbone, False)
+    if model.ema is not None:  # None once keep_only_average() has made the average the weights
+        model.__dict__["_average_was_in"] = model.ema.swapped
+        model.ema.use_average(model.backbone, False)
 
 
 def _restore_weights_after_loading(model: CFVLAModel, _incompatible: Any) -> None:
-    model.ema.use_average(model.backbone, model.__dict__.pop("_average_was_in", False))
+    if model.ema is not None:
+        model.ema.use_average(model.backbone, model.__dict__.pop("_average_was_in", False))
 
 
 class CFVLAPolicy(PreTrainedPolicy):
@@ -361,8 +364,14 @@ class CFVLAPolicy(PreTrainedPolicy):
         expert = backbone.expert(backbone.encode(batch))
         teacher = self._teacher_factory(batch, actions.shape[0]) if self.method.needs_teacher else None
         average = {}
-        if getattr(self.method, "needs_average", False):
-            average["average"] = self._average_factory(batch, actions.shape[0])
+        if self.method.needs_average:
+            if self.model.ema is None:
+                raise ValueError(
+                    "shortcut_ema_targets=true computes the flow-map targets with the EMA of the weights, but "
+                    "ema_decay is unset: set --policy.ema_decay (e.g. 0.999) or --policy.shortcut_ema_targets=false."
+                )
+            if self.model.ema.ready:  # before the first averaged step, the trained weights make the targets
+                average["average"] = self._average_factory(batch, actions.shape[0])
         out = self.method.loss(expert, actions, noise, mask, self.trained_steps, teacher, **average)
         if not torch.isfinite(out.per_sample).all():
             self._raise_not_finite(batch, out.logs)
@@ -385,27 +394,37 @@ class CFVLAPolicy(PreTrainedPolicy):
             "named, or lower --policy.optimizer_lr if the parameters diverged."
         )
 
-    def _average_factory(self, batch: dict[str, Tensor], size: int):
-        """Return a function of batch rows -> the network with its EMA weights on them.
+    def _average_factory(self, batch: dict[str, Tensor], size: int) -> ExpertFactory:
+        """Return a function of batch rows -> the network with its EMA weights on them (no grad).
 
-        Until the first update has been averaged, the trained weights stand in for the average.
+        Normalisation statistics (BatchNorm) are left as the gradient pass set them.
         """
         ema, backbone = self.model.ema, self.model.backbone
-        if ema is None:
-            raise ValueError(
-                "shortcut_ema_targets=true computes the flow-map targets with the EMA of the weights, but "
-                "ema_decay is unset: set --policy.ema_decay (e.g. 0.999) or --policy.shortcut_ema_targets=false."
-            )
+
+        @contextmanager
+        def averaged_network() -> Iterator[None]:
+            norms = [
+                m for m in backbone.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training
+            ]
+            for norm in norms:
+                norm.eval()
+            try:
+                with torch.no_grad(), ema.holding(backbone, average=True):
+                    yield
+            finally:
+                for norm in norms:
+                    norm.train()
 
         def on_rows(index: Tensor):
-            if not ema.ready:  # nothing averaged yet (the run's first step): the trained weights
-                return backbone.expert(backbone.encode(rows_of(batch, index, size)))
-            with torch.no_grad(), ema.holding(backbone, average=True):
-                context = backbone.encode(rows_of(batch, index, size))
+            with averaged_network():
+                # select() gives a joint-mode context (pi05 gradient checkpointing) a no-grad prefix cache
+                context = backbone.select(
+                    backbone.encode(rows_of(batch, index, size)), torch.arange(len(index))
+                )
             inner = backbone.expert(context)
 
             def averaged(*args: Any) -> Any:
-                with ema.holding(backbone, average=True):
+                with averaged_network():
                     return inner(*args)
 
             return averaged

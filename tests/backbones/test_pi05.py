@@ -570,3 +570,27 @@ def test_ema_needs_float32_weights(pi05_dir):
     with pytest.raises(ValueError, match=r"ema_decay needs float32 trained weights.*pi05_dtype=float32"):
         cfvla_from(pi05_dir, pi05_dtype="bfloat16", ema_decay=0.999)
     assert cfvla_from(pi05_dir, ema_decay=0.999).model.ema is not None
+
+
+def test_shortcut_ema_targets_with_gradient_checkpointing_give_the_cached_loss_and_gradients(pi05_dir):
+    fields = {"method": "shortcut", "num_inference_steps": 2, "ema_decay": 0.5, "shortcut_ema_targets": True}
+    cached = cfvla_from(pi05_dir, **fields).train()
+    cached.update()  # the average copies the weights; then the weights move away from it
+    with torch.no_grad():
+        for p in cached.model.backbone.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    checkpointed = cfvla_from(pi05_dir, pi05_gradient_checkpointing=True, **fields).train()
+    checkpointed.load_state_dict(cached.state_dict())
+    assert checkpointed.model.ema.ready and checkpointed.model.backbone.joint_passes
+    results = []
+    for policy in (cached, checkpointed):
+        torch.manual_seed(3)
+        loss, logs = policy.forward(pi05_batch(seed=4))
+        loss.backward()
+        assert logs["map_rows"] > 0 and not policy.model.ema.swapped
+        results.append(
+            (loss.detach(), {n: p.grad for n, p in policy.named_parameters() if p.grad is not None})
+        )
+    (loss_a, grads_a), (loss_b, grads_b) = results
+    torch.testing.assert_close(loss_a, loss_b, rtol=0, atol=PARITY_ATOL)
+    assert_same_gradients(grads_a, grads_b)

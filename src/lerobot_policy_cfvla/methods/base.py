@@ -48,8 +48,10 @@ class SubsetExpert(Expert, Protocol):
 # Kept for readers of older code: a predictor is an expert.
 Predictor = Expert
 
-# A function that returns a frozen teacher expert on the given rows (1-d index) of the training batch.
-TeacherFactory = Callable[[Tensor], Expert]
+# A function that returns an expert on the given rows (1-d index) of the training batch: a frozen teacher, or the
+# network itself with the EMA of its weights.
+ExpertFactory = Callable[[Tensor], Expert]
+TeacherFactory = ExpertFactory
 
 
 @dataclass
@@ -65,12 +67,13 @@ class Method(Protocol):
 
     ``step`` is the number of optimizer steps taken so far (a method with stages, such as CF's Phase I / II,
     reads its stage from it; the others ignore it). ``teacher`` is a frozen expert on the same observations,
-    given to methods whose ``needs_teacher`` is true. A method whose ``needs_average`` is true (an optional
-    attribute) also takes ``average=``: rows -> the same network with the EMA of its weights on those rows.
+    given to methods whose ``needs_teacher`` is true. A method whose ``needs_average`` is true also takes
+    ``average=`` (once the EMA has averaged a step): rows -> the same network with the EMA of its weights on them.
     """
 
     spec: ExpertSpec
     needs_teacher: bool
+    needs_average: bool
 
     def loss(
         self,

@@ -68,6 +68,7 @@ class CFMethod:
     """Coarse-to-fine objective (Phase I warm-up, Phase II joint) and its two-step sampler."""
 
     needs_teacher = False
+    needs_average = False
 
     def __init__(self, settings: CFSettings) -> None:
         self.s = settings

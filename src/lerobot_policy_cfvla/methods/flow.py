@@ -44,6 +44,7 @@ class FlowMethod:
 
     spec = ExpertSpec()
     needs_teacher = False
+    needs_average = False
 
     def __init__(self, settings: FlowSettings) -> None:
         self.s = settings

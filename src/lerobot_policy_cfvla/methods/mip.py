@@ -27,6 +27,7 @@ class MIPMethod:
 
     spec = ExpertSpec()
     needs_teacher = False
+    needs_average = False
 
     def __init__(self, settings: MIPSettings) -> None:
         self.s = settings

@@ -26,7 +26,7 @@ import torch
 from lerobot.policies.common.flow_matching import euler_integrate, sample_time_beta
 from torch import Tensor
 
-from .base import Expert, ExpertSpec, LossOutput, TeacherFactory, masked_mean
+from .base import Expert, ExpertFactory, ExpertSpec, LossOutput, TeacherFactory, masked_mean
 
 SHORTCUT_TARGETS = ("distill", "consistency")
 
@@ -41,9 +41,7 @@ class ShortcutSettings:
     shortcut_grid: int = 8  # d_min = 1 / grid; flow-map steps d = 2/grid, 4/grid, ..., 1 (powers of two)
     shortcut_teacher_path: str | None = None  # distill: frozen flow checkpoint; None = own d_min prediction
     shortcut_teacher_steps: int = 8  # distill: Euler steps of the teacher per flow-map target
-    shortcut_ema_targets: bool = (
-        False  # own targets (consistency, distill without teacher) from the weights' EMA
-    )
+    shortcut_ema_targets: bool = False  # own targets (consistency, distill, no teacher) from the EMA
     flow_time_beta_alpha: float = 1.5  # flow-matching part: t = Beta(alpha, beta) * 0.999 + 0.001 (pi0.5)
     flow_time_beta_beta: float = 1.0
 
@@ -128,7 +126,7 @@ class ShortcutMethod:
         d: Tensor,
         rows: Tensor,
         teacher: TeacherFactory | None,
-        average: TeacherFactory | None,
+        average: ExpertFactory | None,
     ) -> Tensor:
         """Flow-map targets for the rows ``rows`` of the batch (their contexts only)."""
         own = _rows(expert, rows) if average is None else average(rows)
@@ -159,7 +157,7 @@ class ShortcutMethod:
         mask: Tensor,
         step: int = 0,
         teacher: TeacherFactory | None = None,
-        average: TeacherFactory | None = None,
+        average: ExpertFactory | None = None,
     ) -> LossOutput:
         """``|s(x_t, t, d_min) - (eps - a)|^2`` on the flow rows, ``|s(x_t, t, d) - sg(s_tgt)|^2`` on the map rows.
 
