@@ -740,18 +740,21 @@ def test_a_teacher_trained_with_an_ema_teaches_with_its_average(make_policy, tmp
         torch.testing.assert_close(teacher.model.backbone.get_parameter(name).detach(), value)
 
 
+# a shortcut policy whose own targets come from its EMA, three of four rows on flow-map targets
+EMA_TARGETS = {
+    "method": "shortcut",
+    "num_inference_steps": 2,
+    "shortcut_map_fraction": 0.75,
+    "ema_decay": 0.5,
+    "shortcut_ema_targets": True,
+}
+
+
 def test_shortcut_ema_targets_are_the_averaged_networks_own_targets(make_policy):
     from lerobot_policy_cfvla.methods.shortcut import consistency_target
     from lerobot_policy_cfvla.teacher import rows_of
 
-    policy, pre, _ = make_policy(
-        method="shortcut",
-        num_inference_steps=2,
-        shortcut_targets="consistency",
-        shortcut_map_fraction=0.75,
-        ema_decay=0.5,
-        shortcut_ema_targets=True,
-    )
+    policy, pre, _ = make_policy(**EMA_TARGETS, shortcut_targets="consistency")
     _train_steps(policy, pre, 3)  # an average that differs from the trained weights
     recorded = {}
     original = policy.method._targets
@@ -782,14 +785,7 @@ def test_shortcut_ema_targets_are_the_averaged_networks_own_targets(make_policy)
 
 
 def test_ema_targets_leave_batchnorm_statistics_to_the_gradient_pass(make_policy):
-    policy, pre, _ = make_policy(
-        method="shortcut",
-        num_inference_steps=2,
-        lite_vision_encoder="resnet18",
-        shortcut_map_fraction=0.75,
-        ema_decay=0.5,
-        shortcut_ema_targets=True,
-    )
+    policy, pre, _ = make_policy(**EMA_TARGETS, lite_vision_encoder="resnet18")
     norms = [m for m in policy.modules() if isinstance(m, torch.nn.BatchNorm2d)]
     assert norms
     policy.train()
