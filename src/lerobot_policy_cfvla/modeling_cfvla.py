@@ -162,9 +162,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.action_dim = config.output_features[ACTION].shape[0]
         self.method: Method = make_method(config)
         self.model = CFVLAModel(config, self.action_dim, self.method.spec)
-        if (
-            self.model.ema is not None
-        ):  # identical on every process (updated from the synced weights): not sent
+        # The EMA is identical on every process (updated from the synced weights): DDP need not send it.
+        if self.model.ema is not None:
             nn.parallel.DistributedDataParallel._set_params_and_buffers_to_ignore_for_model(
                 self, [f"model.ema.{name}" for name, _ in self.model.ema.named_buffers()]
             )
@@ -419,7 +418,8 @@ class CFVLAPolicy(PreTrainedPolicy):
             with averaged_network():
                 # select() gives a joint-mode context (pi05 gradient checkpointing) a no-grad prefix cache
                 context = backbone.select(
-                    backbone.encode(rows_of(batch, index, size)), torch.arange(len(index))
+                    backbone.encode(rows_of(batch, index, size)),
+                    torch.arange(len(index), device=index.device),
                 )
             inner = backbone.expert(context)
 
