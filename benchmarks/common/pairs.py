@@ -12,6 +12,9 @@ rate (a quasi-binomial model; ``phi = 1`` with one seed, which then cannot show 
 ``z = (p_a - p_b) / sqrt(p (1 - p) (phi_a / n_a + phi_b / n_b))``, ``p`` the rate of both rows together. The
 interval criterion alone would be more liberal than the test: 80 of 100 against 71 of 100 clears both intervals
 at p = 0.14.
+
+Two rows that ran different training seeds are compared on the seeds both ran (their rates, intervals and test
+then come from those seeds' episodes only, and the table says so); with no seed in common, "cannot say".
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ import math
 from collections.abc import Mapping, Sequence
 from statistics import NormalDist
 from typing import Any
+
+from benchmarks.common.stats import wilson_interval
 
 # (a, b): cf against the baselines, and each NFE-2 shortcut against those and against cf.
 _SHORTCUTS = ("shortcut2", "shortcut_ft2")
@@ -39,6 +44,12 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     ("shortcut_emat2_ema", "flow10_ema"),
     ("shortcut_ft_ema2", "shortcut_ft_ema2_raw"),
     ("shortcut_ft_ema2", "flow10_ema"),
+    # more steps from the fine-tuned shortcut, its coarse-target variant (state tier), and the CF ablations
+    ("shortcut_ft4", "flow10"),
+    ("shortcut_ft4", "cf"),
+    ("shortcut_ftcoarse2", "flow2"),
+    ("cf_release", "cf"),
+    ("cf_no_phase1", "cf"),
 )
 
 
@@ -95,8 +106,14 @@ def pair_verdicts(
     verdicts = []
     for a, b in pairs:
         if a in by_row and b in by_row:
+            seeds_a, seeds_b = by_row[a]["seeds"], by_row[b]["seeds"]
             cell_a, cell_b = by_row[a][key], by_row[b][key]
-            same_seeds = by_row[a]["seeds"] == by_row[b]["seeds"]
+            shared = [s for s in seeds_a if s in seeds_b]
+            compared = seeds_a == seeds_b
+            if not compared and shared and _has_per_seed(cell_a, seeds_a) and _has_per_seed(cell_b, seeds_b):
+                # A row that has run more seeds than its partner is compared on the seeds both ran.
+                cell_a, cell_b = _on_seeds(cell_a, seeds_a, shared), _on_seeds(cell_b, seeds_b, shared)
+                compared = True
             verdicts.append(
                 {
                     "a": a,
@@ -105,12 +122,32 @@ def pair_verdicts(
                     "b_label": by_row[b]["label"],
                     "a_rate": cell_a["rate"],
                     "b_rate": cell_b["rate"],
-                    "seeds": [by_row[a]["seeds"], by_row[b]["seeds"]],
-                    "verdict": separated(cell_a, cell_b) if same_seeds else "different seeds",
+                    "seeds": [seeds_a, seeds_b],
+                    "compared_seeds": shared if compared else [],
+                    "verdict": separated(cell_a, cell_b) if compared else "different seeds",
                     "p_value": cell_p(cell_a, cell_b),
                 }
             )
     return verdicts
+
+
+def _has_per_seed(cell: Mapping[str, Any], seeds: Sequence[int]) -> bool:
+    return len(cell.get("per_seed") or []) == len(seeds)
+
+
+def _on_seeds(cell: Mapping[str, Any], seeds: Sequence[int], keep: Sequence[int]) -> dict[str, Any]:
+    """``cell`` restricted to the training seeds ``keep`` (its ``per_seed`` counts are in ``seeds`` order)."""
+    per_seed = [counts for seed, counts in zip(seeds, cell["per_seed"], strict=True) if seed in keep]
+    k, n = sum(c[0] for c in per_seed), sum(c[1] for c in per_seed)
+    interval = wilson_interval(k, n)
+    return {
+        "successes": k,
+        "episodes": n,
+        "rate": interval.mean,
+        "low": interval.low,
+        "high": interval.high,
+        "per_seed": per_seed,
+    }
 
 
 def format_p(p: float) -> str:
@@ -131,8 +168,12 @@ def pairs_table(verdicts: Sequence[dict[str, Any]]) -> str:
         "different seeds": "cannot say (not the same training seeds)",
     }
     for v in verdicts:
+        says = words[v["verdict"]]
+        if v["verdict"] != "different seeds" and v["seeds"][0] != v["seeds"][1]:
+            seeds = ", ".join(str(s) for s in v["compared_seeds"])
+            says += f" (seeds {seeds} only, the ones both rows ran; the rates are theirs)"
         lines.append(
             f"| {v['a_label']} | {v['b_label']} | {100 * v['a_rate']:.0f} | {100 * v['b_rate']:.0f} | "
-            f"{words[v['verdict']]} | {format_p(v['p_value'])} |"
+            f"{says} | {format_p(v['p_value'])} |"
         )
     return "\n".join(lines) + "\n"

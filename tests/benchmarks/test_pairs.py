@@ -84,3 +84,20 @@ def test_seeds_that_disagree_widen_the_test():
 
 def test_p_values_print_without_rounding_across_the_threshold():
     assert format_p(0.0496) == "0.0496" and format_p(0.0004) == "<0.001" and format_p(0.14) == "0.14"
+
+
+def test_rows_with_more_seeds_are_compared_on_the_seeds_both_ran():
+    entries = [
+        # seed 0: 91/100 against 71/100 (separated); seed 1 of cf alone is 20/100 and must not count
+        {"row": "cf", "label": "cf", "seeds": [0, 1], "overall": cell(111, 200, [[91, 100], [20, 100]])},
+        {"row": "flow10", "label": "flow NFE 10", "seeds": [0], "overall": cell(71, 100, [[71, 100]])},
+        {"row": "mip", "label": "mip", "seeds": [2], "overall": cell(80, 100, [[80, 100]])},
+    ]
+    verdicts = {(v["a"], v["b"]): v for v in pair_verdicts(entries, "overall")}
+    on_seed_0 = verdicts[("cf", "flow10")]
+    assert on_seed_0["verdict"] == "above" and on_seed_0["compared_seeds"] == [0]
+    assert on_seed_0["a_rate"] == 0.91  # the shared seed's rate, not the pooled 0.555
+    assert verdicts[("cf", "mip")]["verdict"] == "different seeds"  # no seed in common
+    table = pairs_table(list(verdicts.values()))
+    assert "| cf | flow NFE 10 | 91 | 71 | separated: A above B (seeds 0 only" in table
+    assert "| cf | mip | 56 | 80 | cannot say (not the same training seeds) |" in table
