@@ -170,8 +170,9 @@ def pairs_table(verdicts: Sequence[dict[str, Any]]) -> str:
     for v in verdicts:
         says = words[v["verdict"]]
         if v["verdict"] != "different seeds" and v["seeds"][0] != v["seeds"][1]:
-            seeds = ", ".join(str(s) for s in v["compared_seeds"])
-            says += f" (seeds {seeds} only, the ones both rows ran; the rates are theirs)"
+            shared = v["compared_seeds"]
+            seeds = ("seed " if len(shared) == 1 else "seeds ") + ", ".join(str(s) for s in shared)
+            says += f" ({seeds} only, the ones both rows ran; the rates are theirs)"
         lines.append(
             f"| {v['a_label']} | {v['b_label']} | {100 * v['a_rate']:.0f} | {100 * v['b_rate']:.0f} | "
             f"{says} | {format_p(v['p_value'])} |"

@@ -99,5 +99,5 @@ def test_rows_with_more_seeds_are_compared_on_the_seeds_both_ran():
     assert on_seed_0["a_rate"] == 0.91  # the shared seed's rate, not the pooled 0.555
     assert verdicts[("cf", "mip")]["verdict"] == "different seeds"  # no seed in common
     table = pairs_table(list(verdicts.values()))
-    assert "| cf | flow NFE 10 | 91 | 71 | separated: A above B (seeds 0 only" in table
+    assert "| cf | flow NFE 10 | 91 | 71 | separated: A above B (seed 0 only, the ones both rows ran" in table
     assert "| cf | mip | 56 | 80 | cannot say (not the same training seeds) |" in table
