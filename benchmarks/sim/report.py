@@ -231,6 +231,13 @@ def learning_curves(
     return out
 
 
+def curve_seeds(points: Sequence[dict[str, Any]]) -> str:
+    """Which training seeds a curve pools: ``"seed 0"``, ``"seeds 0, 1"``, or with ``"fewer at some steps"``."""
+    seeds = sorted({s for p in points for s in p["seeds"]})
+    text = ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(str(s) for s in seeds)
+    return text + (", fewer at some steps" if any(sorted(p["seeds"]) != seeds for p in points) else "")
+
+
 def plot_learning_curves(
     curves: dict[str, list[dict[str, Any]]], labels: dict[str, str], path: str | Path
 ) -> Path | None:
@@ -247,7 +254,7 @@ def plot_learning_curves(
     for color, (row, points) in zip(colors, curves.items(), strict=True):
         steps = [p["step"] for p in points]
         rate = [100 * p["overall"]["rate"] for p in points]
-        ax.plot(steps, rate, "o-", color=color, label=labels.get(row, row))
+        ax.plot(steps, rate, "o-", color=color, label=f"{labels.get(row, row)} ({curve_seeds(points)})")
         ax.fill_between(
             steps,
             [100 * p["overall"]["low"] for p in points],
@@ -273,5 +280,5 @@ def curve_table(curves: dict[str, list[dict[str, Any]]], labels: dict[str, str],
     for row, points in curves.items():
         at = {p["step"]: p for p in points}
         cells = [_pct(at[s]["overall"]) if s in at else "-" for s in steps]
-        lines.append("| " + " | ".join([labels.get(row, row), *cells]) + " |")
+        lines.append("| " + " | ".join([f"{labels.get(row, row)} ({curve_seeds(points)})", *cells]) + " |")
     return "\n".join(lines) + "\n"

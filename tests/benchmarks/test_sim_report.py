@@ -148,5 +148,13 @@ def test_learning_curve_pools_seeds_per_checkpoint_and_ends_at_the_final_evaluat
     assert (cf[1]["overall"]["successes"], cf[1]["overall"]["episodes"]) == (6, 16)
     assert [p["step"] for p in curves["flow10"]] == [100]  # no curve records: the final point only
     table = curve_table(curves, {"cf": "cf (full, NFE 2)"}, (50, 100))
-    assert "| cf (full, NFE 2) | 6 [1, 28] | 38 [18, 61] |" in table
+    assert "| cf (full, NFE 2) (seeds 0, 1) | 6 [1, 28] | 38 [18, 61] |" in table
     assert plot_learning_curves(curves, {}, tmp_path / "curve.png").is_file()
+
+
+def test_a_curve_says_which_seeds_it_pools():
+    from benchmarks.sim.report import curve_seeds
+
+    assert curve_seeds([{"seeds": [0]}, {"seeds": [0]}]) == "seed 0"
+    assert curve_seeds([{"seeds": [0, 1]}, {"seeds": [1, 0]}]) == "seeds 0, 1"
+    assert curve_seeds([{"seeds": [0]}, {"seeds": [0, 1]}]) == "seeds 0, 1, fewer at some steps"
