@@ -28,7 +28,7 @@ from benchmarks.common.stats import wilson_interval
 
 # (a, b): cf against the baselines, and each NFE-2 shortcut against those and against cf.
 _SHORTCUTS = ("shortcut2", "shortcut_ft2")
-_PEERS = ("flow10", "flow2", "mip", "act")
+_PEERS = ("flow10", "flow2", "mip", "act", "diffusion")
 MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     *(("cf", peer) for peer in _PEERS),
     *((shortcut, peer) for shortcut in _SHORTCUTS for peer in ("cf", *_PEERS)),
