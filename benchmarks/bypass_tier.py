@@ -37,7 +37,8 @@ def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
     """Per row: success with its Wilson interval, and the outcome / route shares over all episodes."""
     entries = []
     for row in rows:
-        records = [r for r in evaluations if r["row"] == row.id]
+        # in seed order: per_seed is read against seeds (pairs.py compares rows on the seeds both ran)
+        records = sorted((r for r in evaluations if r["row"] == row.id), key=lambda r: r["seed"])
         if not records:
             continue
         successes = [s for r in records for s in r["result"]["successes"]]
@@ -48,7 +49,7 @@ def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
             {
                 "row": row.id,
                 "label": row.label,
-                "seeds": sorted(r["seed"] for r in records),
+                "seeds": [r["seed"] for r in records],
                 "episodes": n,
                 "success": {
                     "successes": sum(successes),

@@ -64,6 +64,9 @@ def test_aggregate_shares_and_table():
     assert (
         entry["success"]["successes"] == 1 and entry["success"]["episodes"] == 8
     )  # what the pair test reads
+    # records out of seed order (the cache's listing order): per_seed still follows seeds
+    (reordered,) = aggregate(evaluations[::-1], rows)
+    assert reordered["seeds"] == [0, 1] and reordered["success"]["per_seed"] == [[1, 4], [0, 4]]
 
 
 def test_report_only_collects_the_cache_and_runs_nothing(tmp_path):
