@@ -107,9 +107,14 @@ def pair_verdicts(
     for a, b in pairs:
         if a in by_row and b in by_row:
             seeds_a, seeds_b = by_row[a]["seeds"], by_row[b]["seeds"]
+            for row, seeds in ((a, seeds_a), (b, seeds_b)):
+                if len(set(seeds)) != len(seeds):
+                    raise ValueError(
+                        f"row {row!r} lists a training seed twice ({seeds}): one result per seed"
+                    )
             cell_a, cell_b = by_row[a][key], by_row[b][key]
-            shared = [s for s in seeds_a if s in seeds_b]
-            compared = seeds_a == seeds_b
+            shared = sorted(set(seeds_a) & set(seeds_b))
+            compared = sorted(seeds_a) == sorted(seeds_b)
             if not compared and shared and _has_per_seed(cell_a, seeds_a) and _has_per_seed(cell_b, seeds_b):
                 # A row that has run more seeds than its partner is compared on the seeds both ran.
                 cell_a, cell_b = _on_seeds(cell_a, seeds_a, shared), _on_seeds(cell_b, seeds_b, shared)
@@ -125,7 +130,7 @@ def pair_verdicts(
                     "seeds": [seeds_a, seeds_b],
                     "compared_seeds": shared if compared else [],
                     "verdict": separated(cell_a, cell_b) if compared else "different seeds",
-                    "p_value": cell_p(cell_a, cell_b),
+                    "p_value": cell_p(cell_a, cell_b) if compared else None,
                 }
             )
     return verdicts
@@ -169,12 +174,12 @@ def pairs_table(verdicts: Sequence[dict[str, Any]]) -> str:
     }
     for v in verdicts:
         says = words[v["verdict"]]
-        if v["verdict"] != "different seeds" and v["seeds"][0] != v["seeds"][1]:
+        if v["verdict"] != "different seeds" and set(v["seeds"][0]) != set(v["seeds"][1]):
             shared = v["compared_seeds"]
             seeds = ("seed " if len(shared) == 1 else "seeds ") + ", ".join(str(s) for s in shared)
             says += f" ({seeds} only, the ones both rows ran; the rates are theirs)"
         lines.append(
             f"| {v['a_label']} | {v['b_label']} | {100 * v['a_rate']:.0f} | {100 * v['b_rate']:.0f} | "
-            f"{says} | {format_p(v['p_value'])} |"
+            f"{says} | {'-' if v['p_value'] is None else format_p(v['p_value'])} |"
         )
     return "\n".join(lines) + "\n"

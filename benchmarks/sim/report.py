@@ -235,7 +235,7 @@ def curve_seeds(points: Sequence[dict[str, Any]]) -> str:
     """Which training seeds a curve pools: ``"seed 0"``, ``"seeds 0, 1"``, or with ``"fewer at some steps"``."""
     seeds = sorted({s for p in points for s in p["seeds"]})
     text = ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(str(s) for s in seeds)
-    return text + (", fewer at some steps" if any(sorted(p["seeds"]) != seeds for p in points) else "")
+    return text + (", fewer at some steps" if any(set(p["seeds"]) != set(seeds) for p in points) else "")
 
 
 def plot_learning_curves(

@@ -1,5 +1,7 @@
 """Pair verdicts: separated only when each row's rate is outside the other's Wilson interval and p < 0.05."""
 
+import pytest
+
 from benchmarks.common.pairs import (
     MAIN_PAIRS,
     format_p,
@@ -65,7 +67,9 @@ def test_verdicts_cover_the_pairs_whose_rows_both_ran_and_the_table_says_them():
     table = pairs_table(verdicts)
     assert "| cf (full, NFE 2) | flow NFE 10 | 91 | 71 | separated: A above B | <0.001 |" in table
     assert "| cf (full, NFE 2) | mip | 91 | 80 | separated: A above B | 0.0272 |" in table
-    assert "| cf (full, NFE 2) | LeRobot ACT | 91 | 10 | cannot say (not the same training seeds) |" in table
+    assert (
+        "| cf (full, NFE 2) | LeRobot ACT | 91 | 10 | cannot say (not the same training seeds) | - |" in table
+    )
 
 
 def test_seeds_that_disagree_widen_the_test():
@@ -98,6 +102,47 @@ def test_rows_with_more_seeds_are_compared_on_the_seeds_both_ran():
     assert on_seed_0["verdict"] == "above" and on_seed_0["compared_seeds"] == [0]
     assert on_seed_0["a_rate"] == 0.91  # the shared seed's rate, not the pooled 0.555
     assert verdicts[("cf", "mip")]["verdict"] == "different seeds"  # no seed in common
+    assert verdicts[("cf", "mip")]["p_value"] is None  # no test of different seeds' episodes
     table = pairs_table(list(verdicts.values()))
     assert "| cf | flow NFE 10 | 91 | 71 | separated: A above B (seed 0 only, the ones both rows ran" in table
-    assert "| cf | mip | 56 | 80 | cannot say (not the same training seeds) |" in table
+    assert "| cf | mip | 56 | 80 | cannot say (not the same training seeds) | - |" in table
+
+
+def test_the_shared_seeds_are_matched_by_seed_not_by_position():
+    cf = {"row": "cf", "label": "cf", "seeds": [0, 1], "overall": cell(111, 200, [[91, 100], [20, 100]])}
+    entries = [
+        cf,
+        # seed 1 only: cf's second entry (20/100) is the one to compare
+        {"row": "flow2", "label": "flow NFE 2", "seeds": [1], "overall": cell(74, 100, [[74, 100]])},
+        # the same seeds listed in another order: compared as they are, no note
+        {"row": "act", "label": "ACT", "seeds": [1, 0], "overall": cell(20, 200, [[5, 100], [15, 100]])},
+        # one more seed than cf: compared on seeds 0 and 1
+        {
+            "row": "diffusion",
+            "label": "diffusion",
+            "seeds": [0, 1, 2],
+            "overall": cell(30, 300, [[10, 100], [10, 100], [10, 100]]),
+        },
+    ]
+    verdicts = {(v["a"], v["b"]): v for v in pair_verdicts(entries, "overall")}
+    on_seed_1 = verdicts[("cf", "flow2")]
+    assert on_seed_1["compared_seeds"] == [1] and on_seed_1["a_rate"] == 0.20
+    assert on_seed_1["verdict"] == "below"
+    assert abs(on_seed_1["p_value"] - two_proportion_p(20, 100, 74, 100)) < 1e-12
+    assert verdicts[("cf", "act")]["compared_seeds"] == [0, 1] and verdicts[("cf", "act")]["b_rate"] == 0.10
+    diffusion = verdicts[("cf", "diffusion")]
+    assert diffusion["compared_seeds"] == [0, 1] and diffusion["b_rate"] == 0.10
+    table = pairs_table(list(verdicts.values()))
+    assert (
+        "| cf | ACT | 56 | 10 | cannot say |" in table
+    )  # no seed note: the same seeds (cf's spread: no test)
+    assert "(seeds 0, 1 only, the ones both rows ran; the rates are theirs)" in table
+
+
+def test_a_seed_listed_twice_is_refused():
+    entries = [
+        {"row": "cf", "label": "cf", "seeds": [0, 0], "overall": cell(182, 200, [[91, 100], [91, 100]])},
+        {"row": "flow10", "label": "flow NFE 10", "seeds": [0], "overall": cell(71, 100, [[71, 100]])},
+    ]
+    with pytest.raises(ValueError, match="lists a training seed twice"):
+        pair_verdicts(entries, "overall")

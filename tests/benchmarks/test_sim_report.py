@@ -158,3 +158,11 @@ def test_a_curve_says_which_seeds_it_pools():
     assert curve_seeds([{"seeds": [0]}, {"seeds": [0]}]) == "seed 0"
     assert curve_seeds([{"seeds": [0, 1]}, {"seeds": [1, 0]}]) == "seeds 0, 1"
     assert curve_seeds([{"seeds": [0]}, {"seeds": [0, 1]}]) == "seeds 0, 1, fewer at some steps"
+
+
+def test_per_seed_counts_follow_the_seeds_whatever_order_the_cache_lists_them():
+    from benchmarks.sim.report import aggregate_sim
+
+    (cf,) = [e for e in aggregate_sim(EVALUATIONS[::-1], ROWS, TASKS) if e["row"] == "cf"]
+    # seed 0: 3 + 1 of 8, seed 1: 1 + 1 of 8 (pairs.py reads per_seed against seeds)
+    assert cf["seeds"] == [0, 1] and cf["overall"]["per_seed"] == [[4, 8], [2, 8]]
