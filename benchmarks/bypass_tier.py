@@ -29,7 +29,7 @@ from benchmarks.bypass.runner import PROFILES, ROW_IDS, run_bypass_benchmark, ti
 from benchmarks.common.pairs import pair_verdicts, pairs_table  # noqa: E402
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
 from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
-from benchmarks.common.stats import wilson_interval  # noqa: E402
+from benchmarks.common.stats import success_cell  # noqa: E402
 from benchmarks.sim.rows import cli_fields, policy_fields  # noqa: E402
 
 
@@ -44,22 +44,17 @@ def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
         successes = [s for r in records for s in r["result"]["successes"]]
         episodes = [e for r in records for e in r["result"]["episodes"]]
         n = len(episodes)
-        interval = wilson_interval(sum(successes), len(successes))
         entries.append(
             {
                 "row": row.id,
                 "label": row.label,
                 "seeds": [r["seed"] for r in records],
                 "episodes": n,
-                "success": {
-                    "successes": sum(successes),
-                    "episodes": len(successes),
+                "success": success_cell(sum(successes), len(successes))
+                | {
                     "per_seed": [
                         [sum(r["result"]["successes"]), len(r["result"]["successes"])] for r in records
-                    ],
-                    "rate": interval.mean,
-                    "low": interval.low,
-                    "high": interval.high,
+                    ]
                 },
                 "committed": sum(e["route"] != 0 for e in episodes) / n,
                 "left": sum(e["route"] < 0 for e in episodes) / n,

@@ -24,7 +24,7 @@ from collections.abc import Mapping, Sequence
 from statistics import NormalDist
 from typing import Any
 
-from benchmarks.common.stats import wilson_interval
+from benchmarks.common.stats import success_cell
 
 # (a, b): cf against the baselines, and each NFE-2 shortcut against those and against cf.
 _SHORTCUTS = ("shortcut2", "shortcut_ft2")
@@ -143,16 +143,7 @@ def _has_per_seed(cell: Mapping[str, Any], seeds: Sequence[int]) -> bool:
 def _on_seeds(cell: Mapping[str, Any], seeds: Sequence[int], keep: Sequence[int]) -> dict[str, Any]:
     """``cell`` restricted to the training seeds ``keep`` (its ``per_seed`` counts are in ``seeds`` order)."""
     per_seed = [counts for seed, counts in zip(seeds, cell["per_seed"], strict=True) if seed in keep]
-    k, n = sum(c[0] for c in per_seed), sum(c[1] for c in per_seed)
-    interval = wilson_interval(k, n)
-    return {
-        "successes": k,
-        "episodes": n,
-        "rate": interval.mean,
-        "low": interval.low,
-        "high": interval.high,
-        "per_seed": per_seed,
-    }
+    return success_cell(sum(c[0] for c in per_seed), sum(c[1] for c in per_seed)) | {"per_seed": per_seed}
 
 
 def format_p(p: float) -> str:

@@ -97,6 +97,18 @@ def mean_interval(values: Sequence[float], level: float = 0.95) -> Interval:
     return Interval(mean, mean - half, mean + half, n)
 
 
+def success_cell(successes: int, trials: int) -> dict[str, float | int]:
+    """A tier's success cell: ``{"successes", "episodes", "rate", "low", "high"}`` with the Wilson 95% interval."""
+    interval = wilson_interval(successes, trials)
+    return {
+        "successes": successes,
+        "episodes": trials,
+        "rate": interval.mean,
+        "low": interval.low,
+        "high": interval.high,
+    }
+
+
 def wilson_interval(successes: int, trials: int, level: float = 0.95) -> Interval:
     """Wilson score interval for ``successes / trials``; ``mean`` is the observed proportion."""
     if trials < 1:

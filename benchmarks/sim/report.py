@@ -12,21 +12,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..common.stats import mean_interval, wilson_interval
+from ..common.stats import mean_interval, success_cell
 from .rows import REFERENCE_ROW, SimRow
 
 
 def success_interval(outcomes: Sequence[bool]) -> dict[str, float | int]:
     """``{"successes", "episodes", "rate", "low", "high"}`` with the Wilson 95% interval."""
     outcomes = [bool(o) for o in outcomes]
-    interval = wilson_interval(sum(outcomes), len(outcomes))
-    return {
-        "successes": sum(outcomes),
-        "episodes": len(outcomes),
-        "rate": interval.mean,
-        "low": interval.low,
-        "high": interval.high,
-    }
+    return success_cell(sum(outcomes), len(outcomes))
 
 
 def aggregate_sim(
