@@ -50,6 +50,9 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     ("shortcut_ftcoarse2", "flow2"),
     ("cf_release", "cf"),
     ("cf_no_phase1", "cf"),
+    # MIP (one network, two passes, no noise) against flow matching on the same network
+    ("mip", "flow10"),
+    ("mip", "flow2"),
 )
 
 

@@ -62,6 +62,7 @@ def test_verdicts_cover_the_pairs_whose_rows_both_ran_and_the_table_says_them():
         ("cf", "flow10", "above"),
         ("cf", "mip", "above"),
         ("cf", "act", "different seeds"),
+        ("mip", "flow10", "cannot say"),  # clears both intervals, not the test
     ]
     assert ("shortcut2", "cf") in MAIN_PAIRS and ("cf", "act") in MAIN_PAIRS
     table = pairs_table(verdicts)
