@@ -106,15 +106,14 @@ def pair_verdicts(
     ``entries[i][key]`` is a row's success cell: ``successes``, ``episodes``, ``rate``, ``low``, ``high``.
     """
     by_row = {e["row"]: e for e in entries}
+    for row in {r for pair in pairs for r in pair if r in by_row}:
+        seeds = by_row[row]["seeds"]
+        if len(set(seeds)) != len(seeds):
+            raise ValueError(f"row {row!r} lists a training seed twice ({seeds}): one result per seed")
     verdicts = []
     for a, b in pairs:
         if a in by_row and b in by_row:
             seeds_a, seeds_b = by_row[a]["seeds"], by_row[b]["seeds"]
-            for row, seeds in ((a, seeds_a), (b, seeds_b)):
-                if len(set(seeds)) != len(seeds):
-                    raise ValueError(
-                        f"row {row!r} lists a training seed twice ({seeds}): one result per seed"
-                    )
             cell_a, cell_b = by_row[a][key], by_row[b][key]
             shared = sorted(set(seeds_a) & set(seeds_b))
             compared = sorted(seeds_a) == sorted(seeds_b)
