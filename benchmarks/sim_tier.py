@@ -143,14 +143,14 @@ def write_report(
         for s in profile.seeds
         if all(any(e["row"] == r.id and e["seed"] == s for e in outcome["evaluations"]) for r in rows)
     ]
-    # Rows are compared on the same training seeds: the seeds every row has finished (all, if none has).
-    compared = (
-        [e for e in outcome["evaluations"] if e["seed"] in complete] if complete else outcome["evaluations"]
-    )
-    entries = aggregate_sim(compared, rows, profile.evaluated_tasks, latency)
-    curve_records = [c for c in outcome.get("curve", []) if not complete or c["seed"] in complete]
+    # The table, curves and pairs use every finished run: each row names its seeds, and each pair is compared on
+    # the seeds both of its rows ran (pairs.py). A second table puts every row on the seeds all rows finished.
+    entries = aggregate_sim(outcome["evaluations"], rows, profile.evaluated_tasks, latency)
+    same_seeds = [e for e in outcome["evaluations"] if e["seed"] in complete]
     final_steps = {r.id: profile.steps + (r.train_steps(profile.steps) if r.init_from else 0) for r in rows}
-    curves = learning_curves(compared, curve_records, rows, profile.evaluated_tasks, final_steps)
+    curves = learning_curves(
+        outcome["evaluations"], outcome.get("curve", []), rows, profile.evaluated_tasks, final_steps
+    )
     example = outcome["evaluations"][0]["result"]["checkpoint"] if outcome["evaluations"] else "<checkpoint>"
     results = {
         "tier": "metaworld",
@@ -159,7 +159,7 @@ def write_report(
         "meta": meta,
         "wall_seconds": seconds,
         "seeds_complete": complete,
-        "aggregate_over": "seeds_complete" if complete else "all finished runs",
+        "aggregate_over": "all finished runs",
         "dataset": outcome["dataset"],
         "rows": {
             r.id: {
@@ -206,13 +206,14 @@ def write_report(
         f"--env.obs_type={STATE_OBS}` (no image; MetaWorld's 39-dim observation as "
         "observation.environment_state and the 4-dim observation.state)."
     )
-    every_run_table = []
-    if len(compared) < len(outcome["evaluations"]):
-        every_run = aggregate_sim(outcome["evaluations"], rows, profile.evaluated_tasks, latency)
-        every_run_table = [
-            "Every finished run, including seeds not every row has finished (rows may differ in seeds):",
+    same_seeds_table = []
+    if complete and len(same_seeds) < len(outcome["evaluations"]):
+        same_seeds_table = [
+            f"Every row on the same training seeds, {complete} (the seeds every row has finished):",
             "",
-            markdown_table(every_run, profile.evaluated_tasks),
+            markdown_table(
+                aggregate_sim(same_seeds, rows, profile.evaluated_tasks, latency), profile.evaluated_tasks
+            ),
         ]
     lines = [
         f"# MetaWorld tier ({name} profile)",
@@ -225,9 +226,9 @@ def write_report(
         + (f"; {resumed} resumed trainings count their last invocation only" if resumed else "")
         + ").",
         f"Command: `{meta['command']}`",
-        f"Training seeds with every row finished: {complete} of {list(profile.seeds)}; the table uses "
-        f"{'those seeds' if complete else 'every finished run'} ({len(outcome['evaluations']) - len(compared)} "
-        "finished evaluations of other seeds are in sim_results.json).",
+        f"Training seeds with every row finished: {complete} of {list(profile.seeds)}. The table, pairs and "
+        "curves use every finished run: the seeds column says how many each row has, and each pair is compared "
+        "on the seeds both of its rows ran.",
         "",
         f"Tasks {list(profile.tasks)} (evaluated: {list(profile.evaluated_tasks)}); "
         f"{outcome['dataset']['episodes']} expert demos "
@@ -249,7 +250,7 @@ def write_report(
         "cannot say; benchmarks/common/pairs.py):",
         "",
         pairs_table(results["pairs"]),
-        *every_run_table,
+        *same_seeds_table,
         *curve_lines,
         "Rows (`--policy.*` at training; evaluation-time overrides):",
         "",

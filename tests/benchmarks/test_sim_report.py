@@ -106,7 +106,7 @@ def test_plots_are_written(tmp_path):
     assert plot_success_vs_latency(aggregate_sim(EVALUATIONS, ROWS, TASKS), tmp_path / "c.png") is None
 
 
-def test_report_compares_rows_on_the_seeds_every_row_finished(tmp_path):
+def test_report_uses_every_finished_run_and_compares_each_pair_on_its_shared_seeds(tmp_path):
     import json
     import sys
     from pathlib import Path
@@ -121,14 +121,21 @@ def test_report_compares_rows_on_the_seeds_every_row_finished(tmp_path):
     outcome = {"dataset": {"episodes": 2, "frames": 9}, "trainings": [], "evaluations": EVALUATIONS}
     rows = [SIM_ROWS_BY_ID[r] for r in ("cf", "flow10", "act")]
     entries = write_report(tmp_path, "toy", profile, rows, outcome, LATENCY, run_metadata(), 1.0)
-    assert all(e["seeds"] == [0] for e in entries)  # act has only seed 0, so seed 1 is left out of the table
-    assert entries[0]["overall"]["successes"] == 4  # cf seed 0 alone: 3 + 1
+    # act finished seed 0 only; cf and flow10 keep their seed 1 in the table instead of being cut to seed 0
+    assert [e["seeds"] for e in entries] == [[0, 1], [0, 1], [0]]
+    assert entries[0]["overall"]["successes"] == 6  # cf seeds 0 and 1: (3 + 1) + (1 + 1)
     results = json.loads((tmp_path / "sim_results.json").read_text())
     assert results["seeds_complete"] == [0] and len(results["evaluations"]) == len(EVALUATIONS)
+    pairs = {(v["a"], v["b"]): v for v in results["pairs"]}
+    assert list(pairs) == [("cf", "flow10"), ("cf", "act")]
+    assert pairs[("cf", "flow10")]["compared_seeds"] == [0, 1]
+    assert pairs[("cf", "act")]["compared_seeds"] == [0] and pairs[("cf", "act")]["a_rate"] == 4 / 8
     table = (tmp_path / "sim_table.md").read_text()
-    assert "Every finished run" in table  # the second table shows seed 1 of cf and flow10 too
-    assert [(v["a"], v["b"]) for v in results["pairs"]] == [("cf", "flow10"), ("cf", "act")]
-    assert "| cf (full, NFE 2) | flow NFE 10 |" in table and "| row A | row B |" in table
+    assert "Every row on the same training seeds, [0]" in table  # the second table: seed 0 of every row
+    assert (
+        "| cf (full, NFE 2) | LeRobot ACT | 50 | 0 |" in table
+        and "seed 0 only, the ones both rows ran" in table
+    )
 
 
 def test_learning_curve_pools_seeds_per_checkpoint_and_ends_at_the_final_evaluation(tmp_path):
