@@ -131,6 +131,7 @@ def test_report_uses_every_finished_run_and_compares_each_pair_on_its_shared_see
     assert pairs[("cf", "flow10")]["compared_seeds"] == [0, 1]
     assert pairs[("cf", "act")]["compared_seeds"] == [0] and pairs[("cf", "act")]["a_rate"] == 4 / 8
     table = (tmp_path / "sim_table.md").read_text()
+    assert "| cf (full, NFE 2) | flow NFE 10 |" in table and "| row A | row B |" in table
     assert "Every row on the same training seeds, [0]" in table  # the second table: seed 0 of every row
     assert (
         "| cf (full, NFE 2) | LeRobot ACT | 50 | 0 |" in table
