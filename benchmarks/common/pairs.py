@@ -26,8 +26,9 @@ from typing import Any
 
 from benchmarks.common.stats import success_cell
 
-# (a, b): cf against the baselines, and each NFE-2 shortcut against those and against cf.
-_SHORTCUTS = ("shortcut2", "shortcut_ft2")
+# (a, b): cf against the baselines, and each NFE-2 shortcut against those and against cf (the fine-tuning with one
+# teacher step per target is the state tier's best shortcut so far).
+_SHORTCUTS = ("shortcut2", "shortcut_ft2", "shortcut_ftcoarse2")
 _PEERS = ("flow10", "flow2", "mip", "act", "diffusion")
 MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     *(("cf", peer) for peer in _PEERS),
@@ -44,10 +45,9 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     ("shortcut_emat2_ema", "flow10_ema"),
     ("shortcut_ft_ema2", "shortcut_ft_ema2_raw"),
     ("shortcut_ft_ema2", "flow10_ema"),
-    # more steps from the fine-tuned shortcut, its coarse-target variant (state tier), and the CF ablations
+    # more steps from the fine-tuned shortcut, and the CF ablations
     ("shortcut_ft4", "flow10"),
     ("shortcut_ft4", "cf"),
-    ("shortcut_ftcoarse2", "flow2"),
     ("cf_release", "cf"),
     ("cf_no_phase1", "cf"),
     # MIP (one network, two passes, no noise) against flow matching on the same network

@@ -65,6 +65,7 @@ def test_verdicts_cover_the_pairs_whose_rows_both_ran_and_the_table_says_them():
         ("mip", "flow10", "cannot say"),  # clears both intervals, not the test
     ]
     assert ("shortcut2", "cf") in MAIN_PAIRS and ("cf", "act") in MAIN_PAIRS
+    assert ("shortcut_ftcoarse2", "flow10") in MAIN_PAIRS and len(set(MAIN_PAIRS)) == len(MAIN_PAIRS)
     table = pairs_table(verdicts)
     assert "| cf (full, NFE 2) | flow NFE 10 | 91 | 71 | separated: A above B | <0.001 |" in table
     assert "| cf (full, NFE 2) | mip | 91 | 80 | separated: A above B | 0.0272 |" in table
