@@ -21,6 +21,9 @@ from .profile import SimProfile
 from .rows import SIM_ROWS_BY_ID, SimRow, policy_fields
 from .train import checkpoint_dir, finetune_command, finished_training, run_training, same_losses
 
+# what ``ResultCache.put`` writes from the spec and the result; every other key of a record is provenance
+_RECORD_FIELDS = ("group", "row", "seed", "key", "config", "result")
+
 BENCH_VERSION = 1  # bump when a code change changes what a training gives (retrains and re-evaluates all)
 EVAL_VERSION = 2  # bump when a code change changes what an evaluation gives (re-evaluates, keeps trainings)
 # 2: the policy's sampling noise is seeded as lerobot-eval seeds it (set_seed(--seed) before make_env)
@@ -87,6 +90,17 @@ def curve_profile(profile: SimProfile) -> SimProfile:
 def checkpoint_root(work_dir: Path, spec: RunSpec) -> Path:
     """Where a training's ``lerobot-train`` output goes."""
     return Path(work_dir) / "checkpoints" / f"{spec.key}-seed{spec.seed}"
+
+
+def kept_provenance(record: dict, provenance: dict[str, Any]) -> dict[str, Any]:
+    """The provenance of a record retrained with the same losses: the original's, the retraining's beside it.
+
+    The evaluations were made on the original training, so its ``finished_at`` and ``git_commit`` stay the
+    record's; each retraining is appended to ``retrainings`` with its own time and ``provenance``.
+    """
+    original = {k: v for k, v in record.items() if k not in _RECORD_FIELDS}
+    retraining = {"finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **provenance}
+    return original | {"retrainings": [*original.get("retrainings", []), retraining]}
 
 
 def run_sim_benchmark(
@@ -156,7 +170,7 @@ def run_sim_benchmark(
             "checkpoint": again["checkpoint"],
             "retrain_seconds": again["train_seconds"],
         }
-        return cache.put(spec, result, **provenance), True
+        return cache.put(spec, result, **kept_provenance(record, provenance)), True
 
     def base_training(row: SimRow, seed: int) -> dict:
         """The training record of ``row``'s base, retrained into its checkpoint folder if that is gone.

@@ -128,6 +128,7 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
         eval_fn=fake_eval,
         log=lambda _: None,
         progress=False,
+        provenance={"git_commit": "original"},
     )
     base_key = train_spec(SIM_ROWS_BY_ID["flow10"], 1, profile).key
     assert train_spec(finetune, 1, profile).config["init_from"] == base_key
@@ -170,14 +171,22 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
             eval_fn=fake_eval,
             log=lambda _: None,
             progress=False,
+            provenance={"git_commit": "retraining"},
         )
 
+    original = cache.get(flow_spec)
     forget_seed1()
     rerun(fake_train)
     assert [(r, s) for r, s, _ in commands] == [("flow10", 1), ("shortcut_ft2", 1)]
     assert len(evaluated) == 1  # the fine-tuning only; flow's evaluations are kept
-    assert Path(cache.get(flow_spec)["result"]["checkpoint"], "config.json").is_file()
-    assert "retrain_seconds" in cache.get(flow_spec)["result"]
+    retrained = cache.get(flow_spec)
+    assert Path(retrained["result"]["checkpoint"], "config.json").is_file()
+    assert "retrain_seconds" in retrained["result"]
+    # the evaluations describe the original training, so its provenance stays; the retraining's is beside it
+    assert (retrained["git_commit"], retrained["finished_at"]) == ("original", original["finished_at"])
+    assert [r["git_commit"] for r in retrained["retrainings"]] == ["retraining"]
+    # the fine-tuning is a new training, with this run's provenance
+    assert cache.get(train_spec(finetune, 1, profile))["git_commit"] == "retraining"
 
     # a retraining killed after an earlier checkpoint leaves "last" there: that is not the base either
     flow_dir = Path(cache.get(flow_spec)["result"]["checkpoint"]).parents[1]
@@ -193,6 +202,7 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
     rerun(fake_train)
     assert [(r, s) for r, s, _ in commands] == [("flow10", 1), ("shortcut_ft2", 1)]
     assert not (flow_dir / "001000").exists()  # retrained from step 0 in a clean folder
+    assert len(cache.get(flow_spec)["retrainings"]) == 2  # a second retraining is added, the first kept
 
     # a retraining that logs other losses is another checkpoint: flow's evaluations go and nothing is fine-tuned
     def other_losses(row, prof, dataset_root, out_dir, seed, command=None):
@@ -204,6 +214,8 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
     assert [(r, s) for r, s, _ in commands] == [("flow10", 1)]
     assert cache.get(eval_spec(SIM_ROWS_BY_ID["flow10"], 1, profile)) is None
     assert cache.get(eval_spec(SIM_ROWS_BY_ID["flow10"], 0, profile)) is not None
+    replaced = cache.get(flow_spec)  # another training: the record is the new one's, provenance and all
+    assert replaced["git_commit"] == "retraining" and "retrainings" not in replaced
     rerun(fake_train)  # the next run re-evaluates flow from its new checkpoint, then fine-tunes it
     assert [(r, s) for r, s, _ in commands] == [("shortcut_ft2", 1)]
     assert cache.get(eval_spec(SIM_ROWS_BY_ID["flow10"], 1, profile)) is not None
