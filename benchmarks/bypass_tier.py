@@ -25,7 +25,13 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.bypass.runner import PROFILES, ROW_IDS, run_bypass_benchmark, tier_row  # noqa: E402
+from benchmarks.bypass.runner import (  # noqa: E402
+    PROFILE_ROWS,
+    PROFILES,
+    ROW_IDS,
+    run_bypass_benchmark,
+    tier_row,
+)
 from benchmarks.common.pairs import pair_verdicts, pairs_table  # noqa: E402
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
 from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
@@ -102,7 +108,12 @@ def main(argv: list[str] | None = None) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
-    parser.add_argument("--rows", default=",".join(ROW_IDS))
+    parser.add_argument(
+        "--rows",
+        default=None,
+        help=f"comma-separated row ids of {list(ROW_IDS)} (default: the quick profile {PROFILE_ROWS['quick']}, "
+        "every row otherwise)",
+    )
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument(
         "--work-dir", type=Path, default=Path.home() / ".cache" / "lerobot_policy_cfvla" / "bench"
@@ -124,7 +135,11 @@ def main(argv: list[str] | None = None) -> None:
     overrides = {"seeds": tuple(int(x) for x in args.seeds.split(",")) if args.seeds else None}
     overrides |= {"steps": args.steps, "eval_episodes": args.eval_episodes}
     profile = replace(PROFILES[args.profile], **{k: v for k, v in overrides.items() if v})
-    rows = [tier_row(r.strip()) for r in args.rows.split(",")]
+    ids = args.rows.split(",") if args.rows else PROFILE_ROWS.get(args.profile, ROW_IDS)
+    unknown = [r.strip() for r in ids if r.strip() not in ROW_IDS]
+    if unknown:
+        raise SystemExit(f"unknown rows {unknown}; choose from {list(ROW_IDS)}")
+    rows = [tier_row(r.strip()) for r in ids]
     # a run with the profile's budget overridden reports into a folder of its own, not over the profile's table
     suffix = (f"_steps{args.steps}" if args.steps else "") + (
         f"_episodes{args.eval_episodes}" if args.eval_episodes else ""

@@ -6,9 +6,11 @@
 The MetaWorld state tier runs ``sim_tier.py --profile state`` (``state_quick`` for the quick profile).
 Each tier caches every finished run under its results folder (``benchmarks/results/synthetic_<profile>``,
 ``benchmarks/results/sim_<profile>``, ``benchmarks/results/bypass_<profile>``), so rerunning the command after
-an interruption continues where it stopped. Extra arguments after ``--`` go to the MetaWorld pixel tier
-(``benchmarks/sim_tier.py --help``), not to the state tier. The state tier's full profile is several hours per
-training seed on 2 CPU cores (``--skip-state`` leaves it out).
+an interruption continues where it stopped. ``--out-root`` and ``--work-dir`` put the results, and the datasets
+and checkpoints, elsewhere: two empty folders time a run from scratch without touching the committed results.
+Extra arguments after ``--`` go to the MetaWorld pixel tier (``benchmarks/sim_tier.py --help``), not to the state
+tier. The state tier's full profile is several hours per training seed on 2 CPU cores (``--skip-state`` leaves it
+out).
 """
 
 from __future__ import annotations
@@ -30,22 +32,40 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-synthetic", action="store_true", help="do not run the synthetic tier")
     parser.add_argument("--skip-bypass", action="store_true", help="do not run the bypass tier")
     parser.add_argument("--skip-state", action="store_true", help="do not run the MetaWorld state tier")
+    parser.add_argument(
+        "--out-root",
+        type=Path,
+        default=HERE / "results",
+        help="where each tier's results folder goes (default benchmarks/results, the committed results)",
+    )
+    parser.add_argument(
+        "--work-dir",
+        type=Path,
+        default=None,
+        help="datasets and checkpoints of the MetaWorld and bypass tiers (default ~/.cache/lerobot_policy_cfvla/bench)",
+    )
     parser.add_argument("sim_args", nargs=argparse.REMAINDER, help="-- then arguments for sim_tier.py")
     args = parser.parse_args(argv)
     sim_args = [a for a in args.sim_args if a != "--"]
-    synthetic_out = HERE / "results" / ("synthetic" if args.profile == "quick" else "synthetic_full")
+    root = args.out_root
+    work = ["--work-dir", str(args.work_dir)] if args.work_dir else []
+    synthetic_out = root / ("synthetic" if args.profile == "quick" else "synthetic_full")
     steps = []
     if not args.skip_synthetic:
         steps.append(
             [str(HERE / "synthetic_tier.py"), "--profile", args.profile, "--out", str(synthetic_out)]
         )
-    steps.append([str(HERE / "sim_tier.py"), "--profile", args.profile, "--no-progress", *sim_args])
+    sim_out = ["--out", str(root / f"sim_{args.profile}"), *work]
+    steps.append([str(HERE / "sim_tier.py"), "--profile", args.profile, "--no-progress", *sim_out, *sim_args])
     if not args.skip_state:
         state = "state" if args.profile == "full" else "state_quick"
         # The extra arguments are the pixel tier's: its tasks, steps or rows do not fit the state profile.
-        steps.append([str(HERE / "sim_tier.py"), "--profile", state, "--no-progress"])
+        state_out = ["--out", str(root / f"sim_{state}"), *work]
+        steps.append([str(HERE / "sim_tier.py"), "--profile", state, "--no-progress", *state_out])
     if not args.skip_bypass:
-        steps.append([str(HERE / "bypass_tier.py"), "--profile", args.profile])
+        bypass_out = ["--out", str(root / f"bypass_{args.profile}"), *work]
+        steps.append([str(HERE / "bypass_tier.py"), "--profile", args.profile, *bypass_out])
+    total = time.perf_counter()
     for command in steps:
         start = time.perf_counter()
         print("+ python " + " ".join(command), flush=True)
@@ -53,6 +73,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"({(time.perf_counter() - start) / 60:.1f} min)", flush=True)
         if code:
             return code
+    print(
+        f"every tier of the {args.profile} profile: {(time.perf_counter() - total) / 60:.1f} min", flush=True
+    )
     return 0
 
 

@@ -45,10 +45,11 @@ class Profile:
 
 
 PROFILES = {
-    # 7 min measured on 2 busy CPU cores: 30 trainings of 600 steps (~14 s each), evaluation is cheap.
+    # A smoke run: one seed of every row at 600 steps (~15 s per training on 2 cores), evaluation is cheap (3 seeds
+    # of it, before the shortcut rows, took 7 min).
     "quick": Profile(
         modes=(1, 3),
-        seeds=(0, 1, 2),
+        seeds=(0,),
         settings=Settings(steps=600, batch_size=64, optimizer_lr=1e-3),
         unimodal_rows=CORE_ROWS,
     ),

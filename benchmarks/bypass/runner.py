@@ -159,6 +159,10 @@ ROW_IDS = (
     *EMA_ROWS,
 )
 
+# The rows a profile runs when --rows is not given: the quick profile is a smoke run of the main rows' training
+# paths (flow, cf, mip, the shortcut; 4 trainings), every other profile runs every row.
+PROFILE_ROWS = {"quick": ("cf", "flow10", "flow2", "flow1", "mip", "shortcut2")}
+
 
 @dataclass(frozen=True)
 class BypassProfile:

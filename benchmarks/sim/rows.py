@@ -148,6 +148,9 @@ PROFILE_ROWS = {
         "cf_release",
         "cf_no_phase1",
     ),
+    # The smoke runs: one training of each kind this tier adds (flow, sampled at NFE 10 and 2; cf; the shortcut),
+    # so that run_benchmark.py --profile quick stays within 15 minutes on 2 cores; the state smoke run trains ACT.
+    "quick": ("flow10", "flow2", "cf", "shortcut2"),
     "state_quick": ("flow10", "cf", "act"),
 }
 
