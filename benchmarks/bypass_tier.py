@@ -29,6 +29,7 @@ from benchmarks.bypass.runner import (  # noqa: E402
     PROFILE_ROWS,
     PROFILES,
     ROW_IDS,
+    BypassProfile,
     run_bypass_benchmark,
     tier_row,
 )
@@ -36,7 +37,7 @@ from benchmarks.common.pairs import pair_verdicts, pairs_table  # noqa: E402
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
 from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.common.stats import success_cell  # noqa: E402
-from benchmarks.sim.rows import cli_fields, policy_fields  # noqa: E402
+from benchmarks.sim.rows import SimRow, cli_fields, policy_fields  # noqa: E402
 
 
 def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
@@ -103,7 +104,7 @@ def training_summary(row, sim) -> str:
     return f"`--policy.type={row.policy_type} {' '.join(cli_fields(policy_fields(row, sim)))}`"
 
 
-def main(argv: list[str] | None = None) -> None:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -130,16 +131,25 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help="evaluation episodes per seed (overrides the profile's)",
     )
-    args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+    return parser.parse_args(argv)
+
+
+def select(args: argparse.Namespace) -> tuple[BypassProfile, list[SimRow]]:
+    """The profile with the command line's overrides, and the selected rows (the profile's when none are given)."""
     overrides = {"seeds": tuple(int(x) for x in args.seeds.split(",")) if args.seeds else None}
     overrides |= {"steps": args.steps, "eval_episodes": args.eval_episodes}
     profile = replace(PROFILES[args.profile], **{k: v for k, v in overrides.items() if v})
-    ids = args.rows.split(",") if args.rows else PROFILE_ROWS.get(args.profile, ROW_IDS)
-    unknown = [r.strip() for r in ids if r.strip() not in ROW_IDS]
+    ids = [r.strip() for r in args.rows.split(",")] if args.rows else PROFILE_ROWS.get(args.profile, ROW_IDS)
+    unknown = [r for r in ids if r not in ROW_IDS]
     if unknown:
         raise SystemExit(f"unknown rows {unknown}; choose from {list(ROW_IDS)}")
-    rows = [tier_row(r.strip()) for r in ids]
+    return profile, [tier_row(r) for r in ids]
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    profile, rows = select(args)
     # a run with the profile's budget overridden reports into a folder of its own, not over the profile's table
     suffix = (f"_steps{args.steps}" if args.steps else "") + (
         f"_episodes{args.eval_episodes}" if args.eval_episodes else ""

@@ -129,6 +129,7 @@ def write_report(
 
     trainings = {(r["group"], ROWS_BY_ID[r["row"]].train_id, r["seed"]): r for r in records}
     train_minutes = sum(r["result"]["train_seconds"] for r in trainings.values()) / 60
+    cell = "the mean over seeds and the 95% t-interval." if len(profile.seeds) > 1 else "that seed's value."
     lines = [
         f"# Synthetic tier ({profile_name} profile)",
         "",
@@ -140,7 +141,7 @@ def write_report(
         f"Command: `{meta['command']}`",
         f"Runs computed at commits: {_commits(records)}.",
         "",
-        f"Seeds {list(profile.seeds)}; each cell is the mean over seeds and the 95% t-interval. "
+        f"Seeds {list(profile.seeds)}; each cell is {cell} "
         f"{settings['steps']} steps, batch {settings['batch_size']}, lite dim {settings['lite_dim']}, "
         f"{settings['lite_encoder_layers']}+{settings['lite_expert_layers']} layers, lr {settings['optimizer_lr']}; "
         f"{settings['eval_observations']} evaluation observations x {settings['samples_per_observation']} samples; "

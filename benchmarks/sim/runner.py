@@ -92,14 +92,19 @@ def checkpoint_root(work_dir: Path, spec: RunSpec) -> Path:
     return Path(work_dir) / "checkpoints" / f"{spec.key}-seed{spec.seed}"
 
 
-def kept_provenance(record: dict, provenance: dict[str, Any]) -> dict[str, Any]:
-    """The provenance of a record retrained with the same losses: the original's, the retraining's beside it.
+def kept_provenance(record: dict, again: dict, provenance: dict[str, Any]) -> dict[str, Any]:
+    """The provenance of a record retrained (result ``again``) with the same losses: the original's, and beside it
+    the retraining's.
 
     The evaluations were made on the original training, so its ``finished_at`` and ``git_commit`` stay the
-    record's; each retraining is appended to ``retrainings`` with its own time and ``provenance``.
+    record's; each retraining is appended to ``retrainings`` with its time, ``train_seconds`` and ``provenance``.
     """
     original = {k: v for k, v in record.items() if k not in _RECORD_FIELDS}
-    retraining = {"finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), **provenance}
+    retraining = {
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "train_seconds": again["train_seconds"],
+        **provenance,
+    }
     return original | {"retrainings": [*original.get("retrainings", []), retraining]}
 
 
@@ -170,7 +175,7 @@ def run_sim_benchmark(
             "checkpoint": again["checkpoint"],
             "retrain_seconds": again["train_seconds"],
         }
-        return cache.put(spec, result, **kept_provenance(record, provenance)), True
+        return cache.put(spec, result, **kept_provenance(record, again, provenance)), True
 
     def base_training(row: SimRow, seed: int) -> dict:
         """The training record of ``row``'s base, retrained into its checkpoint folder if that is gone.

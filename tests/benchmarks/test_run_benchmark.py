@@ -5,11 +5,16 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import run_benchmark
+from benchmarks import bypass_tier, run_benchmark, sim_tier, synthetic_tier
 from benchmarks.bypass.runner import PROFILE_ROWS as BYPASS_ROWS
 from benchmarks.bypass.runner import ROW_IDS
 from benchmarks.sim.rows import PROFILE_ROWS as SIM_ROWS
-from benchmarks.sim.rows import SIM_ROWS_BY_ID
+
+PARSERS = {
+    "synthetic_tier.py": synthetic_tier.parse_args,
+    "sim_tier.py": sim_tier.parse_args,
+    "bypass_tier.py": bypass_tier.parse_args,
+}
 
 
 def commands(monkeypatch, argv, code=0):
@@ -36,6 +41,9 @@ def test_every_tier_writes_under_out_root_and_caches_under_work_dir(monkeypatch,
     assert outs == [tmp_path / "r" / n for n in ("synthetic", "sim_quick", "sim_state_quick", "bypass_quick")]
     assert [value(c, "--profile") for c in ran] == ["quick", "quick", "state_quick", "quick"]
     assert all(value(c, "--work-dir") == "/w" for c in ran[1:])  # the synthetic tier records no dataset
+    for command in ran:  # each tier's own parser accepts what it is given, and reads the folders from it
+        args = PARSERS[Path(command[0]).name](command[1:])
+        assert Path(args.out) == Path(value(command, "--out"))
 
 
 def test_full_profile_defaults_to_the_committed_results_and_stops_at_a_failing_tier(monkeypatch):
@@ -50,9 +58,17 @@ def test_pixel_arguments_go_to_the_pixel_tier_only(monkeypatch):
     assert value(ran[0], "--steps") == "7" and "--steps" not in ran[1]
 
 
-@pytest.mark.parametrize(
-    "rows, known", [(SIM_ROWS["quick"], SIM_ROWS_BY_ID), (BYPASS_ROWS["quick"], ROW_IDS)]
-)
-def test_quick_profiles_run_a_cf_a_flow_and_a_shortcut_row(rows, known):
-    assert set(rows) <= set(known)
-    assert {"cf", "flow10", "flow2", "shortcut2"} <= set(rows)
+def test_quick_profiles_select_their_rows_and_every_row_otherwise():
+    _, rows = sim_tier.select(sim_tier.parse_args(["--profile", "quick"]))
+    assert [r.id for r in rows] == list(SIM_ROWS["quick"])
+    _, rows = bypass_tier.select(bypass_tier.parse_args(["--profile", "quick"]))
+    assert [r.id for r in rows] == list(BYPASS_ROWS["quick"])
+    _, rows = bypass_tier.select(bypass_tier.parse_args(["--profile", "full"]))
+    assert [r.id for r in rows] == list(ROW_IDS)
+    for quick in (SIM_ROWS["quick"], BYPASS_ROWS["quick"]):  # a smoke run of cf, flow and the shortcut
+        assert {"cf", "flow10", "flow2", "shortcut2"} <= set(quick)
+
+
+def test_bypass_tier_names_an_unknown_row_and_the_known_ones():
+    with pytest.raises(SystemExit, match=r"unknown rows \['flow3'\]; choose from .*'flow10'"):
+        bypass_tier.select(bypass_tier.parse_args(["--rows", "cf, flow3"]))

@@ -174,7 +174,8 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
             provenance={"git_commit": "retraining"},
         )
 
-    original = cache.get(flow_spec)
+    original = cache.get(flow_spec) | {"finished_at": "2026-01-01T00:00:00+0000"}  # not this second's
+    cache.path(flow_spec).write_text(json.dumps(original))
     forget_seed1()
     rerun(fake_train)
     assert [(r, s) for r, s, _ in commands] == [("flow10", 1), ("shortcut_ft2", 1)]
@@ -183,8 +184,8 @@ def test_a_fine_tuning_row_starts_from_its_base_rows_checkpoint_of_the_same_seed
     assert Path(retrained["result"]["checkpoint"], "config.json").is_file()
     assert "retrain_seconds" in retrained["result"]
     # the evaluations describe the original training, so its provenance stays; the retraining's is beside it
-    assert (retrained["git_commit"], retrained["finished_at"]) == ("original", original["finished_at"])
-    assert [r["git_commit"] for r in retrained["retrainings"]] == ["retraining"]
+    assert (retrained["git_commit"], retrained["finished_at"]) == ("original", "2026-01-01T00:00:00+0000")
+    assert [(r["git_commit"], r["train_seconds"]) for r in retrained["retrainings"]] == [("retraining", 1.0)]
     # the fine-tuning is a new training, with this run's provenance
     assert cache.get(train_spec(finetune, 1, profile))["git_commit"] == "retraining"
 
