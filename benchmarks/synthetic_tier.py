@@ -41,17 +41,19 @@ class Profile:
     modes: tuple[int, ...]  # K per task; 1 = the unimodal control
     seeds: tuple[int, ...]
     settings: Settings
-    unimodal_rows: tuple[str, ...]  # rows run on K = 1 (the multimodal tasks run every row)
+    unimodal_rows: tuple[str, ...]  # rows run on K = 1 (the multimodal tasks run every selected row)
+    rows: tuple[str, ...] | None = None  # the rows run when --rows is not given (None: every row)
 
 
 PROFILES = {
-    # A smoke run: one seed of every row at 600 steps (~15 s per training on 2 cores), evaluation is cheap (3 seeds
-    # of it, before the shortcut rows, took 7 min).
+    # A smoke run: one seed of the main rows (cf, flow, mip, the shortcut; 8 trainings of 600 steps, ~15-30 s each
+    # on 2 cores; every row is 14 trainings, 5.3 min measured), evaluation is cheap.
     "quick": Profile(
         modes=(1, 3),
         seeds=(0,),
         settings=Settings(steps=600, batch_size=64, optimizer_lr=1e-3),
         unimodal_rows=CORE_ROWS,
+        rows=CORE_ROWS,
     ),
     # The same 30 trainings for 1500 steps (~18 min estimated), evaluated on more observations and samples.
     "full": Profile(
@@ -90,7 +92,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--seeds", type=str, default=None, help="comma-separated training seeds (overrides)")
     parser.add_argument("--steps", type=int, default=None, help="optimizer steps per training (overrides)")
     parser.add_argument("--modes", type=str, default=None, help="comma-separated K per task (overrides)")
-    parser.add_argument("--rows", type=str, default=None, help="comma-separated row ids (default: all)")
+    parser.add_argument(
+        "--rows",
+        type=str,
+        default=None,
+        help="comma-separated row ids (default: the profile's; quick: the main rows, full: every row)",
+    )
     parser.add_argument(
         "--threads", type=int, default=1, help="torch CPU threads (1: these tiny nets get slower with more)"
     )
@@ -197,6 +204,16 @@ def _without_plot(result: dict) -> dict:
     return {k: v for k, v in result.items() if k != "plot"}
 
 
+def select_rows(profile: Profile, rows: str | None) -> list[str]:
+    """The ``--rows`` ids (comma-separated), or the profile's rows when none are given."""
+    default = profile.rows or [row.id for row in TIER_ROWS]
+    selected = list(default) if not rows else [r.strip() for r in rows.split(",")]
+    unknown = [r for r in selected if r not in ROWS_BY_ID]
+    if unknown:
+        raise SystemExit(f"unknown rows {unknown}; choose from {list(ROWS_BY_ID)}")
+    return selected
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -207,10 +224,7 @@ def main(argv: list[str] | None = None) -> None:
         profile = replace(profile, modes=tuple(int(k) for k in args.modes.split(",")))
     if args.steps:
         profile = replace(profile, settings=replace(profile.settings, steps=args.steps))
-    selected = [row.id for row in TIER_ROWS] if not args.rows else args.rows.split(",")
-    unknown = [r for r in selected if r not in ROWS_BY_ID]
-    if unknown:
-        raise SystemExit(f"unknown rows {unknown}; choose from {list(ROWS_BY_ID)}")
+    selected = select_rows(profile, args.rows)
     tasks = [SyntheticTask(num_modes=k) for k in profile.modes]
     rows_per_task = {
         task.name: [ROWS_BY_ID[r] for r in selected if task.num_modes > 1 or r in profile.unimodal_rows]

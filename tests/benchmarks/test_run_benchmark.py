@@ -65,7 +65,16 @@ def test_quick_profiles_select_their_rows_and_every_row_otherwise():
     assert [r.id for r in rows] == list(BYPASS_ROWS["quick"])
     _, rows = bypass_tier.select(bypass_tier.parse_args(["--profile", "full"]))
     assert [r.id for r in rows] == list(ROW_IDS)
-    for quick in (SIM_ROWS["quick"], BYPASS_ROWS["quick"]):  # a smoke run of cf, flow and the shortcut
+    quick = synthetic_tier.PROFILES["quick"]
+    assert synthetic_tier.select_rows(quick, None) == list(synthetic_tier.CORE_ROWS)
+    every = [row.id for row in synthetic_tier.TIER_ROWS]
+    assert synthetic_tier.select_rows(synthetic_tier.PROFILES["full"], None) == every
+    assert synthetic_tier.select_rows(quick, "cf, mip") == ["cf", "mip"]
+    for quick in (
+        SIM_ROWS["quick"],
+        BYPASS_ROWS["quick"],
+        synthetic_tier.CORE_ROWS,
+    ):  # a smoke run of cf, flow and the shortcut
         assert {"cf", "flow10", "flow2", "shortcut2"} <= set(quick)
 
 
