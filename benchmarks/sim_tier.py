@@ -1,6 +1,6 @@
 """MetaWorld simulator tier of the CF-VLA benchmark: success and latency of every row on LeRobot's MetaWorld.
 
-    python benchmarks/sim_tier.py --profile quick   # ~15 min on 2 CPU cores: a smoke run, not a result
+    python benchmarks/sim_tier.py --profile quick   # ~4 min on 2 CPU cores: a smoke run, not a result
     python benchmarks/sim_tier.py --profile full    # ~2.2 h on 2 CPU cores
 
 Records scripted-expert demos of the profile's tasks (the plugin's recorder, ``--env.type=metaworld_fast``

@@ -55,7 +55,8 @@ PROFILES = {
         unimodal_rows=CORE_ROWS,
         rows=CORE_ROWS,
     ),
-    # The same 30 trainings for 1500 steps (~18 min estimated), evaluated on more observations and samples.
+    # Every row on K=3 and the main rows on K=1, 3 seeds (42 trainings) of 1500 steps, evaluated on more observations
+    # and samples (15 min measured before the 12 shortcut trainings, 19.4 min more for them).
     "full": Profile(
         modes=(1, 3),
         seeds=(0, 1, 2),
