@@ -84,6 +84,13 @@ class ResultCache:
         os.replace(tmp, path)
         return json.loads(text)  # what a later ``get`` returns (tuples become lists, arrays lists)
 
+    @staticmethod
+    def provenance(record: dict) -> dict:
+        """The keys of a stored record that ``put`` took as ``extra`` (git commit, finish time, ...)."""
+        return {
+            k: v for k, v in record.items() if k not in ("group", "row", "seed", "key", "config", "result")
+        }
+
     def get_or_compute(self, spec: RunSpec, compute: Callable[[], dict]) -> dict:
         """The cached record of ``spec``, computing and storing ``compute()`` first if there is none."""
         record = self.get(spec)

@@ -140,7 +140,7 @@ _STATE = {
 
 PROFILES: dict[str, SimProfile] = {
     # A smoke run of the whole pipeline on the easy task, not a result: PROFILE_ROWS["quick"] (3 trainings, each
-    # ~40 s of lerobot-train start-up plus ~0.5-0.8 s per step; 4.3 min measured from scratch); --rows runs others.
+    # ~40 s of lerobot-train start-up plus ~0.5-0.8 s per step; 4.6 min measured from scratch); --rows runs others.
     "quick": SimProfile(tasks=TASKS[:1], seeds=(0,), demos_per_task=10, steps=50, eval_episodes=5),
     # About 2.2 hours on 2 CPU cores (measured: ~44 min per training seed, ~1 min of demos): 27 trainings of
     # 300 steps and 33 evaluations of 3 tasks x 10 episodes, i.e. 90 episodes per row (30 per task) over the

@@ -21,9 +21,6 @@ from .profile import SimProfile
 from .rows import SIM_ROWS_BY_ID, SimRow, policy_fields
 from .train import checkpoint_dir, finetune_command, finished_training, run_training, same_losses
 
-# what ``ResultCache.put`` writes from the spec and the result; every other key of a record is provenance
-_RECORD_FIELDS = ("group", "row", "seed", "key", "config", "result")
-
 BENCH_VERSION = 1  # bump when a code change changes what a training gives (retrains and re-evaluates all)
 EVAL_VERSION = 2  # bump when a code change changes what an evaluation gives (re-evaluates, keeps trainings)
 # 2: the policy's sampling noise is seeded as lerobot-eval seeds it (set_seed(--seed) before make_env)
@@ -99,7 +96,7 @@ def kept_provenance(record: dict, again: dict, provenance: dict[str, Any]) -> di
     The evaluations were made on the original training, so its ``finished_at`` and ``git_commit`` stay the
     record's; each retraining is appended to ``retrainings`` with its time, ``train_seconds`` and ``provenance``.
     """
-    original = {k: v for k, v in record.items() if k not in _RECORD_FIELDS}
+    original = ResultCache.provenance(record)
     retraining = {
         "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "train_seconds": again["train_seconds"],
