@@ -26,7 +26,6 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from benchmarks.bypass.runner import (  # noqa: E402
-    BYPASS_ROWS,
     PROFILE_ROWS,
     PROFILES,
     ROW_IDS,
@@ -38,7 +37,7 @@ from benchmarks.common.pairs import pair_verdicts, pairs_table  # noqa: E402
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
 from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.common.stats import success_cell  # noqa: E402
-from benchmarks.sim.rows import SIM_ROWS_BY_ID, SimRow, cli_fields, policy_fields  # noqa: E402
+from benchmarks.sim.rows import SimRow, cli_fields, policy_fields  # noqa: E402
 
 
 def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
@@ -141,11 +140,6 @@ def select(args: argparse.Namespace) -> tuple[BypassProfile, list[SimRow]]:
     overrides |= {"steps": args.steps, "eval_episodes": args.eval_episodes}
     profile = replace(PROFILES[args.profile], **{k: v for k, v in overrides.items() if v})
     ids = [r.strip() for r in args.rows.split(",")] if args.rows else PROFILE_ROWS.get(args.profile, ROW_IDS)
-    unknown = [r for r in ids if r not in BYPASS_ROWS and r not in SIM_ROWS_BY_ID]  # what tier_row builds
-    if unknown:
-        raise SystemExit(
-            f"unknown rows {unknown}; choose from {list(ROW_IDS)} (or another MetaWorld-tier row id)"
-        )
     return profile, [tier_row(r) for r in ids]
 
 

@@ -47,24 +47,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("sim_args", nargs=argparse.REMAINDER, help="-- then arguments for sim_tier.py")
     args = parser.parse_args(argv)
     sim_args = [a for a in args.sim_args if a != "--"]
-    root = args.out_root
     work = ["--work-dir", str(args.work_dir)] if args.work_dir else []
-    synthetic_out = root / ("synthetic" if args.profile == "quick" else "synthetic_full")
+
+    def tier(script: str, profile: str, folder: str, *extra: str, checkpoints: bool = True) -> list[str]:
+        """A tier's command: its profile, its results folder under --out-root, and the work dir if it trains any."""
+        out = ["--out", str(args.out_root / folder)]
+        return [str(HERE / script), "--profile", profile, *out, *(work if checkpoints else []), *extra]
+
     steps = []
-    if not args.skip_synthetic:
-        steps.append(
-            [str(HERE / "synthetic_tier.py"), "--profile", args.profile, "--out", str(synthetic_out)]
-        )
-    sim_out = ["--out", str(root / f"sim_{args.profile}"), *work]
-    steps.append([str(HERE / "sim_tier.py"), "--profile", args.profile, "--no-progress", *sim_out, *sim_args])
+    if not args.skip_synthetic:  # the synthetic tier keeps no datasets or checkpoints: no --work-dir
+        folder = "synthetic" if args.profile == "quick" else "synthetic_full"
+        steps.append(tier("synthetic_tier.py", args.profile, folder, checkpoints=False))
+    steps.append(tier("sim_tier.py", args.profile, f"sim_{args.profile}", "--no-progress", *sim_args))
     if not args.skip_state:
         state = "state" if args.profile == "full" else "state_quick"
         # The extra arguments are the pixel tier's: its tasks, steps or rows do not fit the state profile.
-        state_out = ["--out", str(root / f"sim_{state}"), *work]
-        steps.append([str(HERE / "sim_tier.py"), "--profile", state, "--no-progress", *state_out])
+        steps.append(tier("sim_tier.py", state, f"sim_{state}", "--no-progress"))
     if not args.skip_bypass:
-        bypass_out = ["--out", str(root / f"bypass_{args.profile}"), *work]
-        steps.append([str(HERE / "bypass_tier.py"), "--profile", args.profile, *bypass_out])
+        steps.append(tier("bypass_tier.py", args.profile, f"bypass_{args.profile}"))
     total = time.perf_counter()
     for command in steps:
         start = time.perf_counter()

@@ -216,8 +216,15 @@ LITE_FIELDS = {"lite_dim": 96, "lite_encoder_layers": 1, "lite_expert_layers": 1
 
 
 def tier_row(row_id: str) -> SimRow:
-    """A row of the tier: the MetaWorld tier's row with the tier's lite sizes; diffusion without its 84-pixel crop."""
-    row = BYPASS_ROWS.get(row_id) or SIM_ROWS_BY_ID[row_id]
+    """A row of the tier: the MetaWorld tier's row with the tier's lite sizes; diffusion without its 84-pixel crop.
+
+    Raises SystemExit naming the row when it is neither a bypass row nor a MetaWorld-tier row.
+    """
+    row = BYPASS_ROWS.get(row_id) or SIM_ROWS_BY_ID.get(row_id)
+    if row is None:
+        raise SystemExit(
+            f"unknown row {row_id!r}; choose from {list(ROW_IDS)} (or another MetaWorld-tier row id)"
+        )
     if row.policy_type == "diffusion":
         return replace(row, train={**row.train, "crop_shape": None})
     if row.policy_type == "cfvla" and not row.init_from:  # a fine-tuning keeps its base checkpoint's sizes
