@@ -386,13 +386,17 @@ def run_bypass_benchmark(
                     )
                 log(f"training {group[0].train_id} seed {seed} ({group[0].train_steps(profile.steps)} steps)")
                 result = train_fn(group[0], profile.sim_profile(), dataset_root, out_dir, seed, **extra)
-                if trained is not None and not same_losses(result, trained):
-                    # another checkpoint: no cached evaluation of this training describes it, selected row or not
-                    for row_id in ROW_IDS:
-                        row = tier_row(row_id)
-                        if row.train_id == group[0].train_id:
-                            cache.path(eval_spec(row, seed, profile)).unlink(missing_ok=True)
-                trained = cache.put(tspec, result, **provenance)
+                if trained is not None and same_losses(result, trained):
+                    # the same training: its evaluations stand, and so do its commit, time and training time
+                    trained = cache.put_retraining(tspec, trained, result, provenance)
+                else:
+                    if trained is not None:
+                        # another checkpoint: no cached evaluation of this training describes it, selected row or not
+                        for row_id in ROW_IDS:
+                            row = tier_row(row_id)
+                            if row.train_id == group[0].train_id:
+                                cache.path(eval_spec(row, seed, profile)).unlink(missing_ok=True)
+                    trained = cache.put(tspec, result, **provenance)
             if trained is not None:
                 trainings.append(trained)
             for row in group:

@@ -91,6 +91,26 @@ class ResultCache:
             k: v for k, v in record.items() if k not in ("group", "row", "seed", "key", "config", "result")
         }
 
+    def put_retraining(self, spec: RunSpec, record: dict, again: dict, provenance: dict[str, Any]) -> dict:
+        """Store a retraining (result ``again``) of the training ``record`` that logged the same losses.
+
+        The evaluations were made on the original training, so the record keeps its result (``train_seconds``
+        included), ``finished_at`` and ``git_commit``; it takes the new ``checkpoint`` and ``retrain_seconds``, and
+        the retraining is appended to ``retrainings`` with its time, ``train_seconds`` and ``provenance``.
+        """
+        original = self.provenance(record)
+        retraining = {
+            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "train_seconds": again["train_seconds"],
+            **provenance,
+        }
+        result = record["result"] | {
+            "checkpoint": again["checkpoint"],
+            "retrain_seconds": again["train_seconds"],
+        }
+        retrainings = [*original.get("retrainings", []), retraining]
+        return self.put(spec, result, **(original | {"retrainings": retrainings}))
+
     def get_or_compute(self, spec: RunSpec, compute: Callable[[], dict]) -> dict:
         """The cached record of ``spec``, computing and storing ``compute()`` first if there is none."""
         record = self.get(spec)

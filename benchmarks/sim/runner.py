@@ -89,22 +89,6 @@ def checkpoint_root(work_dir: Path, spec: RunSpec) -> Path:
     return Path(work_dir) / "checkpoints" / f"{spec.key}-seed{spec.seed}"
 
 
-def kept_provenance(record: dict, again: dict, provenance: dict[str, Any]) -> dict[str, Any]:
-    """The provenance of a record retrained (result ``again``) with the same losses: the original's, and beside it
-    the retraining's.
-
-    The evaluations were made on the original training, so its ``finished_at`` and ``git_commit`` stay the
-    record's; each retraining is appended to ``retrainings`` with its time, ``train_seconds`` and ``provenance``.
-    """
-    original = ResultCache.provenance(record)
-    retraining = {
-        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "train_seconds": again["train_seconds"],
-        **provenance,
-    }
-    return original | {"retrainings": [*original.get("retrainings", []), retraining]}
-
-
 def run_sim_benchmark(
     profile: SimProfile,
     rows: Sequence[SimRow],
@@ -167,12 +151,7 @@ def run_sim_benchmark(
             for stale_spec in stale:
                 cache.path(stale_spec).unlink(missing_ok=True)
             return cache.put(spec, again, **provenance), False
-        result = {
-            **record["result"],
-            "checkpoint": again["checkpoint"],
-            "retrain_seconds": again["train_seconds"],
-        }
-        return cache.put(spec, result, **kept_provenance(record, again, provenance)), True
+        return cache.put_retraining(spec, record, again, provenance), True
 
     def base_training(row: SimRow, seed: int) -> dict:
         """The training record of ``row``'s base, retrained into its checkpoint folder if that is gone.

@@ -133,3 +133,68 @@ def test_the_ema_rows_pair_each_average_with_its_own_trained_weights():
     )
     ft = train_spec(tier_row("shortcut_ft_ema2"), 0, profile)
     assert ft.config["init_from"] == train_spec(tier_row("flow10_ema"), 0, profile).key
+
+
+def test_a_lost_checkpoint_retrained_with_the_same_losses_keeps_its_record(tmp_path):
+    import json
+    import shutil
+    from pathlib import Path
+
+    from benchmarks.bypass.runner import BypassProfile, run_bypass_benchmark
+    from benchmarks.common.results import ResultCache
+    from benchmarks.sim.train import checkpoint_dir
+
+    profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
+    flow10, flow2 = tier_row("flow10"), tier_row("flow2")
+    cache = ResultCache(tmp_path / "runs")
+    trained, evaluated, losses = [], [], [["1", 0.5]]
+
+    def fake_train(row, prof, dataset_root, out_dir, seed, command=None):
+        ckpt = checkpoint_dir(out_dir)
+        (ckpt.parent / "training_state").mkdir(parents=True)  # a retraining starts in an emptied folder
+        ckpt.mkdir()
+        (ckpt / "config.json").write_text("{}")
+        (ckpt.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": prof.steps}))
+        trained.append(row.id)
+        return {"checkpoint": str(ckpt), "train_seconds": float(len(trained)), "logged_losses": list(losses)}
+
+    def fake_eval(checkpoint, infer, prof):
+        evaluated.append(infer)
+        return {"successes": [True], "episodes": [{"outcome": "success", "route": 1}], "eval_seconds": 0.1}
+
+    def run(commit):
+        run_bypass_benchmark(
+            profile,
+            [flow10, flow2],
+            cache,
+            tmp_path / "work",
+            train_fn=fake_train,
+            eval_fn=fake_eval,
+            log=lambda _: None,
+            provenance={"git_commit": commit},
+        )
+
+    def lose_the_checkpoint_and_flow2():
+        shutil.rmtree(Path(cache.get(spec)["result"]["checkpoint"]).parents[2])
+        cache.path(eval_spec(flow2, 0, profile)).unlink()
+
+    run("original")
+    spec = train_spec(flow10, 0, profile)
+    original = cache.get(spec) | {"finished_at": "2026-01-01T00:00:00+0000"}  # not this second's
+    cache.path(spec).write_text(json.dumps(original))
+    lose_the_checkpoint_and_flow2()
+    run("retraining")
+    assert trained == ["flow10", "flow10"] and evaluated == [flow10.infer, flow2.infer, flow2.infer]
+    record = cache.get(spec)  # flow10's evaluation describes the original: its commit, time and cost stay
+    assert (record["git_commit"], record["finished_at"]) == ("original", "2026-01-01T00:00:00+0000")
+    assert (record["result"]["train_seconds"], record["result"]["retrain_seconds"]) == (1.0, 2.0)
+    assert [(r["git_commit"], r["train_seconds"]) for r in record["retrainings"]] == [("retraining", 2.0)]
+    assert Path(record["result"]["checkpoint"], "config.json").is_file()
+
+    # other losses: another checkpoint, so the record is replaced and every evaluation of it is redone
+    losses[0] = ["1", 0.4]
+    lose_the_checkpoint_and_flow2()
+    run("other")
+    replaced = cache.get(spec)
+    assert replaced["git_commit"] == "other" and "retrainings" not in replaced
+    assert evaluated[3:] == [flow10.infer, flow2.infer]
