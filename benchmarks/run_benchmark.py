@@ -49,15 +49,15 @@ def main(argv: list[str] | None = None) -> int:
     sim_args = [a for a in args.sim_args if a != "--"]
     work = ["--work-dir", str(args.work_dir)] if args.work_dir else []
 
-    def tier(script: str, profile: str, folder: str, *extra: str, checkpoints: bool = True) -> list[str]:
-        """A tier's command: its profile, its results folder under --out-root, and the work dir if it trains any."""
+    def tier(script: str, profile: str, folder: str, *extra: str, uses_work_dir: bool = True) -> list[str]:
+        """A tier's command: its profile, its results folder under --out-root, and the work dir if it keeps one."""
         out = ["--out", str(args.out_root / folder)]
-        return [str(HERE / script), "--profile", profile, *out, *(work if checkpoints else []), *extra]
+        return [str(HERE / script), "--profile", profile, *out, *(work if uses_work_dir else []), *extra]
 
     steps = []
     if not args.skip_synthetic:  # the synthetic tier keeps no datasets or checkpoints: no --work-dir
         folder = "synthetic" if args.profile == "quick" else "synthetic_full"
-        steps.append(tier("synthetic_tier.py", args.profile, folder, checkpoints=False))
+        steps.append(tier("synthetic_tier.py", args.profile, folder, uses_work_dir=False))
     steps.append(tier("sim_tier.py", args.profile, f"sim_{args.profile}", "--no-progress", *sim_args))
     if not args.skip_state:
         state = "state" if args.profile == "full" else "state_quick"

@@ -1,7 +1,21 @@
+import json
+import shutil
+from pathlib import Path
+
 import numpy as np
 
-from benchmarks.bypass.runner import PROFILES, classify, eval_spec, tier_row, train_spec
+from benchmarks.bypass.runner import (
+    PROFILES,
+    BypassProfile,
+    classify,
+    eval_spec,
+    run_bypass_benchmark,
+    tier_row,
+    train_spec,
+)
 from benchmarks.bypass_tier import aggregate, table
+from benchmarks.common.results import ResultCache
+from benchmarks.sim.train import checkpoint_dir
 
 
 def test_episode_outcomes_and_routes_from_trajectories():
@@ -70,8 +84,6 @@ def test_aggregate_shares_and_table():
 
 
 def test_report_only_collects_the_cache_and_runs_nothing(tmp_path):
-    from benchmarks.bypass.runner import BypassProfile, run_bypass_benchmark
-    from benchmarks.common.results import ResultCache
 
     profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
     rows = [tier_row("cf"), tier_row("shortcut2")]
@@ -136,17 +148,10 @@ def test_the_ema_rows_pair_each_average_with_its_own_trained_weights():
 
 
 def test_a_lost_checkpoint_retrained_with_the_same_losses_keeps_its_record(tmp_path):
-    import json
-    import shutil
-    from pathlib import Path
-
-    from benchmarks.bypass.runner import BypassProfile, run_bypass_benchmark
-    from benchmarks.common.results import ResultCache
-    from benchmarks.sim.train import checkpoint_dir
-
     profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
     flow10, flow2 = tier_row("flow10"), tier_row("flow2")
     cache = ResultCache(tmp_path / "runs")
+    spec = train_spec(flow10, 0, profile)
     trained, evaluated, losses = [], [], [["1", 0.5]]
 
     def fake_train(row, prof, dataset_root, out_dir, seed, command=None):
@@ -179,7 +184,6 @@ def test_a_lost_checkpoint_retrained_with_the_same_losses_keeps_its_record(tmp_p
         cache.path(eval_spec(flow2, 0, profile)).unlink()
 
     run("original")
-    spec = train_spec(flow10, 0, profile)
     original = cache.get(spec) | {"finished_at": "2026-01-01T00:00:00+0000"}  # not this second's
     cache.path(spec).write_text(json.dumps(original))
     lose_the_checkpoint_and_flow2()
