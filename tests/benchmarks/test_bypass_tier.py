@@ -84,7 +84,6 @@ def test_aggregate_shares_and_table():
 
 
 def test_report_only_collects_the_cache_and_runs_nothing(tmp_path):
-
     profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
     rows = [tier_row("cf"), tier_row("shortcut2")]
     cache = ResultCache(tmp_path / "runs")
