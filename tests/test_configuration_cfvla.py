@@ -58,7 +58,20 @@ def test_release_recipe_sets_the_release_switches_and_explicit_fields_win():
         ({"method": "shortcut", "num_inference_steps": 16}, "shortcut_grid=8"),
         ({"shortcut_grid": 12}, "shortcut_grid must be a power of two"),
         ({"shortcut_grid": 1}, "shortcut_grid"),
-        ({"shortcut_map_fraction": 1.0}, "shortcut_map_fraction"),
+        (
+            {"method": "shortcut", "shortcut_map_fraction": 1.0},
+            "shortcut_map_fraction=1 trains no flow-matching",
+        ),
+        ({"shortcut_map_fraction": 1.5}, "shortcut_map_fraction"),
+        ({"method": "shortcut", "shortcut_map_nfe": 3}, "shortcut_map_nfe must be a power of two"),
+        ({"method": "shortcut", "shortcut_map_nfe": 8}, "below shortcut_grid=8"),
+        ({"method": "shortcut", "shortcut_map_nfe": 0}, "shortcut_map_nfe"),
+        (
+            {"method": "shortcut", "shortcut_map_nfe": 2, "num_inference_steps": 4},
+            "--policy.num_inference_steps=2 or 8",
+        ),
+        ({"method": "flow", "shortcut_map_nfe": 2}, "only read by method=shortcut"),
+        ({"method": "shortcut", "shortcut_map_nfe": 2, "shortcut_map_fraction": 0.0}, "never be used"),
         ({"shortcut_map_fraction": -0.1}, "shortcut_map_fraction"),
         ({"shortcut_targets": "ema"}, "shortcut_targets"),
         ({"shortcut_teacher_steps": 0}, "shortcut_teacher_steps"),
@@ -70,6 +83,16 @@ def test_release_recipe_sets_the_release_switches_and_explicit_fields_win():
 def test_bad_settings_raise_clear_errors(overrides, message):
     with pytest.raises(ValueError, match=message):
         CFVLAConfig(device="cpu", **overrides)
+
+
+def test_map_nfe_samples_at_its_own_nfe_and_at_its_flow_step_while_flow_rows_train():
+    shortcut = {"method": "shortcut", "shortcut_map_nfe": 2}
+    assert CFVLAConfig(device="cpu", **shortcut).num_inference_steps == 2
+    assert CFVLAConfig(device="cpu", num_inference_steps=8, **shortcut).num_inference_steps == 8
+    every_row = {**shortcut, "shortcut_map_fraction": 1.0, "shortcut_teacher_path": "teacher"}
+    assert CFVLAConfig(device="cpu", **every_row).shortcut_map_fraction == 1.0
+    with pytest.raises(ValueError, match=r"--policy\.num_inference_steps=2, or train"):
+        CFVLAConfig(device="cpu", num_inference_steps=8, **every_row)  # no flow-matching rows: 8 never learnt
 
 
 def test_num_inference_steps_default_depends_on_the_method_and_an_explicit_value_wins():

@@ -73,6 +73,25 @@ LONG_FINETUNE_STEPS = 1500
 BYPASS_ROWS.update(
     {row.id: row for row in finetune_rows("shortcut_ftlong", (2, 4), steps=LONG_FINETUNE_STEPS)}
 )
+# The recipe with its flow-map rows on the NFE-2 steps only (shortcut_map_nfe=2: d = 1/2 at t = 1 and 1/2, the two
+# steps NFE 2 takes, instead of a third of the rows on each of d = 1, 1/2, 1/4): half of each batch as before
+# (ftnfe), and every row (ftnfeall: no flow-matching rows, the frozen teacher makes every target). 2026-12-23.
+_NFE2_ONLY = {**FINETUNE, "shortcut_map_nfe": 2}
+BYPASS_ROWS.update(
+    {
+        row.id: row
+        for row in (
+            *finetune_rows("shortcut_ftnfe", (2,), _NFE2_ONLY, FINETUNE_STEPS, ", NFE-2 steps only"),
+            *finetune_rows(
+                "shortcut_ftnfeall",
+                (2,),
+                {**_NFE2_ONLY, "shortcut_map_fraction": 1.0},
+                FINETUNE_STEPS,
+                ", NFE-2 steps only, every row",
+            ),
+        )
+    }
+)
 # An EMA of the weights (ema_decay; its warm-up makes the horizon ~150 steps at the end of 1500) on flow and on
 # the shortcut from scratch; each checkpoint is also sampled with its trained weights (ema_decay=null at
 # evaluation), so the average is compared with the weights it averages on one training.
@@ -153,6 +172,8 @@ ROW_IDS = (
     "shortcut_ft4",
     "shortcut_ftlong2",
     "shortcut_ftlong4",
+    "shortcut_ftnfe2",
+    "shortcut_ftnfeall2",
     "act",
     "diffusion",
     *NOISE_SCALE_ROW_IDS,

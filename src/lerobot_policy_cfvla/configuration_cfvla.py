@@ -182,6 +182,8 @@ class CFVLAConfig(PreTrainedConfig):
     shortcut_targets: str = SHORTCUT.shortcut_targets
     shortcut_map_fraction: float = SHORTCUT.shortcut_map_fraction
     shortcut_grid: int = SHORTCUT.shortcut_grid
+    # K: learn only the flow-map step 1/K that K-step sampling takes; null: every step 1, 1/2, ..., 2/grid
+    shortcut_map_nfe: int | None = SHORTCUT.shortcut_map_nfe
     shortcut_teacher_path: str | None = SHORTCUT.shortcut_teacher_path
     shortcut_teacher_steps: int = SHORTCUT.shortcut_teacher_steps
     # the network's own flow-map targets computed with the EMA of its weights (needs ema_decay; Frans et al.)
@@ -392,33 +394,54 @@ class CFVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"shortcut_grid must be a power of two >= 2 (the smallest step is 1/shortcut_grid), got {grid}."
             )
-        if not 0.0 <= self.shortcut_map_fraction < 1.0:
+        fraction = self.shortcut_map_fraction
+        if not 0.0 <= fraction <= 1.0:
             raise ValueError(
-                f"shortcut_map_fraction must lie in [0, 1) (the rest of each batch trains flow matching), got "
-                f"{self.shortcut_map_fraction}."
+                f"shortcut_map_fraction must lie in [0, 1] (the rest of each batch trains flow matching), got "
+                f"{fraction}."
+            )
+        nfe = self.shortcut_map_nfe
+        if nfe is not None and (nfe < 1 or nfe & (nfe - 1) or nfe >= grid):
+            raise ValueError(
+                f"shortcut_map_nfe must be a power of two below shortcut_grid={grid} (its step 1/K is a flow-map "
+                f"step, larger than the smallest step 1/{grid}), or null for every step; got {nfe}."
             )
         if self.shortcut_teacher_steps < 1:
             raise ValueError(f"shortcut_teacher_steps must be >= 1, got {self.shortcut_teacher_steps}.")
         if self.shortcut_teacher_path is not None and not str(self.shortcut_teacher_path).strip():
             raise ValueError("shortcut_teacher_path must be a checkpoint (directory or hub id) or null.")
         if self.method != "shortcut":
-            for name in ("shortcut_teacher_path", "shortcut_ema_targets"):
+            for name in ("shortcut_teacher_path", "shortcut_ema_targets", "shortcut_map_nfe"):
                 if getattr(self, name) not in (None, False):
                     raise ValueError(
                         f"{name} is only read by method=shortcut (method={self.method}): unset it."
                     )
             return
-        for name in ("shortcut_teacher_path", "shortcut_ema_targets"):
+        for name in ("shortcut_teacher_path", "shortcut_ema_targets", "shortcut_map_nfe"):
             if getattr(self, name) not in (None, False) and self.shortcut_map_fraction == 0:
                 raise ValueError(
                     f"shortcut_map_fraction=0 trains no flow-map rows, so {name} would never be used: raise "
                     f"shortcut_map_fraction or unset {name}."
                 )
+        if fraction == 1.0 and not (self.shortcut_targets == "distill" and self.shortcut_teacher_path):
+            raise ValueError(
+                "shortcut_map_fraction=1 trains no flow-matching rows, so the network's own smallest step, which "
+                f"makes its flow-map targets with shortcut_targets={self.shortcut_targets} and no "
+                "shortcut_teacher_path, would never learn: keep it below 1, or distil from a frozen flow "
+                "checkpoint (--policy.shortcut_targets=distill --policy.shortcut_teacher_path=<checkpoint>)."
+            )
         k = self.num_inference_steps
         if k & (k - 1) or k > grid:
             raise ValueError(
                 f"method=shortcut samples with K = 1, 2, 4, ... Euler steps of size 1/K up to shortcut_grid={grid}, "
                 f"got num_inference_steps={k}: pass --policy.num_inference_steps=2 (or 1, 4, ...)."
+            )
+        if nfe is not None and k != nfe and not (k == grid and fraction < 1.0):
+            learnt = f"{nfe}" + (f" or {grid} (its flow-matching step)" if fraction < 1.0 else "")
+            raise ValueError(
+                f"this shortcut policy learns flow-map steps for NFE {nfe} only (shortcut_map_nfe={nfe}), so "
+                f"num_inference_steps={k} would take steps it never learnt: sample with "
+                f"--policy.num_inference_steps={learnt}, or train with shortcut_map_nfe=null for every NFE."
             )
         if self.shortcut_teacher_path is not None and self.shortcut_targets != "distill":
             raise ValueError(

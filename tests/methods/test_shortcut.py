@@ -138,6 +138,34 @@ def test_map_steps_are_powers_of_two_on_their_grid():
 
 
 @pytest.mark.parametrize("k", [1, 2, 4])
+def test_map_nfe_trains_only_the_step_that_k_step_sampling_takes(k):
+    settings = ShortcutSettings(shortcut_grid=16, shortcut_map_nfe=k)
+    assert step_sizes(settings) == [1.0 / k]
+    d, t = sample_map_steps(4000, settings, torch.device("cpu"))
+    assert set(d.tolist()) == {1.0 / k}
+    # every start the K-step sampler takes (t = 1, 1 - 1/K, ..., 1/K), and no other
+    assert set(torch.round(t * k).int().tolist()) == set(range(1, k + 1))
+
+
+def test_every_row_on_the_map_with_a_teacher_trains_no_flow_matching_step():
+    a = _target(batch=8)
+    method = ShortcutMethod(
+        ShortcutSettings(shortcut_teacher_path="teacher", shortcut_map_fraction=1.0, shortcut_map_nfe=2)
+    )
+    student, teacher_steps = StepOracle(torch.zeros_like(a)), []
+    out = method.loss(
+        student,
+        a,
+        torch.randn_like(a),
+        torch.ones_like(a),
+        teacher=lambda rows: StepOracle(a[rows], steps=teacher_steps),
+    )
+    assert out.logs["map_rows"] == 8.0 and "loss_flow" not in out.logs
+    assert student.steps == [0.5]  # the gradient pass: every row at d = 1/2 (the oracle records row 0's d)
+    assert len(teacher_steps) == method.s.shortcut_teacher_steps
+
+
+@pytest.mark.parametrize("k", [1, 2, 4])
 def test_k_step_sampling_lands_on_the_target_with_k_calls_of_step_one_over_k(k):
     a = _target()
     oracle = StepOracle(a)

@@ -39,6 +39,9 @@ class ShortcutSettings:
     shortcut_targets: str = "distill"  # "distill" (teacher ODE) or "consistency" (two half steps)
     shortcut_map_fraction: float = 0.5  # share of each batch trained on flow-map targets (the rest: flow)
     shortcut_grid: int = 8  # d_min = 1 / grid; flow-map steps d = 2/grid, 4/grid, ..., 1 (powers of two)
+    shortcut_map_nfe: int | None = (
+        None  # K: flow-map rows only at d = 1/K (the steps NFE K takes); None: every d
+    )
     shortcut_teacher_path: str | None = None  # distill: frozen flow checkpoint; None = own d_min prediction
     shortcut_teacher_steps: int = 8  # distill: Euler steps of the teacher per flow-map target
     shortcut_ema_targets: bool = False  # own targets (consistency, distill, no teacher) from the EMA
@@ -47,7 +50,9 @@ class ShortcutSettings:
 
 
 def step_sizes(settings: ShortcutSettings) -> list[float]:
-    """List the flow-map step sizes trained: 1, 1/2, ..., 2/grid (each a power of two)."""
+    """List the flow-map step sizes trained: 1, 1/2, ..., 2/grid (powers of two); only 1/K with map_nfe K."""
+    if settings.shortcut_map_nfe is not None:
+        return [1.0 / settings.shortcut_map_nfe]
     levels = round(math.log2(settings.shortcut_grid))
     return [2.0**-k for k in range(levels)]
 
