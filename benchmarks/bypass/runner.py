@@ -371,53 +371,68 @@ def run_bypass_benchmark(
     for row in rows:
         groups.setdefault(row.train_id, []).append(row)
     trainings, evaluations = [], []
+
+    def train(row: SimRow, seed: int, trained: dict | None) -> tuple[dict, bool]:
+        """Train ``row`` from step 0 into its checkpoint folder; return (record, same as ``trained``).
+
+        A retraining of a recorded training (its checkpoint gone or unfinished) that logs the record's losses is
+        the same training: its evaluations stand, and so do its commit, time and training time. One that does not
+        is another checkpoint: no cached evaluation of this training describes it (selected row or not), so they
+        are deleted and the new training replaces the record.
+        """
+        tspec = train_spec(row, seed, profile)
+        out_dir = Path(work_dir) / "checkpoints" / f"bypass-{tspec.key}-seed{seed}"
+        if trained is not None:
+            shutil.rmtree(out_dir, ignore_errors=True)
+        extra = {}
+        if row.init_from:
+            base = base_training(row, seed)
+            extra["command"] = finetune_command(
+                row, profile.sim_profile(), dataset_root, out_dir, seed, base["result"]["checkpoint"]
+            )
+        again = "again " if trained is not None else ""
+        log(f"training {row.train_id} seed {seed} {again}({row.train_steps(profile.steps)} steps)")
+        result = train_fn(row, profile.sim_profile(), dataset_root, out_dir, seed, **extra)
+        if trained is not None and same_losses(result, trained):
+            return cache.put_retraining(tspec, trained, result, provenance), True
+        if trained is not None:
+            for row_id in ROW_IDS:
+                other = tier_row(row_id)
+                if other.train_id == row.train_id:
+                    cache.path(eval_spec(other, seed, profile)).unlink(missing_ok=True)
+        return cache.put(tspec, result, **provenance), trained is None
+
+    def base_training(row: SimRow, seed: int) -> dict:
+        """The training record of ``row``'s base, retrained from step 0 if its checkpoint is gone or unfinished.
+
+        A retraining that logs other losses than the record is another checkpoint: its evaluations are dropped
+        (a rerun re-evaluates it) and an error says so, so nothing is fine-tuned from an unevaluated base.
+        """
+        base_row = tier_row(row.init_from)
+        base = cache.get(train_spec(base_row, seed, profile))
+        if base is None or cache.get(eval_spec(base_row, seed, profile)) is None:
+            raise RuntimeError(
+                f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not trained and "
+                f"evaluated yet: put {row.init_from} before it in --rows."
+            )
+        if finished_training(base, base_row, profile.steps):
+            return base
+        base, same = train(base_row, seed, base)
+        if not same:
+            raise RuntimeError(
+                f"retraining the {row.init_from} checkpoint of seed {seed} gave other losses than the recorded "
+                f"training, so its cached evaluations no longer describe it: they were deleted. Run again to "
+                f"re-evaluate {row.init_from} and then train {row.id} from the new checkpoint."
+            )
+        return base
+
     for seed in profile.seeds:
         for group in groups.values():
             tspec = train_spec(group[0], seed, profile)
             trained = cache.get(tspec)
             needed = run_missing and any(cache.get(eval_spec(r, seed, profile)) is None for r in group)
             if needed and not finished_training(trained, group[0], profile.steps):
-                out_dir = Path(work_dir) / "checkpoints" / f"bypass-{tspec.key}-seed{seed}"
-                if trained is not None:  # the same training again, from step 0, to keep its evaluations
-                    shutil.rmtree(out_dir, ignore_errors=True)
-                extra = {}
-                if group[0].init_from:
-                    base_row = tier_row(group[0].init_from)
-                    base = cache.get(train_spec(base_row, seed, profile))
-                    if base is None:
-                        raise RuntimeError(
-                            f"row {group[0].id} fine-tunes the {group[0].init_from} checkpoint of seed {seed}, "
-                            f"which is not trained yet: put {group[0].init_from} before it in --rows."
-                        )
-                    if not finished_training(base, base_row, profile.steps):
-                        raise RuntimeError(
-                            f"row {group[0].id} fine-tunes the {group[0].init_from} checkpoint of seed {seed}, "
-                            f"but {base['result']['checkpoint']} is gone or unfinished, and this tier does not "
-                            f"retrain a base whose evaluations are cached: delete "
-                            f"{cache.path(train_spec(base_row, seed, profile))} and the {group[0].init_from} "
-                            "evaluations of that seed, then run again with it in --rows."
-                        )
-                    extra["command"] = finetune_command(
-                        group[0],
-                        profile.sim_profile(),
-                        dataset_root,
-                        out_dir,
-                        seed,
-                        base["result"]["checkpoint"],
-                    )
-                log(f"training {group[0].train_id} seed {seed} ({group[0].train_steps(profile.steps)} steps)")
-                result = train_fn(group[0], profile.sim_profile(), dataset_root, out_dir, seed, **extra)
-                if trained is not None and same_losses(result, trained):
-                    # the same training: its evaluations stand, and so do its commit, time and training time
-                    trained = cache.put_retraining(tspec, trained, result, provenance)
-                else:
-                    if trained is not None:
-                        # another checkpoint: no cached evaluation of this training describes it, selected row or not
-                        for row_id in ROW_IDS:
-                            row = tier_row(row_id)
-                            if row.train_id == group[0].train_id:
-                                cache.path(eval_spec(row, seed, profile)).unlink(missing_ok=True)
-                    trained = cache.put(tspec, result, **provenance)
+                trained, _ = train(group[0], seed, trained)
             if trained is not None:
                 trainings.append(trained)
             for row in group:

@@ -3,6 +3,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from benchmarks.bypass.runner import (
     PROFILES,
@@ -146,37 +147,53 @@ def test_the_ema_rows_pair_each_average_with_its_own_trained_weights():
     assert ft.config["init_from"] == train_spec(tier_row("flow10_ema"), 0, profile).key
 
 
-def test_a_lost_checkpoint_retrained_with_the_same_losses_keeps_its_record(tmp_path):
-    profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
-    flow10, flow2 = tier_row("flow10"), tier_row("flow2")
-    cache = ResultCache(tmp_path / "runs")
-    spec = train_spec(flow10, 0, profile)
-    trained, evaluated, losses = [], [], [["1", 0.5]]
+class FakeRuns:
+    """A training that writes a finished checkpoint and logs ``losses``, and an evaluation that succeeds."""
 
-    def fake_train(row, prof, dataset_root, out_dir, seed, command=None):
+    def __init__(self):
+        self.trained, self.evaluated, self.commands, self.losses = [], [], [], [["1", 0.5]]
+
+    def train(self, row, prof, dataset_root, out_dir, seed, command=None):
         ckpt = checkpoint_dir(out_dir)
         (ckpt.parent / "training_state").mkdir(parents=True)  # a retraining starts in an emptied folder
         ckpt.mkdir()
         (ckpt / "config.json").write_text("{}")
         (ckpt.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": prof.steps}))
-        trained.append(row.id)
-        return {"checkpoint": str(ckpt), "train_seconds": float(len(trained)), "logged_losses": list(losses)}
+        self.trained.append(row.id)
+        self.commands.append(command)
+        return {
+            "checkpoint": str(ckpt),
+            "train_seconds": float(len(self.trained)),
+            "logged_losses": list(self.losses),
+        }
 
-    def fake_eval(checkpoint, infer, prof):
-        evaluated.append(infer)
+    def eval(self, checkpoint, infer, prof):
+        self.evaluated.append(infer)
         return {"successes": [True], "episodes": [{"outcome": "success", "route": 1}], "eval_seconds": 0.1}
 
-    def run(commit):
+    def run(self, profile, rows, cache, work_dir, commit):
         run_bypass_benchmark(
             profile,
-            [flow10, flow2],
+            rows,
             cache,
-            tmp_path / "work",
-            train_fn=fake_train,
-            eval_fn=fake_eval,
+            work_dir,
+            train_fn=self.train,
+            eval_fn=self.eval,
             log=lambda _: None,
             provenance={"git_commit": commit},
         )
+
+
+def test_a_lost_checkpoint_retrained_with_the_same_losses_keeps_its_record(tmp_path):
+    profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
+    flow10, flow2 = tier_row("flow10"), tier_row("flow2")
+    cache = ResultCache(tmp_path / "runs")
+    spec = train_spec(flow10, 0, profile)
+    fake = FakeRuns()
+    trained, evaluated, losses = fake.trained, fake.evaluated, fake.losses
+
+    def run(commit):
+        fake.run(profile, [flow10, flow2], cache, tmp_path / "work", commit)
 
     def lose_the_checkpoint_and_flow2():
         shutil.rmtree(Path(cache.get(spec)["result"]["checkpoint"]).parents[2])
@@ -201,3 +218,29 @@ def test_a_lost_checkpoint_retrained_with_the_same_losses_keeps_its_record(tmp_p
     replaced = cache.get(spec)
     assert replaced["git_commit"] == "other" and "retrainings" not in replaced
     assert evaluated[3:] == [flow10.infer, flow2.infer]
+
+
+def test_a_fine_tuning_whose_base_checkpoint_is_lost_retrains_the_base_first(tmp_path):
+    profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
+    flow10, ft = tier_row("flow10"), tier_row("shortcut_ftnfe2")
+    cache = ResultCache(tmp_path / "runs")
+    base_spec = train_spec(flow10, 0, profile)
+    fake = FakeRuns()
+    fake.run(profile, [flow10], cache, tmp_path / "work", "original")
+    shutil.rmtree(Path(cache.get(base_spec)["result"]["checkpoint"]).parents[2])  # a fresh machine
+
+    fake.run(profile, [flow10, ft], cache, tmp_path / "work", "later")
+    assert fake.trained == ["flow10", "flow10", "shortcut_ftnfe2"] and len(fake.evaluated) == 2
+    base = cache.get(base_spec)  # the same losses: the base's record and its evaluation stand
+    assert base["git_commit"] == "original" and [r["git_commit"] for r in base["retrainings"]] == ["later"]
+    assert fake.commands[-1][1] == f"--policy.path={base['result']['checkpoint']}"
+    assert Path(base["result"]["checkpoint"], "config.json").is_file()
+
+    # the base retrained with other losses is another checkpoint: its evaluation goes, nothing is fine-tuned
+    shutil.rmtree(Path(base["result"]["checkpoint"]).parents[2])
+    cache.path(train_spec(ft, 0, profile)).unlink()
+    cache.path(eval_spec(ft, 0, profile)).unlink()
+    fake.losses[0] = ["1", 0.4]
+    with pytest.raises(RuntimeError, match="gave other losses than the recorded training"):
+        fake.run(profile, [flow10, ft], cache, tmp_path / "work", "other")
+    assert cache.get(eval_spec(flow10, 0, profile)) is None and fake.trained[-1] == "flow10"
