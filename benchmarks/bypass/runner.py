@@ -15,6 +15,7 @@ import json
 import shutil
 import time
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,7 @@ from ..sim.dataset import REPO_ID
 from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
 from ..sim.rows import FINETUNE, SIM_ROWS_BY_ID, SimRow, finetune_rows, noise_scale_rows, policy_fields
-from ..sim.train import finetune_command, finished_training, run_training, same_losses
+from ..sim.train import fine_tuning_base, finetune_command, finished_training, run_training, same_losses
 
 # 3: the expert branches at a line below the obstacle (BypassGeometry.branch_y) from a fixed start, with
 # balanced routes and, below the branch line, demo noise along the path only; version 1 branched at the start
@@ -403,28 +404,12 @@ def run_bypass_benchmark(
         return cache.put(tspec, result, **provenance), trained is None
 
     def base_training(row: SimRow, seed: int) -> dict:
-        """The training record of ``row``'s base, retrained from step 0 if its checkpoint is gone or unfinished.
-
-        A retraining that logs other losses than the record is another checkpoint: its evaluations are dropped
-        (a rerun re-evaluates it) and an error says so, so nothing is fine-tuned from an unevaluated base.
-        """
+        """The training record of ``row``'s base, retrained from step 0 if its checkpoint is gone or unfinished."""
         base_row = tier_row(row.init_from)
         base = cache.get(train_spec(base_row, seed, profile))
-        if base is None or cache.get(eval_spec(base_row, seed, profile)) is None:
-            raise RuntimeError(
-                f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not trained and "
-                f"evaluated yet: put {row.init_from} before it in --rows."
-            )
-        if finished_training(base, base_row, profile.steps):
-            return base
-        base, same = train(base_row, seed, base)
-        if not same:
-            raise RuntimeError(
-                f"retraining the {row.init_from} checkpoint of seed {seed} gave other losses than the recorded "
-                f"training, so its cached evaluations no longer describe it: they were deleted. Run again to "
-                f"re-evaluate {row.init_from} and then train {row.id} from the new checkpoint."
-            )
-        return base
+        evaluated = cache.get(eval_spec(base_row, seed, profile)) is not None
+        retrain = partial(train, base_row, seed)
+        return fine_tuning_base(row, seed, base, evaluated, profile.steps, base_row, retrain)
 
     for seed in profile.seeds:
         for group in groups.values():

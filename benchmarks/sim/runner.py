@@ -11,6 +11,7 @@ import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,14 @@ from .dataset import dataset_settings, ensure_dataset
 from .evaluate import evaluate
 from .profile import SimProfile
 from .rows import SIM_ROWS_BY_ID, SimRow, policy_fields
-from .train import checkpoint_dir, finetune_command, finished_training, run_training, same_losses
+from .train import (
+    checkpoint_dir,
+    fine_tuning_base,
+    finetune_command,
+    finished_training,
+    run_training,
+    same_losses,
+)
 
 BENCH_VERSION = 1  # bump when a code change changes what a training gives (retrains and re-evaluates all)
 EVAL_VERSION = 2  # bump when a code change changes what an evaluation gives (re-evaluates, keeps trainings)
@@ -154,33 +162,12 @@ def run_sim_benchmark(
         return cache.put_retraining(spec, record, again, provenance), True
 
     def base_training(row: SimRow, seed: int) -> dict:
-        """The training record of ``row``'s base, retrained into its checkpoint folder if that is gone.
-
-        A retraining that logs other losses than the record is another checkpoint: its evaluations are dropped
-        (a rerun re-evaluates it) and an error says so, so nothing is fine-tuned from an unevaluated base.
-        """
+        """The training record of ``row``'s base, retrained into its checkpoint folder if that is gone."""
         base_row = SIM_ROWS_BY_ID[row.init_from]
         base = cache.get(train_spec(base_row, seed, profile))
-        if base is None:
-            raise RuntimeError(
-                f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not "
-                f"trained yet: put {row.init_from} before it in --rows."
-            )
-        if cache.get(eval_spec(base_row, seed, profile)) is None:
-            raise RuntimeError(
-                f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which has no evaluation: "
-                f"put {row.init_from} before it in --rows, so that the base is evaluated first."
-            )
-        if finished_training(base, base_row, profile.steps):
-            return base
-        base, same = retrain_lost(base_row, seed, base)
-        if not same:
-            raise RuntimeError(
-                f"retraining the {row.init_from} checkpoint of seed {seed} gave other losses than the recorded "
-                f"training, so its cached evaluations no longer describe it: they were deleted. Run again to "
-                f"re-evaluate {row.init_from} and then train {row.id} from the new checkpoint."
-            )
-        return base
+        evaluated = cache.get(eval_spec(base_row, seed, profile)) is not None
+        retrain = partial(retrain_lost, base_row, seed)
+        return fine_tuning_base(row, seed, base, evaluated, profile.steps, base_row, retrain)
 
     todo = [(s, g) for s, g in jobs if missing(s, g)]
     log(f"{len(jobs)} trainings, {len(jobs) - len(todo)} with every evaluation cached, {len(todo)} to run")

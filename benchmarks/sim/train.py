@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -122,6 +123,38 @@ def finished_training(record: dict | None, row: SimRow, profile_steps: int) -> b
 def same_losses(training: dict, record: dict) -> bool:
     """Whether a new training logged the cached ``record``'s losses (compared as the cache stores them, JSON)."""
     return json.loads(json.dumps(training["logged_losses"])) == record["result"]["logged_losses"]
+
+
+def fine_tuning_base(
+    row: SimRow,
+    seed: int,
+    base: dict | None,
+    evaluated: bool,
+    profile_steps: int,
+    base_row: SimRow,
+    retrain: Callable[[dict], tuple[dict, bool]],
+) -> dict:
+    """The training record ``base`` of ``row``'s base (``row.init_from``), retrained if its checkpoint is lost.
+
+    ``retrain(base)`` trains the base again from step 0 and returns (record, whether it logged the recorded
+    losses). One that did not is another checkpoint, whose cached evaluations ``retrain`` has dropped: an error
+    says so, so that nothing is fine-tuned from an unevaluated base.
+    """
+    if base is None or not evaluated:
+        raise RuntimeError(
+            f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not trained and "
+            f"evaluated yet: put {row.init_from} before it in --rows."
+        )
+    if finished_training(base, base_row, profile_steps):
+        return base
+    base, same = retrain(base)
+    if not same:
+        raise RuntimeError(
+            f"retraining the {row.init_from} checkpoint of seed {seed} gave other losses than the recorded "
+            f"training, so its cached evaluations no longer describe it: they were deleted. Run again to "
+            f"re-evaluate {row.init_from} and then train {row.id} from the new checkpoint."
+        )
+    return base
 
 
 def resumable_step(out_dir: Path, command: list[str]) -> int | None:

@@ -184,8 +184,11 @@ class FakeRuns:
         )
 
 
+TINY = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
+
+
 def test_a_lost_checkpoint_retrained_with_the_same_losses_keeps_its_record(tmp_path):
-    profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
+    profile = TINY
     flow10, flow2 = tier_row("flow10"), tier_row("flow2")
     cache = ResultCache(tmp_path / "runs")
     spec = train_spec(flow10, 0, profile)
@@ -221,11 +224,9 @@ def test_a_lost_checkpoint_retrained_with_the_same_losses_keeps_its_record(tmp_p
 
 
 def test_a_fine_tuning_whose_base_checkpoint_is_lost_retrains_the_base_first(tmp_path):
-    profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
+    profile, fake, cache = TINY, FakeRuns(), ResultCache(tmp_path / "runs")
     flow10, ft = tier_row("flow10"), tier_row("shortcut_ftnfe2")
-    cache = ResultCache(tmp_path / "runs")
     base_spec = train_spec(flow10, 0, profile)
-    fake = FakeRuns()
     fake.run(profile, [flow10], cache, tmp_path / "work", "original")
     shutil.rmtree(Path(cache.get(base_spec)["result"]["checkpoint"]).parents[2])  # a fresh machine
 
