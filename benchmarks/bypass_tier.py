@@ -140,7 +140,10 @@ def select(args: argparse.Namespace) -> tuple[BypassProfile, list[SimRow]]:
     overrides |= {"steps": args.steps, "eval_episodes": args.eval_episodes}
     profile = replace(PROFILES[args.profile], **{k: v for k, v in overrides.items() if v})
     ids = [r.strip() for r in args.rows.split(",")] if args.rows else PROFILE_ROWS.get(args.profile, ROW_IDS)
-    return profile, [tier_row(r) for r in ids]
+    try:
+        return profile, [tier_row(r) for r in ids]
+    except KeyError as unknown:  # the command line's mistake: its message, not a traceback
+        raise SystemExit(unknown.args[0]) from None
 
 
 def main(argv: list[str] | None = None) -> None:

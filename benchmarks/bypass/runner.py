@@ -240,11 +240,11 @@ LITE_FIELDS = {"lite_dim": 96, "lite_encoder_layers": 1, "lite_expert_layers": 1
 def tier_row(row_id: str) -> SimRow:
     """A row of the tier: the MetaWorld tier's row with the tier's lite sizes; diffusion without its 84-pixel crop.
 
-    Raises SystemExit naming the row when it is neither a bypass row nor a MetaWorld-tier row.
+    Raises KeyError naming the row and the known ones when it is neither a bypass row nor a MetaWorld-tier row.
     """
     row = BYPASS_ROWS.get(row_id) or SIM_ROWS_BY_ID.get(row_id)
     if row is None:
-        raise SystemExit(
+        raise KeyError(
             f"unknown row {row_id!r}; choose from {list(ROW_IDS)} (or another MetaWorld-tier row id)"
         )
     if row.policy_type == "diffusion":

@@ -81,5 +81,7 @@ def test_quick_profiles_select_their_rows_and_every_row_otherwise():
 def test_bypass_tier_names_an_unknown_row_and_the_known_ones():
     with pytest.raises(SystemExit, match=r"unknown row 'flow3'; choose from .*'flow10'"):
         bypass_tier.select(bypass_tier.parse_args(["--rows", "cf, flow3"]))
+    with pytest.raises(KeyError, match="unknown row 'flow3'"):  # a library caller gets a KeyError
+        bypass_tier.tier_row("flow3")
     _, rows = bypass_tier.select(bypass_tier.parse_args(["--rows", "cf_release"]))  # a MetaWorld row runs too
     assert [r.id for r in rows] == ["cf_release"]
