@@ -62,10 +62,23 @@ def test_release_recipe_sets_the_release_switches_and_explicit_fields_win():
             {"method": "shortcut", "shortcut_map_fraction": 1.0},
             "shortcut_map_fraction=1 trains no flow-matching",
         ),
-        ({"shortcut_map_fraction": 1.5}, "shortcut_map_fraction"),
+        ({"shortcut_map_fraction": 1.5}, r"shortcut_map_fraction must lie in \[0, 1\]"),
         ({"method": "shortcut", "shortcut_map_nfe": 3}, "shortcut_map_nfe must be a power of two"),
         ({"method": "shortcut", "shortcut_map_nfe": 8}, "below shortcut_grid=8"),
-        ({"method": "shortcut", "shortcut_map_nfe": 0}, "shortcut_map_nfe"),
+        ({"method": "shortcut", "shortcut_map_nfe": 0}, "shortcut_map_nfe must be a power of two below"),
+        (
+            {"method": "shortcut", "shortcut_targets": "consistency", "shortcut_map_nfe": 2},
+            "two steps of 1/4, which shortcut_map_nfe=2 never trains",
+        ),
+        (
+            {
+                "method": "shortcut",
+                "shortcut_map_fraction": 1.0,
+                "shortcut_teacher_path": "t",
+                "num_inference_steps": 8,
+            },
+            "smallest step 1/8, which shortcut_map_fraction=1 never trains",
+        ),
         (
             {"method": "shortcut", "shortcut_map_nfe": 2, "num_inference_steps": 4},
             "--policy.num_inference_steps=2 or 8",
@@ -89,10 +102,20 @@ def test_map_nfe_samples_at_its_own_nfe_and_at_its_flow_step_while_flow_rows_tra
     shortcut = {"method": "shortcut", "shortcut_map_nfe": 2}
     assert CFVLAConfig(device="cpu", **shortcut).num_inference_steps == 2
     assert CFVLAConfig(device="cpu", num_inference_steps=8, **shortcut).num_inference_steps == 8
+    assert (
+        CFVLAConfig(device="cpu", method="shortcut", shortcut_map_nfe=4).num_inference_steps == 4
+    )  # its NFE
     every_row = {**shortcut, "shortcut_map_fraction": 1.0, "shortcut_teacher_path": "teacher"}
     assert CFVLAConfig(device="cpu", **every_row).shortcut_map_fraction == 1.0
-    with pytest.raises(ValueError, match=r"--policy\.num_inference_steps=2, or train"):
+    with pytest.raises(ValueError, match="which shortcut_map_fraction=1 never trains"):
         CFVLAConfig(device="cpu", num_inference_steps=8, **every_row)  # no flow-matching rows: 8 never learnt
+    with pytest.raises(ValueError, match=r"--policy\.num_inference_steps=2; for every NFE"):
+        CFVLAConfig(device="cpu", num_inference_steps=4, **every_row)
+    # consistency targets of 1/K come from 1/(2K): allowed where that is the trained smallest step
+    assert (
+        CFVLAConfig(device="cpu", shortcut_targets="consistency", shortcut_grid=4, **shortcut).shortcut_grid
+        == 4
+    )
 
 
 def test_num_inference_steps_default_depends_on_the_method_and_an_explicit_value_wins():

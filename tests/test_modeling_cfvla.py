@@ -173,6 +173,35 @@ def test_a_checkpoint_loaded_with_changed_training_settings_refuses_to_sample_un
     assert loaded.predict_action_chunk(batch).shape == (2, CHUNK, 2)
 
 
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["--shortcut_map_nfe=null", "--num_inference_steps=4"],  # steps the checkpoint never learnt
+        ["--shortcut_grid=16", "--num_inference_steps=16"],
+        ["--shortcut_map_fraction=0.25"],
+    ],
+)
+def test_a_shortcut_checkpoint_loaded_with_other_learnt_steps_refuses_to_sample_until_trained(
+    make_policy, tmp_path, overrides
+):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, pre, _ = make_policy(method="shortcut", shortcut_map_nfe=2)
+    policy.update()  # a trained shortcut policy (its own method from the start: it samples)
+    policy.save_pretrained(tmp_path)
+    batch = pre(raw_batch(2, with_actions=False))
+    assert CFVLAPolicy.from_pretrained(tmp_path).predict_action_chunk(batch).shape == (2, CHUNK, 2)
+    with pytest.raises(Exception) as parsing:  # a sampling override alone fails when the config is parsed
+        PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--num_inference_steps=4"])
+    cause = parsing.value.__cause__ or parsing.value.__context__ or parsing.value
+    assert "learns flow-map steps for NFE 2 only" in str(cause)
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=overrides)
+    loaded = CFVLAPolicy.from_pretrained(tmp_path, config=config)
+    field = overrides[0].removeprefix("--").split("=")[0]
+    with pytest.raises(RuntimeError, match=rf"{field}=.*\(saved: .*\).*Drop these"):
+        loaded.predict_action_chunk(batch)
+
+
 def test_a_recipe_change_at_load_is_refused_with_the_fields_to_set(make_policy, tmp_path):
     from lerobot.configs.policies import PreTrainedConfig
 

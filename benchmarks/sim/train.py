@@ -140,10 +140,15 @@ def fine_tuning_base(
     losses). One that did not is another checkpoint, whose cached evaluations ``retrain`` has dropped: an error
     says so, so that nothing is fine-tuned from an unevaluated base.
     """
-    if base is None or not evaluated:
+    if base is None:
         raise RuntimeError(
-            f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not trained and "
-            f"evaluated yet: put {row.init_from} before it in --rows."
+            f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not trained yet: "
+            f"put {row.init_from} before it in --rows."
+        )
+    if not evaluated:
+        raise RuntimeError(
+            f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which has no evaluation: put "
+            f"{row.init_from} before it in --rows, so that the base is evaluated first."
         )
     if finished_training(base, base_row, profile_steps):
         return base

@@ -269,7 +269,9 @@ class CFVLAConfig(PreTrainedConfig):
         _choice("method", self.method, METHODS)
         if self.num_inference_steps is None:
             self.num_inference_steps = (
-                SHORTCUT.num_inference_steps if self.method == "shortcut" else FLOW.num_inference_steps
+                (self.shortcut_map_nfe or SHORTCUT.num_inference_steps)
+                if self.method == "shortcut"
+                else FLOW.num_inference_steps
             )
         _choice("recipe", self.recipe, RECIPES)
         recipe = RELEASE_RECIPE if self.recipe == "release" else PAPER_RECIPE
@@ -426,9 +428,15 @@ class CFVLAConfig(PreTrainedConfig):
         if fraction == 1.0 and not (self.shortcut_targets == "distill" and self.shortcut_teacher_path):
             raise ValueError(
                 "shortcut_map_fraction=1 trains no flow-matching rows, so the network's own smallest step, which "
-                f"makes its flow-map targets with shortcut_targets={self.shortcut_targets} and no "
-                "shortcut_teacher_path, would never learn: keep it below 1, or distil from a frozen flow "
-                "checkpoint (--policy.shortcut_targets=distill --policy.shortcut_teacher_path=<checkpoint>)."
+                "makes the flow-map targets unless a frozen teacher does, would never learn: keep it below 1, or "
+                "distil from a frozen flow checkpoint (--policy.shortcut_targets=distill "
+                "--policy.shortcut_teacher_path=<checkpoint>)."
+            )
+        if nfe is not None and self.shortcut_targets == "consistency" and 2 * nfe != grid:
+            raise ValueError(
+                f"shortcut_targets=consistency builds the target of the step 1/{nfe} from two steps of 1/{2 * nfe}, "
+                f"which shortcut_map_nfe={nfe} never trains (it trains 1/{nfe} and the smallest step 1/{grid}): "
+                f"use --policy.shortcut_targets=distill, or shortcut_grid={2 * nfe}."
             )
         k = self.num_inference_steps
         if k & (k - 1) or k > grid:
@@ -436,12 +444,19 @@ class CFVLAConfig(PreTrainedConfig):
                 f"method=shortcut samples with K = 1, 2, 4, ... Euler steps of size 1/K up to shortcut_grid={grid}, "
                 f"got num_inference_steps={k}: pass --policy.num_inference_steps=2 (or 1, 4, ...)."
             )
-        if nfe is not None and k != nfe and not (k == grid and fraction < 1.0):
+        if fraction == 1.0 and k == grid:
+            raise ValueError(
+                f"num_inference_steps={k} samples with the smallest step 1/{grid}, which shortcut_map_fraction=1 "
+                "never trains (no flow-matching rows): sample with a flow-map step, e.g. "
+                f"--policy.num_inference_steps={nfe or 2}."
+            )
+        if nfe is not None and k != nfe and k != grid:
             learnt = f"{nfe}" + (f" or {grid} (its flow-matching step)" if fraction < 1.0 else "")
             raise ValueError(
                 f"this shortcut policy learns flow-map steps for NFE {nfe} only (shortcut_map_nfe={nfe}), so "
                 f"num_inference_steps={k} would take steps it never learnt: sample with "
-                f"--policy.num_inference_steps={learnt}, or train with shortcut_map_nfe=null for every NFE."
+                f"--policy.num_inference_steps={learnt}; for every NFE, train with shortcut_map_nfe=null "
+                "(lerobot-train --policy.shortcut_map_nfe=null)."
             )
         if self.shortcut_teacher_path is not None and self.shortcut_targets != "distill":
             raise ValueError(

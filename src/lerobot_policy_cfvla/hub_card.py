@@ -103,9 +103,9 @@ from lerobot_policy_cfvla import CFVLAPolicy
 policy = CFVLAPolicy.from_pretrained("{{ repo_id }}")
 ```
 
-Settings that may change at evaluation (the NFE of flow and shortcut, their `sampling_noise_scale`,
-`coarse_inference`, `refinement`, `ema_decay`, the device) are `--policy.<field>=...` overrides; settings the
-weights were trained for are refused with the saved value named. Train your own:
+Settings that may change at evaluation (the NFE of flow and shortcut, unless trained for one NFE, their
+`sampling_noise_scale`, `coarse_inference`, `refinement`, `ema_decay`, the device) are `--policy.<field>=...`
+overrides; settings the weights were trained for are refused with the saved value named. Train your own:
 
 ```bash
 lerobot-train --policy.type=cfvla --policy.method={{ method }} {{ train_init -}}

@@ -7,8 +7,9 @@ for. Three kinds of field:
 * ``STRUCTURAL_FIELDS`` shape the network: another value cannot load the saved weights. Refused at load, with
   the saved value named, for evaluation and fine-tuning alike.
 * ``TRAINED_FOR_FIELDS`` change what the trained network's outputs mean to the sampler (the CF times, the
-  coarse input, the phase schedule, ...). A checkpoint sampled with another value samples garbage, so a policy
-  loaded with one refuses to sample until it has been trained with it (fine-tuning with new values is fine).
+  coarse input, the phase schedule, the shortcut steps learnt, ...). A checkpoint sampled with another value
+  samples garbage, so a policy loaded with one refuses to sample until it has been trained with it (fine-tuning
+  with new values is fine).
 * Every other field may change at load: the inference settings (``num_inference_steps``, ``sampling_noise_scale``,
   ``coarse_inference``, ``fine_step_size``, ``refinement``, ``n_action_steps``, ``device``, compilation), and the
   training-only settings (optimiser, loss weights, shortcut targets) that a fine-tuning run may set anew.
@@ -50,6 +51,10 @@ TRAINED_FOR_FIELDS = (
     "phase1_steps",
     "force_phase",
     "mip_fine_time",
+    # the shortcut steps it learnt: another grid, map share or NFE would sample steps it never learnt
+    "shortcut_grid",
+    "shortcut_map_fraction",
+    "shortcut_map_nfe",
     "pi05_min_period",
     "pi05_max_period",
 )

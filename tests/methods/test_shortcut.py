@@ -47,6 +47,20 @@ class LinearExpert:
         return self
 
 
+class _StepRecorder:
+    """An expert that records every row's step size d of each call."""
+
+    def __init__(self):
+        self.seen = []
+
+    def __call__(self, x, t, d=None):
+        self.seen.append(d.tolist())
+        return Prediction(velocity=torch.zeros_like(x))
+
+    def rows(self, index):
+        return self
+
+
 def _target(seed=0, batch=4):
     return torch.randn(batch, 8, 2, generator=torch.Generator().manual_seed(seed))
 
@@ -152,6 +166,7 @@ def test_every_row_on_the_map_with_a_teacher_trains_no_flow_matching_step():
     method = ShortcutMethod(
         ShortcutSettings(shortcut_teacher_path="teacher", shortcut_map_fraction=1.0, shortcut_map_nfe=2)
     )
+    torch.manual_seed(0)
     student, teacher_steps = StepOracle(torch.zeros_like(a)), []
     out = method.loss(
         student,
@@ -161,7 +176,12 @@ def test_every_row_on_the_map_with_a_teacher_trains_no_flow_matching_step():
         teacher=lambda rows: StepOracle(a[rows], steps=teacher_steps),
     )
     assert out.logs["map_rows"] == 8.0 and "loss_flow" not in out.logs
-    assert student.steps == [0.5]  # the gradient pass: every row at d = 1/2 (the oracle records row 0's d)
+    assert student.steps == [0.5]  # one gradient pass (the oracle records row 0's d)
+    recorder = _StepRecorder()
+    method.loss(
+        recorder, a, torch.randn_like(a), torch.ones_like(a), teacher=lambda rows: StepOracle(a[rows])
+    )
+    assert recorder.seen == [[0.5] * 8]  # the gradient pass: every row at d = 1/2
     assert len(teacher_steps) == method.s.shortcut_teacher_steps
 
 
