@@ -38,13 +38,18 @@ def env_config(profile: SimProfile, tasks: tuple[str, ...] | None = None) -> Met
     )
 
 
-def load_policy(checkpoint: str | Path, overrides: dict[str, Any], env_cfg: Any) -> tuple[Any, Any, Any]:
-    """``(policy, preprocessor, postprocessor)`` from a checkpoint with ``--policy.<field>`` overrides on CPU."""
+def load_policy(
+    checkpoint: str | Path, overrides: dict[str, Any], env_cfg: Any, ds_meta: Any = None
+) -> tuple[Any, Any, Any]:
+    """``(policy, preprocessor, postprocessor)`` from a checkpoint with ``--policy.<field>`` overrides on CPU.
+
+    Its features come from ``env_cfg`` or, for use on recorded data, from a dataset's ``ds_meta`` (one of them).
+    """
     cli = [*cli_fields(overrides, prefix="--"), "--device=cpu"]
     policy_cfg = PreTrainedConfig.from_pretrained(str(checkpoint), cli_overrides=cli)
     policy_cfg.pretrained_path = Path(checkpoint)
     with contextlib.redirect_stdout(io.StringIO()):  # "Loading weights from local directory"
-        policy = make_policy(cfg=policy_cfg, env_cfg=env_cfg)
+        policy = make_policy(cfg=policy_cfg, env_cfg=env_cfg, ds_meta=ds_meta)
     policy.eval()
     pre, post = make_pre_post_processors(
         policy_cfg=policy_cfg,
