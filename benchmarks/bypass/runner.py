@@ -76,7 +76,8 @@ BYPASS_ROWS.update(
 )
 # The recipe with its flow-map rows on the NFE-2 steps only (shortcut_map_nfe=2: d = 1/2 at t = 1 and 1/2, the two
 # steps NFE 2 takes, instead of a third of the rows on each of d = 1, 1/2, 1/4): half of each batch as before
-# (ftnfe), and every row (ftnfeall: no flow-matching rows, the frozen teacher makes every target). 2026-12-23.
+# (ftnfe), and every row (ftnfeall: no flow-matching rows, the frozen teacher makes every target); ftnfeall1 learns
+# the one step of NFE 1 the same way. 2026-12-23.
 _NFE2_ONLY = {**FINETUNE, "shortcut_map_nfe": 2}
 BYPASS_ROWS.update(
     {
@@ -89,6 +90,21 @@ BYPASS_ROWS.update(
                 {**_NFE2_ONLY, "shortcut_map_fraction": 1.0},
                 FINETUNE_STEPS,
                 ", NFE-2 steps only, every row",
+            ),
+            # the same for one step: d = 1 from t = 1 (one expert pass per chunk), with 16 teacher steps per target
+            # so that the teacher's path from noise to action takes 16 steps, as it does for the two of NFE 2
+            *finetune_rows(
+                "shortcut_ftnfeall",
+                (1,),
+                {
+                    **FINETUNE,
+                    "num_inference_steps": 1,
+                    "shortcut_map_nfe": 1,
+                    "shortcut_map_fraction": 1.0,
+                    "shortcut_teacher_steps": 16,
+                },
+                FINETUNE_STEPS,
+                ", NFE-1 step only, every row, 16 teacher steps",
             ),
         )
     }
@@ -175,6 +191,7 @@ ROW_IDS = (
     "shortcut_ftlong4",
     "shortcut_ftnfe2",
     "shortcut_ftnfeall2",
+    "shortcut_ftnfeall1",
     "act",
     "diffusion",
     *NOISE_SCALE_ROW_IDS,

@@ -43,9 +43,11 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     # the fine-tuning with its flow-map rows on the NFE-2 steps only: against the recipe and the flow it distils
     *(
         (row, peer)
-        for row in ("shortcut_ftnfe2", "shortcut_ftnfeall2")
-        for peer in ("shortcut_ft2", "flow10", "flow2")
+        for row in ("shortcut_ftnfe2", "shortcut_ftnfeall2", "shortcut_ftnfeall1")
+        for peer in ("shortcut_ft2", "flow10", "flow2", "cf")
     ),
+    ("shortcut_ftnfeall1", "flow1"),
+    ("shortcut_ftnfeall1", "shortcut_ftnfeall2"),
     ("shortcut_emat2_ema", "shortcut2_ema"),
     ("shortcut_emat2_ema_raw", "shortcut2_ema_raw"),  # what the EMA targets did to the trained weights
     ("shortcut_emat2_ema", "flow10_ema"),
