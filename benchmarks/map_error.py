@@ -12,8 +12,12 @@ scored by its mean squared error to it, in the policy's normalised action space:
   more of the noise-to-action map than averaging does.
 
     python benchmarks/map_error.py <flow checkpoint> <checkpoint>[@NFE] ... --dataset-root <LeRobotDataset root>
+    python benchmarks/map_error.py --bypass-seed 0 --rows shortcut_ft2,shortcut_ftnfeall2   # the bypass tier's
 
-A checkpoint without ``@NFE`` samples at its saved ``num_inference_steps``. Prints a table and writes ``--out``.
+A checkpoint without ``@NFE`` samples at its saved ``num_inference_steps``. With ``--bypass-seed`` the teacher is
+the bypass tier's ``flow10`` checkpoint of that training seed, each row its cached checkpoint of that seed sampled
+as the row samples, and the data the tier's demos (every checkpoint must be on disk: the tier retrains lost ones).
+Prints a table and writes ``--out``.
 """
 
 from __future__ import annotations
@@ -62,23 +66,64 @@ def parse_target(text: str) -> tuple[str, dict[str, Any]]:
     return path, ({"num_inference_steps": int(nfe)} if nfe else {})
 
 
+def bypass_targets(seed: int, rows: list[str], results: Path, work_dir: Path) -> tuple[str, list, Path]:
+    """The bypass tier's flow10 checkpoint of ``seed``, ``rows``' checkpoints with their sampling settings, and the
+    demos' root, from the tier's cache under ``results``."""
+    from benchmarks.bypass.runner import PROFILES, ensure_dataset, tier_row, train_spec
+    from benchmarks.common.results import ResultCache
+
+    profile, cache = PROFILES["full"], ResultCache(results / "runs")
+
+    def checkpoint(row_id: str) -> str:
+        record = cache.get(train_spec(tier_row(row_id), seed, profile))
+        path = record and record["result"]["checkpoint"]
+        if not path or not Path(path, "config.json").is_file():
+            raise SystemExit(
+                f"the bypass tier's {row_id} checkpoint of seed {seed} is not on disk ({path}): "
+                f"run benchmarks/bypass_tier.py --seeds {seed} --rows {row_id} first"
+            )
+        return path
+
+    targets = [(r, checkpoint(r), dict(tier_row(r).infer)) for r in rows]
+    return checkpoint("flow10"), targets, ensure_dataset(profile, work_dir)[0]
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("teacher", help="a method=flow checkpoint: its many-step ODE is the reference")
+    parser.add_argument(
+        "teacher", nargs="?", help="a method=flow checkpoint: its many-step ODE is the reference"
+    )
     parser.add_argument("checkpoints", nargs="*", help="<checkpoint>[@NFE] to score against it")
-    parser.add_argument("--dataset-root", required=True, help="the LeRobotDataset the checkpoints trained on")
+    parser.add_argument("--dataset-root", help="the LeRobotDataset the checkpoints trained on")
+    parser.add_argument(
+        "--bypass-seed", type=int, default=None, help="score the bypass tier's rows of this seed"
+    )
+    parser.add_argument("--rows", default="", help="with --bypass-seed: comma-separated bypass tier rows")
+    parser.add_argument("--results", type=Path, default=Path("benchmarks/results/bypass_full"))
+    parser.add_argument(
+        "--work-dir", type=Path, default=Path.home() / ".cache" / "lerobot_policy_cfvla" / "bench"
+    )
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--noises", type=int, default=4, help="starting noises per frame")
     parser.add_argument("--reference-steps", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--noise-seed", type=int, default=0, help="seed of the starting noises")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None, help="JSON output (default: print only)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     start = time.perf_counter()
 
+    targets = [(None, *parse_target(t)) for t in args.checkpoints]
+    if args.bypass_seed is not None:
+        rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+        args.teacher, tier_targets, args.dataset_root = bypass_targets(
+            args.bypass_seed, rows, args.results, args.work_dir
+        )
+        targets += tier_targets
+    if args.teacher is None or args.dataset_root is None:
+        parser.error("give a teacher checkpoint and --dataset-root, or --bypass-seed")
     method = json.loads(Path(args.teacher, "config.json").read_text()).get("method")
     if method != "flow":
         raise SystemExit(f"{args.teacher} is a method={method} checkpoint; the reference is a flow's ODE")
@@ -87,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
     teacher, pre, _ = load_policy(args.teacher, reference_steps, None, dataset.meta)
     batch = observation_batch(dataset, args.frames, pre)
     action_dim = teacher.config.output_features["action"].shape[0]
-    generator = torch.Generator().manual_seed(args.seed)
+    generator = torch.Generator().manual_seed(args.noise_seed)
     shape = (args.noises, args.frames, teacher.config.chunk_size, action_dim)
     noise = torch.randn(shape, generator=generator)
     reference = endpoints(teacher, batch, noise)
@@ -97,15 +142,16 @@ def main(argv: list[str] | None = None) -> None:
         "reference_steps": args.reference_steps,
         "frames": args.frames,
         "noises": args.noises,
-        "seed": args.seed,
+        "noise_seed": args.noise_seed,
+        "bypass_seed": args.bypass_seed,
         "mean_policy_mse": float((mean_policy - reference).pow(2).mean()),
         "samplers": [],
     }
-    targets = [(str(args.teacher), {"num_inference_steps": nfe}) for nfe in TEACHER_NFES]
-    for path, overrides in targets + [parse_target(t) for t in args.checkpoints]:
+    teacher_targets = [(None, str(args.teacher), {"num_inference_steps": n}) for n in TEACHER_NFES]
+    for row, path, overrides in teacher_targets + targets:
         policy, _, _ = load_policy(path, overrides, None, dataset.meta)  # the method is built at load
         nfe = policy.config.num_inference_steps
-        entry = {"checkpoint": path, "label": f"{policy.config.method} NFE {nfe}", "nfe": nfe}
+        entry = {"checkpoint": path, "label": f"{policy.config.method} NFE {nfe}", "nfe": nfe, "row": row}
         result["samplers"].append(entry | scores(endpoints(policy, batch, noise), reference))
     result["seconds"] = round(time.perf_counter() - start, 1)
 
@@ -114,7 +160,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     print(f"{result['mean_policy_mse']:.4f}  the mean of the reference endpoints (the mean of the modes)")
     for entry in result["samplers"]:
-        print(f"{entry['mse']:.4f}  {entry['label']:22s} {entry['checkpoint']}")
+        print(f"{entry['mse']:.4f}  {entry['label']:18s} {entry['row'] or entry['checkpoint']}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -41,3 +41,8 @@ def test_the_teacher_at_the_reference_steps_has_no_error_and_fewer_steps_do(tmp_
 def test_a_target_names_its_nfe_or_keeps_the_saved_one():
     assert map_error.parse_target("/ck@2") == ("/ck", {"num_inference_steps": 2})
     assert map_error.parse_target("/ck") == ("/ck", {})
+
+
+def test_the_bypass_mode_names_a_row_whose_checkpoint_is_gone(tmp_path):
+    with pytest.raises(SystemExit, match="shortcut_ft2 checkpoint of seed 0 is not on disk"):
+        map_error.bypass_targets(0, ["shortcut_ft2"], tmp_path / "results", tmp_path / "work")
