@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -32,20 +33,33 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from torch.utils.data import default_collate
 
+from benchmarks.common.results import run_metadata
 from benchmarks.sim.dataset import REPO_ID
 from benchmarks.sim.evaluate import load_policy
 
 TEACHER_NFES = (1, 2, 10)
 
 
+def frame_indices(total: int, frames: int) -> list[int]:
+    """``frames`` evenly spaced indices of ``total`` frames."""
+    return [int(i * total / frames) for i in range(frames)]
+
+
 def observation_batch(dataset: LeRobotDataset, frames: int, pre: Any) -> dict[str, Any]:
     """``frames`` evenly spaced frames of ``dataset``, collated and preprocessed, actions dropped."""
     if frames > len(dataset):
         raise SystemExit(f"--frames {frames} exceeds the dataset's {len(dataset)} frames")
-    step = len(dataset) / frames
-    items = [dataset[int(i * step)] for i in range(frames)]
+    items = [dataset[i] for i in frame_indices(len(dataset), frames)]
     keep = [k for k in items[0] if k.startswith("observation.") or k == "task"]
     return pre(default_collate([{k: item[k] for k in keep} for item in items]))
+
+
+def batch_states(dataset: LeRobotDataset, frames: int) -> list[list[float]] | None:
+    """The raw ``observation.state`` of the scored frames (for reading where the error lies), if the data has one."""
+    if "observation.state" not in dataset.features:
+        return None
+    column = dataset.hf_dataset.select(frame_indices(len(dataset), frames))["observation.state"]
+    return [[round(float(v), 4) for v in state] for state in column]
 
 
 def endpoints(policy: Any, batch: dict[str, Any], noise: torch.Tensor) -> torch.Tensor:
@@ -55,9 +69,11 @@ def endpoints(policy: Any, batch: dict[str, Any], noise: torch.Tensor) -> torch.
     return torch.stack(chunks)[..., : noise.shape[-1]]
 
 
-def scores(chunks: torch.Tensor, reference: torch.Tensor) -> dict[str, float]:
-    """``mse`` of (N, B, H, A) chunks to the reference endpoints (module docstring)."""
-    return {"mse": float((chunks - reference).pow(2).mean())}
+def scores(chunks: torch.Tensor, reference: torch.Tensor) -> dict[str, Any]:
+    """``mse`` of (N, B, H, A) chunks to the reference endpoints (module docstring), and per frame (``per_frame``)."""
+    error = (chunks - reference).pow(2)
+    per_frame = error.mean(dim=(0, 2, 3))
+    return {"mse": float(error.mean()), "per_frame": [round(float(e), 6) for e in per_frame]}
 
 
 def parse_target(text: str) -> tuple[str, dict[str, Any]]:
@@ -138,6 +154,9 @@ def main(argv: list[str] | None = None) -> None:
     reference = endpoints(teacher, batch, noise)
     mean_policy = reference.mean(0, keepdim=True).expand_as(reference)
     result: dict[str, Any] = {
+        "meta": run_metadata(
+            ["python", "-m", "benchmarks.map_error", *(argv if argv is not None else sys.argv[1:])]
+        ),
         "teacher": str(args.teacher),
         "reference_steps": args.reference_steps,
         "frames": args.frames,
@@ -145,6 +164,8 @@ def main(argv: list[str] | None = None) -> None:
         "noise_seed": args.noise_seed,
         "bypass_seed": args.bypass_seed,
         "mean_policy_mse": float((mean_policy - reference).pow(2).mean()),
+        "frame_index": frame_indices(len(dataset), args.frames),
+        "frame_state": batch_states(dataset, args.frames),
         "samplers": [],
     }
     teacher_targets = [(None, str(args.teacher), {"num_inference_steps": n}) for n in TEACHER_NFES]

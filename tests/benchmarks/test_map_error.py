@@ -33,6 +33,8 @@ def test_the_teacher_at_the_reference_steps_has_no_error_and_fewer_steps_do(tmp_
     mse = {entry["label"]: entry["mse"] for entry in result["samplers"]}
     assert list(mse) == ["flow NFE 1", "flow NFE 2", "flow NFE 10", "shortcut NFE 4"]
     assert mse["flow NFE 10"] == 0.0  # the reference itself: the same weights, observations and noise
+    assert len(result["frame_state"]) == 6 and len(result["frame_state"][0]) == 2  # the tiny data's (x, y)
+    assert all(len(entry["per_frame"]) == 6 for entry in result["samplers"])
     assert mse["flow NFE 1"] > 0.0 and mse["shortcut NFE 4"] > 0.0 and result["mean_policy_mse"] > 0.0
     with pytest.raises(SystemExit, match="method=shortcut checkpoint; the reference is a flow's"):
         map_error.main([shortcut, *args])
