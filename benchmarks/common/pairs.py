@@ -47,6 +47,7 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
         for peer in ("shortcut_ft2", "flow10", "flow2", "cf")
     ),
     ("shortcut_ftnfeall1", "flow1"),
+    ("shortcut_ftnfeall1", "shortcut_ft1"),  # NFE 1 of the recipe's checkpoint
     ("shortcut_ftnfeall1", "shortcut_ftnfeall2"),
     ("shortcut_emat2_ema", "shortcut2_ema"),
     ("shortcut_emat2_ema_raw", "shortcut2_ema_raw"),  # what the EMA targets did to the trained weights
