@@ -82,6 +82,23 @@ def parse_target(text: str) -> tuple[str, dict[str, Any]]:
     return path, ({"num_inference_steps": int(nfe)} if nfe else {})
 
 
+def rollout_batch(
+    checkpoint: str, overrides: dict[str, Any], episodes: int, frames: int, task: str, pre: Any
+) -> tuple[dict[str, Any], list[list[float]]]:
+    """``frames`` evenly spaced observations of ``episodes`` closed-loop bypass episodes of ``checkpoint`` (the
+    states a policy visits, not the demos'), preprocessed, and their raw states."""
+    from dataclasses import replace
+
+    from benchmarks.bypass.runner import PROFILES, evaluate
+
+    profile = replace(PROFILES["full"], eval_episodes=episodes)
+    observations = evaluate(checkpoint, overrides, profile, keep_observations=True)["observations"]
+    index = frame_indices(len(observations["observation.state"]), frames)
+    batch = {k: v[index] for k, v in observations.items()}
+    states = [[round(float(x), 4) for x in state] for state in batch["observation.state"]]
+    return pre({**batch, "task": [task] * frames}), states
+
+
 def bypass_targets(seed: int, rows: list[str], results: Path, work_dir: Path) -> tuple[str, list, Path]:
     """The bypass tier's flow10 checkpoint of ``seed``, ``rows``' checkpoints with their sampling settings, and the
     demos' root, from the tier's cache under ``results``."""
@@ -121,6 +138,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--work-dir", type=Path, default=Path.home() / ".cache" / "lerobot_policy_cfvla" / "bench"
     )
+    parser.add_argument(
+        "--rollouts",
+        type=int,
+        default=0,
+        help="with --bypass-seed: score on the observations of this many closed-loop episodes of the first row "
+        "(the states it visits) instead of the demos'",
+    )
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--noises", type=int, default=4, help="starting noises per frame")
     parser.add_argument("--reference-steps", type=int, default=64)
@@ -146,7 +170,18 @@ def main(argv: list[str] | None = None) -> None:
     dataset = LeRobotDataset(REPO_ID, root=args.dataset_root)
     reference_steps = {"num_inference_steps": args.reference_steps}
     teacher, pre, _ = load_policy(args.teacher, reference_steps, None, dataset.meta)
-    batch = observation_batch(dataset, args.frames, pre)
+    if args.rollouts:
+        if args.bypass_seed is None or not targets:
+            parser.error("--rollouts needs --bypass-seed and a row whose episodes to score on")
+        task = str(dataset.meta.tasks.index[0])
+        batch, frame_state = rollout_batch(
+            targets[0][1], targets[0][2], args.rollouts, args.frames, task, pre
+        )
+        frame_index = None
+    else:
+        batch = observation_batch(dataset, args.frames, pre)
+        frame_index = frame_indices(len(dataset), args.frames)
+        frame_state = batch_states(dataset, args.frames)
     action_dim = teacher.config.output_features["action"].shape[0]
     generator = torch.Generator().manual_seed(args.noise_seed)
     shape = (args.noises, args.frames, teacher.config.chunk_size, action_dim)
@@ -164,8 +199,11 @@ def main(argv: list[str] | None = None) -> None:
         "noise_seed": args.noise_seed,
         "bypass_seed": args.bypass_seed,
         "mean_policy_mse": float((mean_policy - reference).pow(2).mean()),
-        "frame_index": frame_indices(len(dataset), args.frames),
-        "frame_state": batch_states(dataset, args.frames),
+        "frames_from": f"{args.rollouts} closed-loop episodes of {targets[0][0]}"
+        if args.rollouts
+        else "the demos",
+        "frame_index": frame_index,
+        "frame_state": frame_state,
         "samplers": [],
     }
     teacher_targets = [(None, str(args.teacher), {"num_inference_steps": n}) for n in TEACHER_NFES]

@@ -308,10 +308,15 @@ def classify(states: np.ndarray, success: bool, geometry: BypassGeometry | None 
 
 
 def evaluate(
-    checkpoint: str | Path, overrides: dict[str, Any], profile: BypassProfile, keep_states: bool = False
+    checkpoint: str | Path,
+    overrides: dict[str, Any],
+    profile: BypassProfile,
+    keep_states: bool = False,
+    keep_observations: bool = False,
 ) -> dict[str, Any]:
     """``eval_policy`` on the bypass env: successes and each episode's outcome and route (and with
-    ``keep_states`` its agent positions, ``states``: one (T, 2) array per episode)."""
+    ``keep_states`` its agent positions, ``states``: one (T, 2) array per episode; with ``keep_observations`` every
+    frame's observation as the policy's preprocessor takes it, ``observations``: {key: (N, ...) tensor})."""
     n_envs = min(profile.eval_batch_size, profile.eval_episodes)
     envs, policy, pre, post, env_pre, env_post = prepare_evaluation(
         checkpoint, overrides, profile.env_config(), profile.eval_start_seed, n_envs, use_async=False
@@ -339,6 +344,8 @@ def evaluate(
     per_episode = [states[index == i] for i in range(len(successes))]
     outcomes = [classify(s, success) for s, success in zip(per_episode, successes, strict=True)]
     result = {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
+    if keep_observations:
+        result["observations"] = {k: v for k, v in episodes.items() if k.startswith("observation.")}
     return result | ({"states": per_episode} if keep_states else {})
 
 
