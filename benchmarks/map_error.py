@@ -45,21 +45,28 @@ def frame_indices(total: int, frames: int) -> list[int]:
     return [int(i * total / frames) for i in range(frames)]
 
 
-def observation_batch(dataset: LeRobotDataset, frames: int, pre: Any) -> dict[str, Any]:
-    """``frames`` evenly spaced frames of ``dataset``, collated and preprocessed, actions dropped."""
-    if frames > len(dataset):
-        raise SystemExit(f"--frames {frames} exceeds the dataset's {len(dataset)} frames")
+def raw_states(states: Any) -> list[list[float]]:
+    """Rounded raw ``observation.state`` rows of the scored frames (for reading where the error lies)."""
+    return [[round(float(x), 4) for x in state] for state in states]
+
+
+def check_frames(frames: int, available: int, source: str) -> None:
+    """Refuse more frames than ``source`` has (evenly spaced indices would repeat frames)."""
+    if frames > available:
+        raise SystemExit(f"--frames {frames} exceeds the {available} frames of {source}: lower --frames")
+
+
+def observation_batch(
+    dataset: LeRobotDataset, frames: int, pre: Any
+) -> tuple[dict[str, Any], list[list[float]] | None]:
+    """``frames`` evenly spaced frames of ``dataset``, collated and preprocessed, actions dropped, and their raw
+    states (None when the data has no ``observation.state``)."""
+    check_frames(frames, len(dataset), "the dataset")
     items = [dataset[i] for i in frame_indices(len(dataset), frames)]
     keep = [k for k in items[0] if k.startswith("observation.") or k == "task"]
-    return pre(default_collate([{k: item[k] for k in keep} for item in items]))
-
-
-def batch_states(dataset: LeRobotDataset, frames: int) -> list[list[float]] | None:
-    """The raw ``observation.state`` of the scored frames (for reading where the error lies), if the data has one."""
-    if "observation.state" not in dataset.features:
-        return None
-    column = dataset.hf_dataset.select(frame_indices(len(dataset), frames))["observation.state"]
-    return [[round(float(v), 4) for v in state] for state in column]
+    batch = default_collate([{k: item[k] for k in keep} for item in items])
+    states = raw_states(batch["observation.state"]) if "observation.state" in batch else None
+    return pre(batch), states
 
 
 def endpoints(policy: Any, batch: dict[str, Any], noise: torch.Tensor) -> torch.Tensor:
@@ -93,10 +100,10 @@ def rollout_batch(
 
     profile = replace(PROFILES["full"], eval_episodes=episodes)
     observations = evaluate(checkpoint, overrides, profile, keep_observations=True)["observations"]
-    index = frame_indices(len(observations["observation.state"]), frames)
-    batch = {k: v[index] for k, v in observations.items()}
-    states = [[round(float(x), 4) for x in state] for state in batch["observation.state"]]
-    return pre({**batch, "task": [task] * frames}), states
+    available = len(observations["observation.state"])
+    check_frames(frames, available, f"{episodes} closed-loop episodes")
+    batch = {k: v[frame_indices(available, frames)] for k, v in observations.items()}
+    return pre({**batch, "task": [task] * frames}), raw_states(batch["observation.state"])
 
 
 def bypass_targets(seed: int, rows: list[str], results: Path, work_dir: Path) -> tuple[str, list, Path]:
@@ -179,9 +186,8 @@ def main(argv: list[str] | None = None) -> None:
         )
         frame_index = None
     else:
-        batch = observation_batch(dataset, args.frames, pre)
+        batch, frame_state = observation_batch(dataset, args.frames, pre)
         frame_index = frame_indices(len(dataset), args.frames)
-        frame_state = batch_states(dataset, args.frames)
     action_dim = teacher.config.output_features["action"].shape[0]
     generator = torch.Generator().manual_seed(args.noise_seed)
     shape = (args.noises, args.frames, teacher.config.chunk_size, action_dim)

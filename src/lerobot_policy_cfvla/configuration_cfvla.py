@@ -448,7 +448,7 @@ class CFVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"num_inference_steps={k} samples with the smallest step 1/{grid}, which shortcut_map_fraction=1 "
                 "never trains (no flow-matching rows): sample with a flow-map step, e.g. "
-                f"--policy.num_inference_steps={nfe or 2}."
+                f"--policy.num_inference_steps={nfe or grid // 2}."
             )
         if nfe is not None and k != nfe and k != grid:
             learnt = f"{nfe}" + (f" or {grid} (its flow-matching step)" if fraction < 1.0 else "")

@@ -38,6 +38,9 @@ def test_the_teacher_at_the_reference_steps_has_no_error_and_fewer_steps_do(tmp_
     assert mse["flow NFE 1"] > 0.0 and mse["shortcut NFE 4"] > 0.0 and result["mean_policy_mse"] > 0.0
     with pytest.raises(SystemExit, match="method=shortcut checkpoint; the reference is a flow's"):
         map_error.main([shortcut, *args])
+    too_many = [a if a != "6" else "17" for a in args]  # the tiny data has 2 x 8 frames
+    with pytest.raises(SystemExit, match="--frames 17 exceeds the 16 frames of the dataset"):
+        map_error.main([flow, *too_many])
     with pytest.raises(SystemExit):  # closed-loop frames come from a bypass row's episodes only
         map_error.main([flow, *args, "--rollouts", "2"])
 
