@@ -14,7 +14,7 @@ import io
 import json
 import shutil
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -33,6 +33,7 @@ from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
 from ..sim.rows import FINETUNE, SIM_ROWS_BY_ID, SimRow, finetune_rows, noise_scale_rows, policy_fields
 from ..sim.train import fine_tuning_base, finetune_command, finished_training, run_training, same_losses
+from .rollouts import split_episodes, write_union
 
 # 3: the expert branches at a line below the obstacle (BypassGeometry.branch_y) from a fixed start, with
 # balanced routes and, below the branch line, demo noise along the path only; version 1 branched at the start
@@ -109,6 +110,47 @@ BYPASS_ROWS.update(
         )
     }
 )
+
+
+@dataclass(frozen=True)
+class BypassRow(SimRow):
+    """A row that may train on the demos plus ``rollout_episodes`` closed-loop episodes of the row ``rollouts_of``
+    (same seed, its own checkpoint and sampling settings): on-policy data for a distilled student."""
+
+    rollouts_of: str | None = None
+    rollout_episodes: int = 0
+
+    @property
+    def train_id(self) -> str:
+        data = f"+rollouts={self.rollouts_of}x{self.rollout_episodes}" if self.rollouts_of else ""
+        return super().train_id + data
+
+
+def on_policy(row: SimRow, row_id: str, source: str, episodes: int) -> BypassRow:
+    """``row`` renamed ``row_id``, trained on the demos plus ``episodes`` closed-loop episodes of ``source``."""
+    kept = {f.name: getattr(row, f.name) for f in fields(SimRow)}
+    label = row.label.replace("), NFE", f", demos + {episodes} episodes of {source}), NFE")
+    return BypassRow(**(kept | {"id": row_id, "label": label}), rollouts_of=source, rollout_episodes=episodes)
+
+
+# On-policy distillation (2026-12-23 lead: the distilled maps' error to the teacher grows 1.3-2x on the states
+# their own rollouts visit, the teacher's 10 steps' does not): each NFE-only row again from flow10, on the demos
+# plus ROLLOUT_EPISODES closed-loop episodes of that row's own checkpoint (env seeds and sampling noise from
+# ROLLOUT_START_SEED, apart from the evaluation's), the same 500 steps, teacher and targets.
+ROLLOUT_EPISODES = 100
+ROLLOUT_START_SEED = 5000
+BYPASS_ROWS.update(
+    {
+        f"shortcut_ftonpol{k}": on_policy(
+            BYPASS_ROWS[f"shortcut_ftnfeall{k}"],
+            f"shortcut_ftonpol{k}",
+            f"shortcut_ftnfeall{k}",
+            ROLLOUT_EPISODES,
+        )
+        for k in (1, 2)
+    }
+)
+
 # An EMA of the weights (ema_decay; its warm-up makes the horizon ~150 steps at the end of 1500) on flow and on
 # the shortcut from scratch; each checkpoint is also sampled with its trained weights (ema_decay=null at
 # evaluation), so the average is compared with the weights it averages on one training.
@@ -192,6 +234,8 @@ ROW_IDS = (
     "shortcut_ftnfe2",
     "shortcut_ftnfeall2",
     "shortcut_ftnfeall1",
+    "shortcut_ftonpol1",
+    "shortcut_ftonpol2",
     "act",
     "diffusion",
     *NOISE_SCALE_ROW_IDS,
@@ -313,10 +357,12 @@ def evaluate(
     profile: BypassProfile,
     keep_states: bool = False,
     keep_observations: bool = False,
+    keep_episode_data: bool = False,
 ) -> dict[str, Any]:
     """``eval_policy`` on the bypass env: successes and each episode's outcome and route (and with
     ``keep_states`` its agent positions, ``states``: one (T, 2) array per episode; with ``keep_observations`` every
-    frame's observation as the policy's preprocessor takes it, ``observations``: {key: (N, ...) tensor})."""
+    frame's observation as the policy's preprocessor takes it, ``observations``: {key: (N, ...) tensor}; with
+    ``keep_episode_data`` eval_policy's whole episode data, ``episode_data``, executed actions included)."""
     n_envs = min(profile.eval_batch_size, profile.eval_episodes)
     envs, policy, pre, post, env_pre, env_post = prepare_evaluation(
         checkpoint, overrides, profile.env_config(), profile.eval_start_seed, n_envs, use_async=False
@@ -346,7 +392,20 @@ def evaluate(
     result = {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
     if keep_observations:
         result["observations"] = {k: v for k, v in episodes.items() if k.startswith("observation.")}
+    if keep_episode_data:
+        result["episode_data"] = episodes
     return result | ({"states": per_episode} if keep_states else {})
+
+
+def closed_loop_episodes(
+    checkpoint: str | Path, overrides: dict[str, Any], profile: BypassProfile
+) -> tuple[list[dict[str, np.ndarray]], dict[str, int]]:
+    """``profile.eval_episodes`` closed-loop episodes of ``checkpoint`` (as ``split_episodes`` gives them) and
+    their outcomes' counts."""
+    result = evaluate(checkpoint, overrides, profile, keep_episode_data=True)
+    outcomes = [e["outcome"] for e in result["episodes"]]
+    counts = {f"rollout_{k}": outcomes.count(k) for k in ("success", "collision", "timeout")}
+    return split_episodes(result["episode_data"]), counts
 
 
 def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
@@ -361,7 +420,18 @@ def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
         base = train_spec(tier_row(row.init_from), seed, profile)
         config["fields"] = dict(row.train)
         config["init_from"], config["init_steps"] = base.key, row.train_steps(profile.steps)
+    if getattr(
+        row, "rollouts_of", None
+    ):  # the demos plus closed-loop episodes of that row's evaluated checkpoint
+        config["rollouts"] = rollout_settings(row, seed, profile)
     return RunSpec(group="train", row=row.train_id, seed=seed, config=config)
+
+
+def rollout_settings(row: BypassRow, seed: int, profile: BypassProfile) -> dict[str, Any]:
+    """What a row's on-policy data depends on: the source row's evaluation (checkpoint and sampling settings) and
+    the episodes recorded with it."""
+    source = eval_spec(tier_row(row.rollouts_of), seed, profile)
+    return {"of": source.key, "episodes": row.rollout_episodes, "start_seed": ROLLOUT_START_SEED}
 
 
 def eval_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
@@ -382,11 +452,15 @@ def run_bypass_benchmark(
     log=print,
     provenance: dict[str, Any] | None = None,
     run_missing: bool = True,
+    rollout_fn=None,
 ) -> dict[str, Any]:
     """Train and evaluate what is missing; return the dataset summary, trainings and evaluations.
 
     ``run_missing=False`` only collects what is cached (a report of a partial run; nothing is trained).
+    ``rollout_fn(checkpoint, overrides, profile)`` returns the closed-loop episodes an on-policy row trains on
+    (``closed_loop_episodes`` unless given).
     """
+    rollout_fn = rollout_fn or closed_loop_episodes
     provenance = provenance or {}
     dataset_root, summary = ensure_dataset(profile, work_dir)
     log(
@@ -410,14 +484,17 @@ def run_bypass_benchmark(
         if trained is not None:
             shutil.rmtree(out_dir, ignore_errors=True)
         extra = {}
+        data_root, data = training_data(row, seed)
         if row.init_from:
-            base = base_training(row, seed)
+            base = base_training(row, seed, row.init_from)
             extra["command"] = finetune_command(
-                row, profile.sim_profile(), dataset_root, out_dir, seed, base["result"]["checkpoint"]
+                row, profile.sim_profile(), data_root, out_dir, seed, base["result"]["checkpoint"]
             )
         again = "again " if trained is not None else ""
         log(f"training {row.train_id} seed {seed} {again}({row.train_steps(profile.steps)} steps)")
-        result = train_fn(row, profile.sim_profile(), dataset_root, out_dir, seed, **extra)
+        result = train_fn(row, profile.sim_profile(), data_root, out_dir, seed, **extra)
+        if data is not None:
+            result["training_data"] = data
         if trained is not None and same_losses(result, trained):
             return cache.put_retraining(tspec, trained, result, provenance), True
         if trained is not None:
@@ -427,13 +504,38 @@ def run_bypass_benchmark(
                     cache.path(eval_spec(other, seed, profile)).unlink(missing_ok=True)
         return cache.put(tspec, result, **provenance), trained is None
 
-    def base_training(row: SimRow, seed: int) -> dict:
-        """The training record of ``row``'s base, retrained from step 0 if its checkpoint is gone or unfinished."""
-        base_row = tier_row(row.init_from)
+    def base_training(row: SimRow, seed: int, base_id: str, role: str = "fine-tunes") -> dict:
+        """The training record of the row ``row`` builds on, retrained from step 0 if its checkpoint is gone."""
+        base_row = tier_row(base_id)
         base = cache.get(train_spec(base_row, seed, profile))
         evaluated = cache.get(eval_spec(base_row, seed, profile)) is not None
         retrain = partial(train, base_row, seed)
-        return fine_tuning_base(row, seed, base, evaluated, profile.steps, base_row, retrain)
+        return fine_tuning_base(row, seed, base, evaluated, profile.steps, base_row, retrain, role)
+
+    def training_data(row: SimRow, seed: int) -> tuple[Path, dict | None]:
+        """The dataset ``row`` trains on and what it holds: the demos (``None``), or for an on-policy row the
+        demos plus its source's closed-loop episodes, recorded once (cached on disk with a marker naming the
+        source training's losses: a source retrained with other losses records its episodes again)."""
+        if not getattr(row, "rollouts_of", None):
+            return dataset_root, None
+        settings = rollout_settings(row, seed, profile)
+        root = Path(work_dir) / "datasets" / f"{dataset_root.name}+rollouts-{config_key(settings)}-seed{seed}"
+        marker = root / "cfvla_bench_dataset.json"
+        source = tier_row(row.rollouts_of)
+        record = base_training(row, seed, row.rollouts_of, "records closed-loop episodes of")
+        losses = record["result"]["logged_losses"]
+        saved = json.loads(marker.read_text()) if marker.is_file() else None
+        if saved is not None and saved["source_losses"] == losses:
+            return root, saved["summary"]
+        shutil.rmtree(root, ignore_errors=True)
+        rollout_profile = replace(
+            profile, eval_start_seed=ROLLOUT_START_SEED, eval_episodes=row.rollout_episodes
+        )
+        episodes, outcomes = rollout_fn(record["result"]["checkpoint"], source.infer, rollout_profile)
+        summary = write_union(dataset_root, episodes, root, profile.image_size) | outcomes
+        marker.write_text(json.dumps({"settings": settings, "source_losses": losses, "summary": summary}))
+        log(f"on-policy data for {row.id} seed {seed}: {summary}")
+        return root, summary
 
     for seed in profile.seeds:
         for group in groups.values():

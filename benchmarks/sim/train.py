@@ -133,31 +133,34 @@ def fine_tuning_base(
     profile_steps: int,
     base_row: SimRow,
     retrain: Callable[[dict], tuple[dict, bool]],
+    role: str = "fine-tunes",
 ) -> dict:
-    """The training record ``base`` of ``row``'s base (``row.init_from``), retrained if its checkpoint is lost.
+    """The training record ``base`` of the row ``row`` builds on (``base_row``: its ``init_from``, or the row whose
+    episodes it records), retrained if its checkpoint is lost; ``role`` says how, in the errors.
 
     ``retrain(base)`` trains the base again from step 0 and returns (record, whether it logged the recorded
     losses). One that did not is another checkpoint, whose cached evaluations ``retrain`` has dropped: an error
-    says so, so that nothing is fine-tuned from an unevaluated base.
+    says so, so that nothing builds on an unevaluated base.
     """
+    name = base_row.id
     if base is None:
         raise RuntimeError(
-            f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which is not trained yet: "
-            f"put {row.init_from} before it in --rows."
+            f"row {row.id} {role} the {name} checkpoint of seed {seed}, which is not trained yet: "
+            f"put {name} before it in --rows."
         )
     if not evaluated:
         raise RuntimeError(
-            f"row {row.id} fine-tunes the {row.init_from} checkpoint of seed {seed}, which has no evaluation: put "
-            f"{row.init_from} before it in --rows, so that the base is evaluated first."
+            f"row {row.id} {role} the {name} checkpoint of seed {seed}, which has no evaluation: put "
+            f"{name} before it in --rows, so that the base is evaluated first."
         )
     if finished_training(base, base_row, profile_steps):
         return base
     base, same = retrain(base)
     if not same:
         raise RuntimeError(
-            f"retraining the {row.init_from} checkpoint of seed {seed} gave other losses than the recorded "
+            f"retraining the {name} checkpoint of seed {seed} gave other losses than the recorded "
             f"training, so its cached evaluations no longer describe it: they were deleted. Run again to "
-            f"re-evaluate {row.init_from} and then train {row.id} from the new checkpoint."
+            f"re-evaluate {name} and then train {row.id} from the new checkpoint."
         )
     return base
 

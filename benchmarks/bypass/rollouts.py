@@ -1,0 +1,106 @@
+"""On-policy distillation data: a policy's closed-loop bypass episodes added to the demos, as one LeRobotDataset.
+
+A flow-map student distilled from a frozen flow teacher learns from observations and the teacher's targets, so
+it can learn on the states it visits itself, where the expert never went (DAgger's idea, with the teacher as
+the labeller): at ``shortcut_map_nfe=1`` and ``shortcut_map_fraction=1`` the training never reads an action
+(its one step starts from noise at t = 1); at NFE 2 the second step's start ``x_1/2 = (eps + a) / 2`` reads the
+recorded action, which for a rollout frame is the action the policy executed there.
+
+The union is written with LeRobot's own API (``LeRobotDataset.create`` for the episodes, ``merge_datasets`` to
+join them to the demos) and carries the **demos'** normalisation statistics (``meta/stats.json`` copied over
+the merged one): the teacher was trained with them and checks that the student's batch is normalised the same
+way, so the student keeps the teacher's normalisation rather than one shifted by its own failures.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot_policy_cfvla.bypass import TASK
+from lerobot_policy_cfvla.data.bypass_demos import dataset_features
+
+from ..sim.dataset import REPO_ID
+
+STATS = Path("meta") / "stats.json"
+
+
+def split_episodes(data: dict[str, Any]) -> list[dict[str, np.ndarray]]:
+    """``eval_policy``'s episode data as one ``{"pixels": (T, H, W, 3) uint8, "state", "action"}`` per episode.
+
+    Its images are the env's pixels scaled to [0, 1] channel-first (``preprocess_observation``); they go back to
+    the env's uint8 pixels exactly (each is k / 255 in float32).
+    """
+    index = data["episode_index"].numpy()
+    images = data["observation.image"]
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise ValueError(f"expected channel-first images (N, 3, H, W), got {tuple(images.shape)}")
+    pixels = torch.round(images.permute(0, 2, 3, 1) * 255).clamp(0, 255).to(torch.uint8).numpy()
+    states, actions = data["observation.state"].numpy(), data["action"].numpy()
+    return [
+        {"pixels": pixels[index == i], "state": states[index == i], "action": actions[index == i]}
+        for i in np.unique(index)
+    ]
+
+
+def write_rollouts(episodes: list[dict[str, np.ndarray]], root: Path, image_size: int) -> None:
+    """The episodes as a new LeRobotDataset at ``root``, in the demos' features and task."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if not episodes:
+        raise ValueError("no episodes to write")
+    dataset = LeRobotDataset.create(
+        repo_id=REPO_ID, fps=10, root=root, features=dataset_features(image_size), use_videos=False
+    )
+    for episode in episodes:
+        for pixels, state, action in zip(episode["pixels"], episode["state"], episode["action"], strict=True):
+            dataset.add_frame(
+                {
+                    "observation.image": pixels,
+                    "observation.state": state.astype(np.float32),
+                    "action": action.astype(np.float32),
+                    "task": TASK,
+                }
+            )
+        dataset.save_episode()
+    dataset.finalize()
+
+
+def write_union(
+    demos_root: Path, episodes: list[dict[str, np.ndarray]], root: Path, image_size: int
+) -> dict[str, int]:
+    """Demos plus ``episodes`` as one new dataset at ``root`` with the demos' statistics; return its counts."""
+    from lerobot.datasets.dataset_tools import merge_datasets
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if root.exists():
+        raise FileExistsError(f"{root} exists: write the union into a new folder")
+    parts = root.with_name(root.name + ".rollouts")
+    shutil.rmtree(parts, ignore_errors=True)
+    write_rollouts(episodes, parts, image_size)
+    demos = LeRobotDataset(REPO_ID, root=demos_root)
+    merged = merge_datasets(
+        [demos, LeRobotDataset(REPO_ID, root=parts)], output_repo_id=REPO_ID, output_dir=root
+    )
+    shutil.copyfile(Path(demos_root) / STATS, root / STATS)
+    shutil.rmtree(parts)
+    counts = {
+        "episodes": merged.meta.total_episodes,
+        "frames": merged.meta.total_frames,
+        "demo_episodes": demos.meta.total_episodes,
+        "demo_frames": demos.meta.total_frames,
+    }
+    if counts["frames"] != counts["demo_frames"] + sum(len(e["state"]) for e in episodes):
+        raise RuntimeError(f"the merged dataset at {root} lost frames: {counts}")
+    return counts
+
+
+def read_stats(root: Path) -> dict[str, Any]:
+    """A dataset's ``meta/stats.json``."""
+    return json.loads((Path(root) / STATS).read_text())
