@@ -117,6 +117,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument(
+        "--runs",
+        type=Path,
+        default=None,
+        help="the cache of trainings and evaluations (default: <out>/runs); a wider evaluation (--eval-episodes) "
+        "of the full profile's trainings passes --runs benchmarks/results/bypass_full/runs",
+    )
+    parser.add_argument(
         "--work-dir", type=Path, default=Path.home() / ".cache" / "lerobot_policy_cfvla" / "bench"
     )
     parser.add_argument("--threads", type=int, default=2)
@@ -161,7 +168,7 @@ def main(argv: list[str] | None = None) -> None:
     outcome = run_bypass_benchmark(
         profile,
         rows,
-        ResultCache(out / "runs"),
+        ResultCache(args.runs or out / "runs"),
         args.work_dir,
         log=lambda m: print(m, flush=True),
         provenance={"git_commit": meta["git_commit"], "git_dirty": meta["git_dirty"]},

@@ -428,10 +428,15 @@ def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
 
 
 def rollout_settings(row: BypassRow, seed: int, profile: BypassProfile) -> dict[str, Any]:
-    """What a row's on-policy data depends on: the source row's evaluation (checkpoint and sampling settings) and
-    the episodes recorded with it."""
-    source = eval_spec(tier_row(row.rollouts_of), seed, profile)
-    return {"of": source.key, "episodes": row.rollout_episodes, "start_seed": ROLLOUT_START_SEED}
+    """What a row's on-policy data depends on: the source row's training and sampling settings and the episodes
+    recorded with it (not the profile's evaluation episodes: a wider evaluation reuses the training)."""
+    source = tier_row(row.rollouts_of)
+    return {
+        "of": train_spec(source, seed, profile).key,
+        "infer": source.infer,
+        "episodes": row.rollout_episodes,
+        "start_seed": ROLLOUT_START_SEED,
+    }
 
 
 def eval_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:

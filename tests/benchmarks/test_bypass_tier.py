@@ -1,5 +1,6 @@
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -152,8 +153,10 @@ class FakeRuns:
 
     def __init__(self):
         self.trained, self.evaluated, self.commands, self.losses = [], [], [], [["1", 0.5]]
+        self.data_roots, self.rollouts = [], []
 
     def train(self, row, prof, dataset_root, out_dir, seed, command=None):
+        self.data_roots.append(Path(dataset_root))
         ckpt = checkpoint_dir(out_dir)
         (ckpt.parent / "training_state").mkdir(parents=True)  # a retraining starts in an emptied folder
         ckpt.mkdir()
@@ -171,6 +174,20 @@ class FakeRuns:
         self.evaluated.append(infer)
         return {"successes": [True], "episodes": [{"outcome": "success", "route": 1}], "eval_seconds": 0.1}
 
+    def rollout(self, checkpoint, infer, prof):
+        """Two closed-loop episodes of 3 and 4 frames (an on-policy row's data)."""
+        self.rollouts.append((checkpoint, infer, prof.eval_start_seed, prof.eval_episodes))
+        size = prof.image_size
+        episodes = [
+            {
+                "pixels": np.full((n, size, size, 3), 7, np.uint8),
+                "state": np.full((n, 2), 0.5, np.float32),
+                "action": np.zeros((n, 2), np.float32),
+            }
+            for n in (3, 4)
+        ]
+        return episodes, {"rollout_success": 1, "rollout_collision": 1, "rollout_timeout": 0}
+
     def run(self, profile, rows, cache, work_dir, commit):
         run_bypass_benchmark(
             profile,
@@ -181,6 +198,7 @@ class FakeRuns:
             eval_fn=self.eval,
             log=lambda _: None,
             provenance={"git_commit": commit},
+            rollout_fn=self.rollout,
         )
 
 
@@ -245,3 +263,42 @@ def test_a_fine_tuning_whose_base_checkpoint_is_lost_retrains_the_base_first(tmp
     with pytest.raises(RuntimeError, match="gave other losses than the recorded training"):
         fake.run(profile, [flow10, ft], cache, tmp_path / "work", "other")
     assert cache.get(eval_spec(flow10, 0, profile)) is None and fake.trained[-1] == "flow10"
+
+
+def test_an_on_policy_row_trains_on_the_demos_plus_its_source_rows_closed_loop_episodes(tmp_path):
+    from benchmarks.bypass.rollouts import read_stats
+    from benchmarks.bypass.runner import ROLLOUT_START_SEED
+
+    profile, fake, cache = TINY, FakeRuns(), ResultCache(tmp_path / "runs")
+    flow10, source, row = tier_row("flow10"), tier_row("shortcut_ftnfeall1"), tier_row("shortcut_ftonpol1")
+    assert (row.rollouts_of, row.init_from, row.train, row.infer) == (
+        "shortcut_ftnfeall1",
+        "flow10",
+        source.train,
+        source.infer,
+    )
+    spec = train_spec(row, 0, profile)
+    assert spec.key != train_spec(source, 0, profile).key and row.train_id != source.train_id
+    assert spec.config["rollouts"]["of"] == train_spec(source, 0, profile).key
+    assert train_spec(row, 0, replace(profile, eval_episodes=5)).key == spec.key  # a wider evaluation: same
+    with pytest.raises(
+        RuntimeError, match="records closed-loop episodes of the shortcut_ftnfeall1 checkpoint"
+    ):
+        fake.run(profile, [flow10, row], cache, tmp_path / "work", "a")  # its source is not trained yet
+
+    fake.run(profile, [flow10, source, row], cache, tmp_path / "work", "a")
+    assert fake.trained == ["flow10", "shortcut_ftnfeall1", "shortcut_ftonpol1"]
+    source_ckpt = cache.get(train_spec(source, 0, profile))["result"]["checkpoint"]
+    assert fake.rollouts == [(source_ckpt, source.infer, ROLLOUT_START_SEED, row.rollout_episodes)]
+    demos, union = fake.data_roots[0], fake.data_roots[-1]
+    assert fake.data_roots[1] == demos and union != demos  # only the on-policy row trains on the union
+    assert f"--dataset.root={union}" in fake.commands[-1]  # its fine-tuning command reads it too
+    assert read_stats(union) == read_stats(demos)
+    data = cache.get(spec)["result"]["training_data"]
+    assert data["episodes"] == data["demo_episodes"] + 2 and data["frames"] == data["demo_frames"] + 7
+
+    # its checkpoint lost: retrained on the same recorded episodes (not recorded again)
+    shutil.rmtree(Path(cache.get(spec)["result"]["checkpoint"]).parents[2])
+    cache.path(eval_spec(row, 0, profile)).unlink()
+    fake.run(profile, [flow10, source, row], cache, tmp_path / "work", "b")
+    assert len(fake.rollouts) == 1 and fake.trained[-1] == "shortcut_ftonpol1"

@@ -1,0 +1,61 @@
+import numpy as np
+import pytest
+import torch
+
+from benchmarks.bypass.rollouts import read_stats, split_episodes, write_union
+from benchmarks.sim.dataset import REPO_ID
+from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
+
+
+def eval_like(lengths, size=16, seed=0):
+    """Episode data shaped as eval_policy returns it (images scaled to [0, 1], channel-first)."""
+    rng = np.random.default_rng(seed)
+    pixels = [rng.integers(0, 256, (n, size, size, 3), dtype=np.uint8) for n in lengths]
+    data = {
+        "episode_index": torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)]),
+        "observation.image": torch.from_numpy(np.concatenate(pixels)).permute(0, 3, 1, 2).float() / 255,
+        "observation.state": torch.from_numpy(rng.uniform(-1, 1, (sum(lengths), 2)).astype(np.float32)),
+        "action": torch.from_numpy(rng.uniform(-1, 1, (sum(lengths), 2)).astype(np.float32)),
+    }
+    return data, pixels
+
+
+def test_episodes_split_with_the_env_pixels_recovered_exactly():
+    data, pixels = eval_like([3, 5])
+    episodes = split_episodes(data)
+    assert [len(e["state"]) for e in episodes] == [3, 5]
+    for episode, original in zip(episodes, pixels, strict=True):
+        assert episode["pixels"].dtype == np.uint8 and np.array_equal(episode["pixels"], original)
+    assert np.array_equal(episodes[1]["action"], data["action"][3:].numpy())
+    with pytest.raises(ValueError, match="channel-first"):
+        split_episodes({**data, "observation.image": data["observation.image"].permute(0, 2, 3, 1)})
+
+
+def test_the_union_holds_demos_and_rollouts_with_the_demos_statistics(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    demos = tmp_path / "demos"
+    summary = record_bypass_demos(demos, 2, image_size=16)
+    data, pixels = eval_like([4, 6])
+    data["observation.state"] += 3.0  # far from the demos: merged statistics would move
+    counts = write_union(demos, split_episodes(data), tmp_path / "union", 16)
+    assert counts == {
+        "episodes": 4,
+        "frames": summary.frames + 10,
+        "demo_episodes": 2,
+        "demo_frames": summary.frames,
+    }
+    assert read_stats(tmp_path / "union") == read_stats(demos)
+    union = LeRobotDataset(REPO_ID, root=tmp_path / "union")
+    assert union.meta.stats["observation.state"]["mean"].tolist() == pytest.approx(
+        read_stats(demos)["observation.state"]["mean"]
+    )
+    frame = union[summary.frames + 4 + 2]  # the second rollout's third frame
+    assert int(frame["episode_index"]) == 3
+    image = torch.round(frame["observation.image"].permute(1, 2, 0) * 255).to(torch.uint8).numpy()
+    assert np.array_equal(image, pixels[1][2])
+    assert torch.equal(frame["observation.state"], data["observation.state"][6])
+    assert union[0]["task"] == frame["task"]  # one task: the demos'
+    assert not (tmp_path / "union.rollouts").exists()
+    with pytest.raises(FileExistsError, match="new folder"):
+        write_union(demos, split_episodes(data), tmp_path / "union", 16)
