@@ -447,6 +447,18 @@ def eval_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
     return RunSpec(group="eval", row=row.id, seed=seed, config=config)
 
 
+def evaluations_of(cache: ResultCache, tspec: RunSpec, row_ids: list[str]) -> list[Path]:
+    """The cached evaluations of the training ``tspec`` by the rows ``row_ids``, at any number of episodes."""
+    found = []
+    for row_id in row_ids:
+        folder = cache.path(RunSpec(group="eval", row=row_id, seed=tspec.seed, config={})).parent
+        for path in sorted(folder.glob(f"seed{tspec.seed}-*.json")):
+            config = json.loads(path.read_text()).get("config", {})
+            if {k: v for k, v in config.items() if k not in ("eval_episodes", "infer")} == tspec.config:
+                found.append(path)
+    return found
+
+
 def run_bypass_benchmark(
     profile: BypassProfile,
     rows: list[SimRow],
@@ -503,10 +515,10 @@ def run_bypass_benchmark(
         if trained is not None and same_losses(result, trained):
             return cache.put_retraining(tspec, trained, result, provenance), True
         if trained is not None:
-            for row_id in ROW_IDS:
-                other = tier_row(row_id)
-                if other.train_id == row.train_id:
-                    cache.path(eval_spec(other, seed, profile)).unlink(missing_ok=True)
+            for path in evaluations_of(
+                cache, tspec, [r for r in ROW_IDS if tier_row(r).train_id == row.train_id]
+            ):
+                path.unlink()
         return cache.put(tspec, result, **provenance), trained is None
 
     def base_training(row: SimRow, seed: int, base_id: str, role: str = "fine-tunes") -> dict:

@@ -232,13 +232,20 @@ def test_a_lost_checkpoint_retrained_with_the_same_losses_keeps_its_record(tmp_p
     assert [(r["git_commit"], r["train_seconds"]) for r in record["retrainings"]] == [("retraining", 2.0)]
     assert Path(record["result"]["checkpoint"], "config.json").is_file()
 
-    # other losses: another checkpoint, so the record is replaced and every evaluation of it is redone
+    # a wider evaluation of the same training (more episodes) shares its record
+    wide = replace(profile, eval_episodes=3)
+    fake.run(wide, [flow10], cache, tmp_path / "work", "wide")
+    assert trained == ["flow10", "flow10"] and cache.get(eval_spec(flow10, 0, wide)) is not None
+
+    # other losses: another checkpoint, so the record is replaced and every evaluation of it is redone, the
+    # wider one's too
     losses[0] = ["1", 0.4]
     lose_the_checkpoint_and_flow2()
     run("other")
     replaced = cache.get(spec)
     assert replaced["git_commit"] == "other" and "retrainings" not in replaced
-    assert evaluated[3:] == [flow10.infer, flow2.infer]
+    assert evaluated[4:] == [flow10.infer, flow2.infer]
+    assert cache.get(eval_spec(flow10, 0, wide)) is None
 
 
 def test_a_fine_tuning_whose_base_checkpoint_is_lost_retrains_the_base_first(tmp_path):
