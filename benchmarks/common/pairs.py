@@ -49,6 +49,10 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
     ("shortcut_ftnfeall1", "flow1"),
     ("shortcut_ftnfeall1", "shortcut_ft1"),  # NFE 1 of the recipe's checkpoint
     ("shortcut_ftnfeall1", "shortcut_ftnfeall2"),
+    # on-policy distillation: against the same fine-tuning on the demos only, the flow it distils, and cf
+    *((f"shortcut_ftonpol{k}", peer) for k in (1, 2) for peer in (f"shortcut_ftnfeall{k}", "flow10", "cf")),
+    ("shortcut_ftonpol1", "flow1"),
+    ("shortcut_ftonpol2", "flow2"),
     ("shortcut_emat2_ema", "shortcut2_ema"),
     ("shortcut_emat2_ema_raw", "shortcut2_ema_raw"),  # what the EMA targets did to the trained weights
     ("shortcut_emat2_ema", "flow10_ema"),
