@@ -28,6 +28,7 @@ if str(ROOT) not in sys.path:
 from benchmarks.bypass.runner import (  # noqa: E402
     PROFILE_ROWS,
     PROFILES,
+    ROLLOUT_START_SEED,
     ROW_IDS,
     BypassProfile,
     run_bypass_benchmark,
@@ -98,8 +99,15 @@ def training_summary(row, sim) -> str:
                 {k: f"<{row.init_from} checkpoint>" if v == FLOW_TEACHER else v for k, v in row.train.items()}
             )
         )
+        data = (
+            f", on the demos plus {row.rollout_episodes} closed-loop episodes of {row.rollouts_of} (env seeds from "
+            f"{ROLLOUT_START_SEED}; the demos' normalisation statistics)"
+            if getattr(row, "rollouts_of", None)
+            else ""
+        )
         return (
             f"`--policy.path=<{row.init_from} checkpoint> {fields}`, {row.train_steps(sim.steps)} more steps"
+            + data
         )
     return f"`--policy.type={row.policy_type} {' '.join(cli_fields(policy_fields(row, sim)))}`"
 

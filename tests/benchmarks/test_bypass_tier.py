@@ -284,6 +284,11 @@ def test_an_on_policy_row_trains_on_the_demos_plus_its_source_rows_closed_loop_e
         source.train,
         source.infer,
     )
+    from benchmarks.bypass_tier import training_summary
+
+    summary = training_summary(row, profile.sim_profile())
+    assert f"demos plus {row.rollout_episodes} closed-loop episodes of shortcut_ftnfeall1" in summary
+    assert "closed-loop" not in training_summary(source, profile.sim_profile())
     spec = train_spec(row, 0, profile)
     assert spec.key != train_spec(source, 0, profile).key and row.train_id != source.train_id
     assert spec.config["rollouts"]["of"] == train_spec(source, 0, profile).key
