@@ -31,6 +31,7 @@ from benchmarks.bypass.runner import (  # noqa: E402
     ROLLOUT_START_SEED,
     ROW_IDS,
     BypassProfile,
+    rollout_source,
     run_bypass_benchmark,
     tier_row,
 )
@@ -102,7 +103,7 @@ def training_summary(row, sim) -> str:
         data = (
             f", on the demos plus {row.rollout_episodes} closed-loop episodes of {row.rollouts_of} (env seeds from "
             f"{ROLLOUT_START_SEED}; the demos' normalisation statistics)"
-            if getattr(row, "rollouts_of", None)
+            if rollout_source(row)
             else ""
         )
         return (

@@ -22,30 +22,40 @@ from typing import Any
 import numpy as np
 import torch
 
-from lerobot_policy_cfvla.bypass import TASK
+from lerobot_policy_cfvla.bypass import TASK, BypassEnv
 from lerobot_policy_cfvla.data.bypass_demos import dataset_features
 
 from ..sim.dataset import REPO_ID
 
 STATS = Path("meta") / "stats.json"
+FPS = BypassEnv.metadata["render_fps"]  # the demos' frame rate
 
 
-def split_episodes(data: dict[str, Any]) -> list[dict[str, np.ndarray]]:
-    """``eval_policy``'s episode data as one ``{"pixels": (T, H, W, 3) uint8, "state", "action"}`` per episode.
+def split_episodes(data: dict[str, Any], episodes: int) -> list[dict[str, np.ndarray]]:
+    """The first ``episodes`` episodes of ``eval_policy``'s episode data, each as the demos record one:
+    ``{"pixels": (T, H, W, 3) uint8, "state", "action"}``, the observation and the action the env executed from it.
 
-    Its images are the env's pixels scaled to [0, 1] channel-first (``preprocess_observation``); they go back to
-    the env's uint8 pixels exactly (each is k / 255 in float32).
+    - Its images are the env's pixels scaled to [0, 1] channel-first (``preprocess_observation``); they go back to
+      the env's uint8 pixels exactly (each is k / 255 in float32).
+    - Its actions are the policy's; the env clips them to [-1, 1] (``BypassEnv.step``), so they are clipped here.
+    - Each of its episodes ends with the observation after the last step, its action a copy of the one before
+      (``_compile_episode_data``); no action was taken there, so that frame is dropped.
+    - It holds whole batches of envs, so it may hold more episodes than were asked for; those are dropped.
     """
     index = data["episode_index"].numpy()
     images = data["observation.image"]
     if images.ndim != 4 or images.shape[1] != 3:
         raise ValueError(f"expected channel-first images (N, 3, H, W), got {tuple(images.shape)}")
+    ids = np.unique(index)
+    if len(ids) < episodes:
+        raise ValueError(f"the episode data holds {len(ids)} episodes, fewer than the {episodes} asked for")
     pixels = torch.round(images.permute(0, 2, 3, 1) * 255).clamp(0, 255).to(torch.uint8).numpy()
-    states, actions = data["observation.state"].numpy(), data["action"].numpy()
-    return [
-        {"pixels": pixels[index == i], "state": states[index == i], "action": actions[index == i]}
-        for i in np.unique(index)
-    ]
+    states, actions = data["observation.state"].numpy(), np.clip(data["action"].numpy(), -1.0, 1.0)
+    out = []
+    for i in ids[:episodes]:
+        taken = np.flatnonzero(index == i)[:-1]  # every frame but the final observation
+        out.append({"pixels": pixels[taken], "state": states[taken], "action": actions[taken]})
+    return out
 
 
 def write_rollouts(episodes: list[dict[str, np.ndarray]], root: Path, image_size: int) -> None:
@@ -55,7 +65,7 @@ def write_rollouts(episodes: list[dict[str, np.ndarray]], root: Path, image_size
     if not episodes:
         raise ValueError("no episodes to write")
     dataset = LeRobotDataset.create(
-        repo_id=REPO_ID, fps=10, root=root, features=dataset_features(image_size), use_videos=False
+        repo_id=REPO_ID, fps=FPS, root=root, features=dataset_features(image_size), use_videos=False
     )
     for episode in episodes:
         for pixels, state, action in zip(episode["pixels"], episode["state"], episode["action"], strict=True):

@@ -14,6 +14,7 @@ import io
 import json
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from functools import partial
 from pathlib import Path
@@ -126,9 +127,16 @@ class BypassRow(SimRow):
         return super().train_id + data
 
 
+def rollout_source(row: SimRow) -> str | None:
+    """The row whose closed-loop episodes ``row`` trains on besides the demos (``None``: the demos only)."""
+    return row.rollouts_of if isinstance(row, BypassRow) else None
+
+
 def on_policy(row: SimRow, row_id: str, source: str, episodes: int) -> BypassRow:
     """``row`` renamed ``row_id``, trained on the demos plus ``episodes`` closed-loop episodes of ``source``."""
     kept = {f.name: getattr(row, f.name) for f in fields(SimRow)}
+    if "), NFE" not in row.label:
+        raise ValueError(f"cannot name the on-policy data in the label {row.label!r}")
     label = row.label.replace("), NFE", f", demos + {episodes} episodes of {source}), NFE")
     return BypassRow(**(kept | {"id": row_id, "label": label}), rollouts_of=source, rollout_episodes=episodes)
 
@@ -139,6 +147,9 @@ def on_policy(row: SimRow, row_id: str, source: str, episodes: int) -> BypassRow
 # ROLLOUT_START_SEED, apart from the evaluation's), the same 500 steps, teacher and targets.
 ROLLOUT_EPISODES = 100
 ROLLOUT_START_SEED = 5000
+# 2: each episode's final observation (no action taken there) dropped and the actions clipped as the env executes
+# them; format 1 (2026-12-23, at cbe03c0) kept both as eval_policy returns them.
+ROLLOUT_FORMAT = 2
 BYPASS_ROWS.update(
     {
         f"shortcut_ftonpol{k}": on_policy(
@@ -405,7 +416,7 @@ def closed_loop_episodes(
     result = evaluate(checkpoint, overrides, profile, keep_episode_data=True)
     outcomes = [e["outcome"] for e in result["episodes"]]
     counts = {f"rollout_{k}": outcomes.count(k) for k in ("success", "collision", "timeout")}
-    return split_episodes(result["episode_data"]), counts
+    return split_episodes(result["episode_data"], profile.eval_episodes), counts
 
 
 def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
@@ -420,22 +431,21 @@ def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
         base = train_spec(tier_row(row.init_from), seed, profile)
         config["fields"] = dict(row.train)
         config["init_from"], config["init_steps"] = base.key, row.train_steps(profile.steps)
-    if getattr(
-        row, "rollouts_of", None
-    ):  # the demos plus closed-loop episodes of that row's evaluated checkpoint
+    if rollout_source(row):  # the demos plus closed-loop episodes of that row's evaluated checkpoint
         config["rollouts"] = rollout_settings(row, seed, profile)
     return RunSpec(group="train", row=row.train_id, seed=seed, config=config)
 
 
-def rollout_settings(row: BypassRow, seed: int, profile: BypassProfile) -> dict[str, Any]:
+def rollout_settings(row: SimRow, seed: int, profile: BypassProfile) -> dict[str, Any]:
     """What a row's on-policy data depends on: the source row's training and sampling settings and the episodes
     recorded with it (not the profile's evaluation episodes: a wider evaluation reuses the training)."""
-    source = tier_row(row.rollouts_of)
+    source = tier_row(rollout_source(row))
     return {
         "of": train_spec(source, seed, profile).key,
         "infer": source.infer,
         "episodes": row.rollout_episodes,
         "start_seed": ROLLOUT_START_SEED,
+        "format": ROLLOUT_FORMAT,
     }
 
 
@@ -449,12 +459,12 @@ def eval_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
 
 def evaluations_of(cache: ResultCache, tspec: RunSpec, row_ids: list[str]) -> list[Path]:
     """The cached evaluations of the training ``tspec`` by the rows ``row_ids``, at any number of episodes."""
-    found = []
+    found, expected = [], json.loads(json.dumps(tspec.config, default=str))  # as the cache stores it
     for row_id in row_ids:
         folder = cache.path(RunSpec(group="eval", row=row_id, seed=tspec.seed, config={})).parent
         for path in sorted(folder.glob(f"seed{tspec.seed}-*.json")):
             config = json.loads(path.read_text()).get("config", {})
-            if {k: v for k, v in config.items() if k not in ("eval_episodes", "infer")} == tspec.config:
+            if {k: v for k, v in config.items() if k not in ("eval_episodes", "infer")} == expected:
                 found.append(path)
     return found
 
@@ -469,7 +479,7 @@ def run_bypass_benchmark(
     log=print,
     provenance: dict[str, Any] | None = None,
     run_missing: bool = True,
-    rollout_fn=None,
+    rollout_fn: Callable[..., tuple[list[dict[str, np.ndarray]], dict[str, int]]] | None = None,
 ) -> dict[str, Any]:
     """Train and evaluate what is missing; return the dataset summary, trainings and evaluations.
 
@@ -491,10 +501,10 @@ def run_bypass_benchmark(
     def train(row: SimRow, seed: int, trained: dict | None) -> tuple[dict, bool]:
         """Train ``row`` from step 0 into its checkpoint folder; return (record, same as ``trained``).
 
-        A retraining of a recorded training (its checkpoint gone or unfinished) that logs the record's losses is
-        the same training: its evaluations stand, and so do its commit, time and training time. One that does not
-        is another checkpoint: no cached evaluation of this training describes it (selected row or not), so they
-        are deleted and the new training replaces the record.
+        A retraining of a recorded training (its checkpoint gone or unfinished) that logs the record's losses on
+        the same data is the same training: its evaluations stand, and so do its commit, time and training time.
+        One that does not is another checkpoint: no cached evaluation of this training describes it (selected row
+        or not), so they are deleted and the new training replaces the record.
         """
         tspec = train_spec(row, seed, profile)
         out_dir = Path(work_dir) / "checkpoints" / f"bypass-{tspec.key}-seed{seed}"
@@ -503,7 +513,7 @@ def run_bypass_benchmark(
         extra = {}
         data_root, data = training_data(row, seed)
         if row.init_from:
-            base = base_training(row, seed, row.init_from)
+            base = base_training(row, seed, row.init_from, "fine-tunes")
             extra["command"] = finetune_command(
                 row, profile.sim_profile(), data_root, out_dir, seed, base["result"]["checkpoint"]
             )
@@ -512,7 +522,10 @@ def run_bypass_benchmark(
         result = train_fn(row, profile.sim_profile(), data_root, out_dir, seed, **extra)
         if data is not None:
             result["training_data"] = data
-        if trained is not None and same_losses(result, trained):
+        same_data = trained is not None and trained["result"].get("training_data") == json.loads(
+            json.dumps(data)
+        )
+        if same_data and same_losses(result, trained):
             return cache.put_retraining(tspec, trained, result, provenance), True
         if trained is not None:
             for path in evaluations_of(
@@ -521,7 +534,7 @@ def run_bypass_benchmark(
                 path.unlink()
         return cache.put(tspec, result, **provenance), trained is None
 
-    def base_training(row: SimRow, seed: int, base_id: str, role: str = "fine-tunes") -> dict:
+    def base_training(row: SimRow, seed: int, base_id: str, role: str) -> dict:
         """The training record of the row ``row`` builds on, retrained from step 0 if its checkpoint is gone."""
         base_row = tier_row(base_id)
         base = cache.get(train_spec(base_row, seed, profile))
@@ -533,33 +546,47 @@ def run_bypass_benchmark(
         """The dataset ``row`` trains on and what it holds: the demos (``None``), or for an on-policy row the
         demos plus its source's closed-loop episodes, recorded once (cached on disk with a marker naming the
         source training's losses: a source retrained with other losses records its episodes again)."""
-        if not getattr(row, "rollouts_of", None):
+        source_id = rollout_source(row)
+        if not source_id:
             return dataset_root, None
         settings = rollout_settings(row, seed, profile)
         root = Path(work_dir) / "datasets" / f"{dataset_root.name}+rollouts-{config_key(settings)}-seed{seed}"
         marker = root / "cfvla_bench_dataset.json"
-        source = tier_row(row.rollouts_of)
-        record = base_training(row, seed, row.rollouts_of, "records closed-loop episodes of")
-        losses = record["result"]["logged_losses"]
         saved = json.loads(marker.read_text()) if marker.is_file() else None
-        if saved is not None and saved["source_losses"] == losses:
+        if saved is not None and saved["summary"]["source_losses"] == source_losses(row, seed):
             return root, saved["summary"]
+        record = base_training(row, seed, source_id, "trains on closed-loop episodes of")
         shutil.rmtree(root, ignore_errors=True)
         rollout_profile = replace(
             profile, eval_start_seed=ROLLOUT_START_SEED, eval_episodes=row.rollout_episodes
         )
-        episodes, outcomes = rollout_fn(record["result"]["checkpoint"], source.infer, rollout_profile)
+        episodes, outcomes = rollout_fn(
+            record["result"]["checkpoint"], tier_row(source_id).infer, rollout_profile
+        )
         summary = write_union(dataset_root, episodes, root, profile.image_size) | outcomes
-        marker.write_text(json.dumps({"settings": settings, "source_losses": losses, "summary": summary}))
+        summary["source_losses"] = record["result"]["logged_losses"]
+        marker.write_text(json.dumps({"settings": settings, "summary": summary}))
         log(f"on-policy data for {row.id} seed {seed}: {summary}")
         return root, summary
+
+    def source_losses(row: SimRow, seed: int) -> list | None:
+        """The logged losses of the cached training whose episodes the on-policy ``row`` trains on."""
+        record = cache.get(train_spec(tier_row(rollout_source(row)), seed, profile))
+        return record and record["result"]["logged_losses"]
+
+    def stale(row: SimRow, seed: int, trained: dict | None) -> bool:
+        """An on-policy training made from episodes of a source training that has since been replaced."""
+        if trained is None or not rollout_source(row):
+            return False
+        return trained["result"]["training_data"]["source_losses"] != source_losses(row, seed)
 
     for seed in profile.seeds:
         for group in groups.values():
             tspec = train_spec(group[0], seed, profile)
             trained = cache.get(tspec)
             needed = run_missing and any(cache.get(eval_spec(r, seed, profile)) is None for r in group)
-            if needed and not finished_training(trained, group[0], profile.steps):
+            redo = run_missing and stale(group[0], seed, trained)
+            if redo or (needed and not finished_training(trained, group[0], profile.steps)):
                 trained, _ = train(group[0], seed, trained)
             if trained is not None:
                 trainings.append(trained)

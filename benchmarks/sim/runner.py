@@ -167,7 +167,7 @@ def run_sim_benchmark(
         base = cache.get(train_spec(base_row, seed, profile))
         evaluated = cache.get(eval_spec(base_row, seed, profile)) is not None
         retrain = partial(retrain_lost, base_row, seed)
-        return fine_tuning_base(row, seed, base, evaluated, profile.steps, base_row, retrain)
+        return fine_tuning_base(row, seed, base, evaluated, profile.steps, base_row, retrain, "fine-tunes")
 
     todo = [(s, g) for s, g in jobs if missing(s, g)]
     log(f"{len(jobs)} trainings, {len(jobs) - len(todo)} with every evaluation cached, {len(todo)} to run")

@@ -133,7 +133,7 @@ def fine_tuning_base(
     profile_steps: int,
     base_row: SimRow,
     retrain: Callable[[dict], tuple[dict, bool]],
-    role: str = "fine-tunes",
+    role: str,
 ) -> dict:
     """The training record ``base`` of the row ``row`` builds on (``base_row``: its ``init_from``, or the row whose
     episodes it records), retrained if its checkpoint is lost; ``role`` says how, in the errors.
@@ -160,7 +160,7 @@ def fine_tuning_base(
         raise RuntimeError(
             f"retraining the {name} checkpoint of seed {seed} gave other losses than the recorded "
             f"training, so its cached evaluations no longer describe it: they were deleted. Run again to "
-            f"re-evaluate {name} and then train {row.id} from the new checkpoint."
+            f"re-evaluate {name} before {row.id}."
         )
     return base
 

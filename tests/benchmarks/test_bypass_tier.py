@@ -294,7 +294,7 @@ def test_an_on_policy_row_trains_on_the_demos_plus_its_source_rows_closed_loop_e
     assert spec.config["rollouts"]["of"] == train_spec(source, 0, profile).key
     assert train_spec(row, 0, replace(profile, eval_episodes=5)).key == spec.key  # a wider evaluation: same
     with pytest.raises(
-        RuntimeError, match="records closed-loop episodes of the shortcut_ftnfeall1 checkpoint"
+        RuntimeError, match="trains on closed-loop episodes of the shortcut_ftnfeall1 checkpoint"
     ):
         fake.run(profile, [flow10, row], cache, tmp_path / "work", "a")  # its source is not trained yet
 
@@ -314,3 +314,17 @@ def test_an_on_policy_row_trains_on_the_demos_plus_its_source_rows_closed_loop_e
     cache.path(eval_spec(row, 0, profile)).unlink()
     fake.run(profile, [flow10, source, row], cache, tmp_path / "work", "b")
     assert len(fake.rollouts) == 1 and fake.trained[-1] == "shortcut_ftonpol1"
+
+    # its source replaced by a training with other losses (and re-evaluated): the episodes are recorded again from
+    # the new checkpoint and the on-policy row, whose checkpoint is still there, is trained again on them
+    source_spec = train_spec(source, 0, profile)
+    record = cache.get(source_spec)
+    record["result"]["logged_losses"] = [["1", 0.9]]
+    cache.path(source_spec).write_text(json.dumps(record))
+    fake.run(profile, [flow10, source, row], cache, tmp_path / "work", "c")
+    assert len(fake.rollouts) == 2 and fake.trained[-1] == "shortcut_ftonpol1"
+    again = cache.get(spec)["result"]["training_data"]["source_losses"]
+    assert again == [["1", 0.9]]
+    trained = len(fake.trained)
+    fake.run(profile, [flow10, source, row], cache, tmp_path / "work", "d")  # now up to date: nothing runs
+    assert len(fake.trained) == trained and len(fake.rollouts) == 2

@@ -108,7 +108,11 @@ def record_bypass_demos(
         root.rmdir()  # LeRobotDataset.create insists on creating the folder itself
     env = BypassEnv(image_size=image_size, max_episode_steps=max_episode_steps)
     dataset = LeRobotDataset.create(
-        repo_id=repo_id, fps=10, root=root, features=dataset_features(image_size), use_videos=False
+        repo_id=repo_id,
+        fps=BypassEnv.metadata["render_fps"],
+        root=root,
+        features=dataset_features(image_size),
+        use_videos=False,
     )
     rng = np.random.default_rng(seed)
     kept, frames, sides, attempt = 0, 0, {-1: 0, 1: 0}, 0
