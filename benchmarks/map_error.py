@@ -99,7 +99,8 @@ def rollout_batch(
     from benchmarks.bypass.runner import PROFILES, evaluate
 
     profile = replace(PROFILES["full"], eval_episodes=episodes)
-    observations = evaluate(checkpoint, overrides, profile, keep_observations=True)["observations"]
+    data = evaluate(checkpoint, overrides, profile, keep_episode_data=True)["episode_data"]
+    observations = {k: v for k, v in data.items() if k.startswith("observation.")}
     available = len(observations["observation.state"])
     check_frames(frames, available, f"{episodes} closed-loop episodes")
     batch = {k: v[frame_indices(available, frames)] for k, v in observations.items()}

@@ -22,13 +22,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from lerobot_policy_cfvla.bypass import TASK, BypassEnv
-from lerobot_policy_cfvla.data.bypass_demos import dataset_features
+from lerobot_policy_cfvla.data.bypass_demos import create_dataset, frame
 
 from ..sim.dataset import REPO_ID
 
 STATS = Path("meta") / "stats.json"
-FPS = BypassEnv.metadata["render_fps"]  # the demos' frame rate
 
 
 def split_episodes(data: dict[str, Any], episodes: int) -> list[dict[str, np.ndarray]]:
@@ -59,24 +57,13 @@ def split_episodes(data: dict[str, Any], episodes: int) -> list[dict[str, np.nda
 
 
 def write_rollouts(episodes: list[dict[str, np.ndarray]], root: Path, image_size: int) -> None:
-    """The episodes as a new LeRobotDataset at ``root``, in the demos' features and task."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
+    """The episodes as a new LeRobotDataset at ``root``, in the demos' features, frame rate and task."""
     if not episodes:
         raise ValueError("no episodes to write")
-    dataset = LeRobotDataset.create(
-        repo_id=REPO_ID, fps=FPS, root=root, features=dataset_features(image_size), use_videos=False
-    )
+    dataset = create_dataset(root, image_size, REPO_ID)
     for episode in episodes:
         for pixels, state, action in zip(episode["pixels"], episode["state"], episode["action"], strict=True):
-            dataset.add_frame(
-                {
-                    "observation.image": pixels,
-                    "observation.state": state.astype(np.float32),
-                    "action": action.astype(np.float32),
-                    "task": TASK,
-                }
-            )
+            dataset.add_frame(frame(pixels, state.astype(np.float32), action.astype(np.float32)))
         dataset.save_episode()
     dataset.finalize()
 

@@ -367,13 +367,12 @@ def evaluate(
     overrides: dict[str, Any],
     profile: BypassProfile,
     keep_states: bool = False,
-    keep_observations: bool = False,
     keep_episode_data: bool = False,
 ) -> dict[str, Any]:
     """``eval_policy`` on the bypass env: successes and each episode's outcome and route (and with
-    ``keep_states`` its agent positions, ``states``: one (T, 2) array per episode; with ``keep_observations`` every
-    frame's observation as the policy's preprocessor takes it, ``observations``: {key: (N, ...) tensor}; with
-    ``keep_episode_data`` eval_policy's whole episode data, ``episode_data``, executed actions included)."""
+    ``keep_states`` its agent positions, ``states``: one (T, 2) array per episode; with ``keep_episode_data``
+    eval_policy's episode data, ``episode_data``: {key: (N, ...) tensor}, every frame's observation as the policy's
+    preprocessor takes it and the policy's actions)."""
     n_envs = min(profile.eval_batch_size, profile.eval_episodes)
     envs, policy, pre, post, env_pre, env_post = prepare_evaluation(
         checkpoint, overrides, profile.env_config(), profile.eval_start_seed, n_envs, use_async=False
@@ -401,8 +400,6 @@ def evaluate(
     per_episode = [states[index == i] for i in range(len(successes))]
     outcomes = [classify(s, success) for s, success in zip(per_episode, successes, strict=True)]
     result = {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
-    if keep_observations:
-        result["observations"] = {k: v for k, v in episodes.items() if k.startswith("observation.")}
     if keep_episode_data:
         result["episode_data"] = episodes
     return result | ({"states": per_episode} if keep_states else {})

@@ -22,6 +22,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -58,6 +59,24 @@ def dataset_features(image_size: int) -> dict:
         "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
         "action": {"dtype": "float32", "shape": (2,), "names": ["vx", "vy"]},
     }
+
+
+def create_dataset(root: Path, image_size: int, repo_id: str = REPO_ID) -> Any:
+    """Create an image LeRobotDataset at ``root`` in the demos' features and frame rate (the env's)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset.create(
+        repo_id=repo_id,
+        fps=BypassEnv.metadata["render_fps"],
+        root=root,
+        features=dataset_features(image_size),
+        use_videos=False,
+    )
+
+
+def frame(pixels: np.ndarray, state: np.ndarray, action: np.ndarray) -> dict[str, Any]:
+    """One ``add_frame`` entry: the observation (``pixels``, ``agent_pos``) and the action executed from it."""
+    return {"observation.image": pixels, "observation.state": state, "action": action, "task": TASK}
 
 
 def pick_side(kept: dict[int, int], rng: np.random.Generator) -> int:
@@ -97,8 +116,6 @@ def record_bypass_demos(
     repo_id: str = REPO_ID,
 ) -> BypassSummary:
     """Record ``episodes`` successful expert episodes (env seeds from ``seed``) into a new dataset at ``root``."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     root = Path(root)
@@ -107,13 +124,7 @@ def record_bypass_demos(
     if root.exists():
         root.rmdir()  # LeRobotDataset.create insists on creating the folder itself
     env = BypassEnv(image_size=image_size, max_episode_steps=max_episode_steps)
-    dataset = LeRobotDataset.create(
-        repo_id=repo_id,
-        fps=BypassEnv.metadata["render_fps"],
-        root=root,
-        features=dataset_features(image_size),
-        use_videos=False,
-    )
+    dataset = create_dataset(root, image_size, repo_id)
     rng = np.random.default_rng(seed)
     kept, frames, sides, attempt = 0, 0, {-1: 0, 1: 0}, 0
     while kept < episodes:
@@ -127,14 +138,7 @@ def record_bypass_demos(
         if not success:
             continue
         for observation, action in steps:
-            dataset.add_frame(
-                {
-                    "observation.image": observation["pixels"],
-                    "observation.state": observation["agent_pos"],
-                    "action": action,
-                    "task": TASK,
-                }
-            )
+            dataset.add_frame(frame(observation["pixels"], observation["agent_pos"], action))
         dataset.save_episode()
         kept, frames, sides[side] = kept + 1, frames + len(steps), sides[side] + 1
     dataset.finalize()
