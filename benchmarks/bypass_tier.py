@@ -1,6 +1,7 @@
 """Bypass tier: closed-loop success on a task whose demonstrations take one of two routes (``cfvla_bypass``).
 
     python benchmarks/bypass_tier.py --profile full
+    python benchmarks/bypass_tier.py --task gates --profile full   # four close routes (cfvla_gates)
 
 The expert passes a round obstacle on the left or on the right (chosen per episode); the average of the two
 routes collides. Every row (cf, flow NFE 10 / 2, mip, shortcut NFE 1 / 2 / 4, LeRobot's ACT and diffusion)
@@ -8,6 +9,10 @@ trains with ``lerobot-train`` on the same recorded demos and is evaluated in clo
 loop. Reported per row: success % (Wilson 95% over the episodes pooled across training seeds), and the share of
 episodes that committed to a route (passed the obstacle on one side), collided, or timed out. Finished
 trainings and evaluations are cached under ``<out>/runs``; checkpoints and demos live in ``--work-dir``.
+
+``--task gates`` runs the same rows on the gates task (``cfvla_gates``: a wall of posts with four narrow gates,
+one route each), where the average of any two neighbouring routes hits a post: the task that tells a sampler which
+keeps close modes apart from one that blurs them (its rows: ``GATES_ROW_IDS``).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from benchmarks.bypass.runner import (  # noqa: E402
+    GATES_ROW_IDS,
     PROFILE_ROWS,
     PROFILES,
     ROLLOUT_START_SEED,
@@ -41,8 +47,26 @@ from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.common.stats import success_cell  # noqa: E402
 from benchmarks.sim.rows import SimRow, cli_fields, policy_fields  # noqa: E402
 
+# per task: its env type, the routes (in the order the table lists their shares) and what "committed" means
+TASKS = {
+    "bypass": {
+        "env_type": "cfvla_bypass",
+        "routes": (-1, 1),
+        "route_names": "left / right",
+        "committed": "the agent passed the obstacle on one side",
+        "collided": "it hit the obstacle",
+    },
+    "gates": {
+        "env_type": "cfvla_gates",
+        "routes": (-2, -1, 1, 2),
+        "route_names": "gates from left to right",
+        "committed": "the agent passed the wall through a gate",
+        "collided": "it hit a post",
+    },
+}
 
-def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
+
+def aggregate(evaluations: list[dict], rows: list, routes: tuple[int, ...] = (-1, 1)) -> list[dict]:
     """Per row: success with its Wilson interval, and the outcome / route shares over all episodes."""
     entries = []
     for row in rows:
@@ -68,6 +92,7 @@ def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
                 "committed": sum(e["route"] != 0 for e in episodes) / n,
                 "left": sum(e["route"] < 0 for e in episodes) / n,
                 "right": sum(e["route"] > 0 for e in episodes) / n,
+                "routes": {str(k): sum(e["route"] == k for e in episodes) / n for k in routes},
                 "collision": sum(e["outcome"] == "collision" for e in episodes) / n,
                 "timeout": sum(e["outcome"] == "timeout" for e in episodes) / n,
             }
@@ -75,9 +100,9 @@ def aggregate(evaluations: list[dict], rows: list) -> list[dict]:
     return entries
 
 
-def table(entries: list[dict]) -> str:
+def table(entries: list[dict], route_names: str = "left / right") -> str:
     lines = [
-        "| row | seeds | episodes | success % [Wilson 95%] | committed to a route % (left / right) | collided % "
+        f"| row | seeds | episodes | success % [Wilson 95%] | committed to a route % ({route_names}) | collided % "
         "| timed out % |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
@@ -86,10 +111,19 @@ def table(entries: list[dict]) -> str:
         lines.append(
             f"| {e['label']} | {len(e['seeds'])} | {e['episodes']} | {100 * s['rate']:.0f} "
             f"[{100 * s['low']:.0f}, {100 * s['high']:.0f}] | {100 * e['committed']:.0f} "
-            f"({100 * e['left']:.0f} / {100 * e['right']:.0f}) | {100 * e['collision']:.0f} | "
+            f"({' / '.join(f'{100 * share:.0f}' for share in e['routes'].values())}) | {100 * e['collision']:.0f} | "
             f"{100 * e['timeout']:.0f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def route_counts(summary: dict, task: dict) -> str:
+    """The demos' episodes per route: "50 left, 50 right" (bypass), "per gate 50 / 50 / 50 / 50" (gates)."""
+    if (
+        "routes" not in summary or len(task["routes"]) == 2
+    ):  # recorded before the summary had per-route counts
+        return f"{summary['left']} left, {summary['right']} right"
+    return "per gate " + " / ".join(str(summary["routes"][str(k)]) for k in task["routes"])
 
 
 def training_summary(row, sim) -> str:
@@ -118,11 +152,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
+    parser.add_argument("--task", choices=sorted(TASKS), default="bypass", help="the env the tier runs on")
     parser.add_argument(
         "--rows",
         default=None,
-        help=f"comma-separated row ids of {list(ROW_IDS)} (default: the quick profile {PROFILE_ROWS['quick']}, "
-        "every row otherwise)",
+        help=f"comma-separated row ids of {list(ROW_IDS)} (default: the quick profile {PROFILE_ROWS['quick']}; "
+        f"every row otherwise, or on --task gates {list(GATES_ROW_IDS)})",
     )
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument(
@@ -154,8 +189,9 @@ def select(args: argparse.Namespace) -> tuple[BypassProfile, list[SimRow]]:
     """The profile with the command line's overrides, and the selected rows (the profile's when none are given)."""
     overrides = {"seeds": tuple(int(x) for x in args.seeds.split(",")) if args.seeds else None}
     overrides |= {"steps": args.steps, "eval_episodes": args.eval_episodes}
-    profile = replace(PROFILES[args.profile], **{k: v for k, v in overrides.items() if v})
-    ids = [r.strip() for r in args.rows.split(",")] if args.rows else PROFILE_ROWS.get(args.profile, ROW_IDS)
+    profile = replace(PROFILES[args.profile].for_task(args.task), **{k: v for k, v in overrides.items() if v})
+    default = GATES_ROW_IDS if args.task == "gates" else ROW_IDS
+    ids = [r.strip() for r in args.rows.split(",")] if args.rows else PROFILE_ROWS.get(args.profile, default)
     try:
         return profile, [tier_row(r) for r in ids]
     except KeyError as unknown:  # the command line's mistake: its message, not a traceback
@@ -170,7 +206,8 @@ def main(argv: list[str] | None = None) -> None:
     suffix = (f"_steps{args.steps}" if args.steps else "") + (
         f"_episodes{args.eval_episodes}" if args.eval_episodes else ""
     )
-    out = args.out or Path(f"benchmarks/results/bypass_{args.profile}{suffix}")
+    out = args.out or Path(f"benchmarks/results/{args.task}_{args.profile}{suffix}")
+    task = TASKS[args.task]
     out.mkdir(parents=True, exist_ok=True)
     meta = run_metadata()
     start = time.perf_counter()
@@ -184,10 +221,10 @@ def main(argv: list[str] | None = None) -> None:
         run_missing=not args.report_only,
     )
     seconds = time.perf_counter() - start
-    entries = aggregate(outcome["evaluations"], rows)
+    entries = aggregate(outcome["evaluations"], rows, task["routes"])
     sim = profile.sim_profile()
     results = {
-        "tier": "bypass",
+        "tier": args.task,
         "profile": args.profile,
         "settings": profile.as_dict(),
         "meta": meta,
@@ -217,7 +254,7 @@ def main(argv: list[str] | None = None) -> None:
     d = outcome["dataset"]
     n_envs = min(profile.eval_batch_size, profile.eval_episodes)
     lines = [
-        f"# Bypass tier ({args.profile} profile)",
+        f"# {args.task.capitalize()} tier ({args.profile} profile)",
         "",
         f"Commit `{meta['git_commit'][:12]}`{' (with local changes)' if meta['git_dirty'] else ''}, "
         f"{meta['machine']['processor']}, {meta['machine']['cpu_count']} CPUs, torch {meta['torch']}, lerobot "
@@ -225,14 +262,14 @@ def main(argv: list[str] | None = None) -> None:
         f"{train_min:.1f} min and the evaluations {eval_min:.1f} min (cached runs are not redone).",
         f"Command: `{meta['command']}`",
         "",
-        f"{d['episodes']} expert demos ({d['left']} left, {d['right']} right, {d['frames']} frames, action noise "
+        f"{d['episodes']} expert demos ({route_counts(d, task)}, {d['frames']} frames, action noise "
         f"std {profile.demo_noise_std}); every row trains {profile.steps} steps at batch {profile.batch_size}, "
         f"seeds {list(profile.seeds)}, and is evaluated on {profile.eval_episodes} episodes per seed (env seeds from "
         f"{profile.eval_start_seed}, at most {profile.max_episode_steps} steps). Success % pools the episodes of "
-        "all seeds (Wilson 95%); committed = the agent passed the obstacle on one side; collided = it hit the "
-        "obstacle; timed out = neither success nor collision within the step limit.",
+        f"all seeds (Wilson 95%); committed = {task['committed']}; collided = {task['collided']}; timed out = "
+        "neither success nor collision within the step limit.",
         "",
-        table(entries),
+        table(entries, task["route_names"]),
         "Main pairs (separated when each row's success lies outside the other's Wilson 95% interval and a "
         "z-test, each row's variance widened by its between-seed spread, gives p < 0.05, else the data cannot "
         "say; benchmarks/common/pairs.py. Deterministic rows repeat one trajectory per seed, so their intervals "
@@ -247,7 +284,8 @@ def main(argv: list[str] | None = None) -> None:
             for r in rows
         ],
         "",
-        "The same evaluation from the command line: `lerobot-eval --policy.path=<checkpoint> --env.type=cfvla_bypass "
+        "The same evaluation from the command line: `lerobot-eval --policy.path=<checkpoint> "
+        f"--env.type={task['env_type']} "
         f"--env.image_size={profile.image_size} --env.max_episode_steps={profile.max_episode_steps} "
         f"--eval.n_episodes={profile.eval_episodes} --eval.batch_size={n_envs} "
         f"--eval.use_async_envs=false --seed={profile.eval_start_seed}`",

@@ -25,8 +25,9 @@ import torch
 from lerobot.envs.utils import close_envs
 from lerobot.scripts.lerobot_eval import eval_policy
 
-from lerobot_policy_cfvla.bypass import OBSTACLE, BypassEnvConfig, BypassGeometry
+from lerobot_policy_cfvla.bypass import BypassEnv, BypassEnvConfig, BypassGeometry
 from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
+from lerobot_policy_cfvla.gates import GatesEnvConfig, GatesGeometry
 
 from ..common.results import ResultCache, RunSpec, config_key
 from ..sim.dataset import REPO_ID
@@ -256,6 +257,22 @@ ROW_IDS = (
 # The rows a profile runs when --rows is not given: the quick profile is a smoke run of the main rows' training
 # paths (flow, cf, mip, the shortcut; 4 trainings), every other profile runs every row.
 PROFILE_ROWS = {"quick": ("cf", "flow10", "flow2", "flow1", "mip", "shortcut2")}
+# The gates task's rows (the task's own question: which samplers keep four close modes apart): the issue's main
+# rows, with the shortcut as the plugin's flow -> shortcut recipe (NFE 1 / 2 / 4) and its NFE-2 / NFE-1 maps.
+GATES_ROW_IDS = (
+    "cf",
+    "flow10",
+    "flow2",
+    "flow1",
+    "mip",
+    "shortcut_ft1",
+    "shortcut_ft2",
+    "shortcut_ft4",
+    "shortcut_ftnfeall2",
+    "shortcut_ftnfeall1",
+    "act",
+    "diffusion",
+)
 
 
 @dataclass(frozen=True)
@@ -275,6 +292,22 @@ class BypassProfile:
     demo_seed: int = 0
     eval_start_seed: int = 1000
     eval_batch_size: int = 10
+    task: str = "bypass"  # or "gates" (GatesEnv: four gates in a wall); see for_task
+
+    def for_task(self, task: str) -> BypassProfile:
+        """This profile on ``task``: the gates task records twice the demos (four routes, so each route has as
+        many demos as each of the bypass's two) and allows 80 steps an episode (its longest route takes ~55)."""
+        if task == "bypass":
+            return replace(self, task=task)
+        if task == "gates":
+            return replace(self, task=task, demos=2 * self.demos, max_episode_steps=80)
+        raise ValueError(f"unknown task {task!r}; choose 'bypass' or 'gates'")
+
+    def geometry(self) -> dict[str, Any]:
+        """The task's geometry as the cache keys hold it (the bypass task's as before the gates task existed)."""
+        if self.task == "gates":
+            return {"task": "gates", **asdict(GatesGeometry())}
+        return asdict(BypassGeometry())
 
     def sim_profile(self) -> SimProfile:
         """The same budget as a ``SimProfile`` (what the shared lerobot-train runner and row settings read)."""
@@ -291,7 +324,12 @@ class BypassProfile:
         )
 
     def env_config(self) -> BypassEnvConfig:
-        return BypassEnvConfig(image_size=self.image_size, max_episode_steps=self.max_episode_steps)
+        config_class = GatesEnvConfig if self.task == "gates" else BypassEnvConfig
+        return config_class(image_size=self.image_size, max_episode_steps=self.max_episode_steps)
+
+    def key_settings(self) -> dict[str, Any]:
+        """The settings a training depends on (the task is in ``geometry()``; evaluation episodes are not)."""
+        return {k: v for k, v in self.as_dict().items() if k not in ("seeds", "eval_episodes", "task")}
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -330,10 +368,8 @@ def ensure_dataset(profile: BypassProfile, work_dir: Path) -> tuple[Path, dict]:
     """Record the demos under ``work_dir`` unless a finished recording with these settings is there."""
     settings = {k: getattr(profile, k) for k in ("demos", "demo_seed", "demo_noise_std", "image_size")}
     settings["max_episode_steps"] = profile.max_episode_steps
-    settings["geometry"] = asdict(
-        BypassGeometry()
-    )  # the expert's route (branch line, waypoints) is in the key
-    root = Path(work_dir) / "datasets" / f"bypass-{config_key(settings)}"
+    settings["geometry"] = profile.geometry()  # the expert's routes (branch line, waypoints) are in the key
+    root = Path(work_dir) / "datasets" / f"{profile.task}-{config_key(settings)}"
     marker = root / "cfvla_bench_dataset.json"
     if marker.is_file():
         return root, json.loads(marker.read_text())["summary"]
@@ -347,18 +383,21 @@ def ensure_dataset(profile: BypassProfile, work_dir: Path) -> tuple[Path, dict]:
         image_size=profile.image_size,
         max_episode_steps=profile.max_episode_steps,
         repo_id=REPO_ID,
+        task=profile.task,
     ).as_dict()
     marker.write_text(json.dumps({"settings": settings, "summary": summary}, indent=1))
-    return root, summary
+    return root, json.loads(json.dumps(summary))  # as a later run reads it from the marker (str route keys)
 
 
-def classify(states: np.ndarray, success: bool, geometry: BypassGeometry | None = None) -> dict[str, Any]:
-    """An episode's outcome from its agent positions (T, 2): success / collision / time-out, and its route."""
-    g = geometry or BypassGeometry()
-    crossed = np.nonzero((states[:-1, 1] < OBSTACLE[1]) & (states[1:, 1] >= OBSTACLE[1]))[0]
-    route = 0 if len(crossed) == 0 else (-1 if states[crossed[0] + 1, 0] < OBSTACLE[0] else 1)
-    collided = bool(np.hypot(*(states[-1] - OBSTACLE)) < g.obstacle_radius)
-    outcome = "success" if success else ("collision" if collided else "timeout")
+def classify(states: np.ndarray, success: bool, env: BypassEnv | None = None) -> dict[str, Any]:
+    """An episode's outcome from its agent positions (T, 2): success / collision / time-out, and its route
+    (``env.route_at`` where it first crossed ``env.crossing_y``, 0 if it never did; ``env`` defaults to the bypass
+    task's)."""
+    env = env or BypassEnv()
+    line = env.crossing_y
+    crossed = np.nonzero((states[:-1, 1] < line) & (states[1:, 1] >= line))[0]
+    route = 0 if len(crossed) == 0 else env.route_at(states[crossed[0] + 1, 0])
+    outcome = "success" if success else ("collision" if env.collides(states[-1]) else "timeout")
     return {"outcome": outcome, "route": route}
 
 
@@ -374,14 +413,15 @@ def evaluate(
     eval_policy's episode data, ``episode_data``: {key: (N, ...) tensor}, every frame's observation as the policy's
     preprocessor takes it and the policy's actions)."""
     n_envs = min(profile.eval_batch_size, profile.eval_episodes)
+    env_config = profile.env_config()
     envs, policy, pre, post, env_pre, env_post = prepare_evaluation(
-        checkpoint, overrides, profile.env_config(), profile.eval_start_seed, n_envs, use_async=False
+        checkpoint, overrides, env_config, profile.eval_start_seed, n_envs, use_async=False
     )
     start = time.perf_counter()
     try:
         with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()):
             info = eval_policy(
-                env=envs["bypass"][0],
+                env=envs[env_config.task][0],
                 policy=policy,
                 env_preprocessor=env_pre,
                 env_postprocessor=env_post,
@@ -398,7 +438,8 @@ def evaluate(
     states = episodes["observation.state"].numpy()
     successes = [bool(e["success"]) for e in info["per_episode"]]
     per_episode = [states[index == i] for i in range(len(successes))]
-    outcomes = [classify(s, success) for s, success in zip(per_episode, successes, strict=True)]
+    env = env_config.env_class(image_size=profile.image_size, max_episode_steps=profile.max_episode_steps)
+    outcomes = [classify(s, success, env) for s, success in zip(per_episode, successes, strict=True)]
     result = {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
     if keep_episode_data:
         result["episode_data"] = episodes
@@ -419,10 +460,10 @@ def closed_loop_episodes(
 def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
     config = {
         "bench_version": BENCH_VERSION,
-        "profile": {k: v for k, v in profile.as_dict().items() if k not in ("seeds", "eval_episodes")},
+        "profile": profile.key_settings(),
         "policy_type": row.policy_type,
         "fields": policy_fields(row, profile.sim_profile()),
-        "geometry": asdict(BypassGeometry()),
+        "geometry": profile.geometry(),
     }
     if row.init_from:  # a fine-tuning: the row's own fields on top of the base row's checkpoint
         base = train_spec(tier_row(row.init_from), seed, profile)

@@ -1,7 +1,8 @@
 """CF-VLA for LeRobot: coarse-to-fine two-step action generation (``--policy.type=cfvla``).
 
 Importing the package registers the ``cfvla`` config type, the custom processor steps and the
-``metaworld_fast`` (``envs.py``) and ``cfvla_bypass`` (``bypass.py``) env types and the simulated
+``metaworld_fast`` (``envs.py``), ``cfvla_bypass`` (``bypass.py``) and ``cfvla_gates`` (``gates.py``) env types
+and the simulated
 ``cfvla_bypass_robot`` robot type (``sim_robot.py``), which is what LeRobot's plugin discovery (any
 installed ``lerobot_policy_*`` distribution) relies on.
 """
@@ -16,7 +17,7 @@ except ImportError as unsupported:
     register_unavailable_policy(unsupported)  # so that --policy.type=cfvla names the reason
     raise
 
-from . import bypass, envs  # noqa: F401 (register --env.type=cfvla_bypass and metaworld_fast)
+from . import bypass, envs, gates  # noqa: F401 (register --env.type=cfvla_bypass, cfvla_gates, metaworld_fast)
 from .configuration_cfvla import CFVLAConfig
 from .libero_assets import wire_libero_assets
 from .modeling_cfvla import CFVLAPolicy

@@ -87,7 +87,26 @@ class BypassEnv(gym.Env):
         self.steps = 0
         self.route = 0
 
-    # --- geometry ---------------------------------------------------------------------------------
+    # --- geometry (what a task with other obstacles and routes overrides) ----------------------------
+    routes: ClassVar[tuple[int, ...]] = (-1, 1)  # the expert's routes: left, right of the obstacle
+    crossing_y: ClassVar[float] = float(OBSTACLE[1])  # the line where an episode's route is read
+
+    def obstacles(self) -> list[tuple[np.ndarray, float]]:
+        """Return the round obstacles: ``[(centre, radius), ...]``."""
+        return [(OBSTACLE, self.geometry.obstacle_radius)]
+
+    def route_at(self, x: float) -> int:
+        """Return the route of an agent crossing ``crossing_y`` at ``x``: -1 left of the obstacle, +1 right."""
+        return -1 if x < OBSTACLE[0] else 1
+
+    def expert_action(self, pos: np.ndarray, route: int) -> np.ndarray:
+        """Return the scripted expert's action at ``pos`` on ``route`` (one of ``routes``)."""
+        return expert_action(pos, route, self.geometry)
+
+    def collides(self, pos: np.ndarray) -> bool:
+        """Whether an agent at ``pos`` touches an obstacle."""
+        return any(np.hypot(*(pos - centre)) < radius for centre, radius in self.obstacles())
+
     def _pixel_grid(self) -> tuple[np.ndarray, np.ndarray]:
         centres = (np.arange(self.image_size) + 0.5) / self.image_size * 2.0 - 1.0
         x, y = np.meshgrid(centres, centres[::-1])  # row 0 is the top (y = +1)
@@ -96,9 +115,9 @@ class BypassEnv(gym.Env):
     def _draw_background(self) -> np.ndarray:
         x, y = self._pixel_grid()
         image = np.full((self.image_size, self.image_size, 3), 255, dtype=np.uint8)
-        g = self.geometry
-        image[np.hypot(x - OBSTACLE[0], y - OBSTACLE[1]) <= g.obstacle_radius] = (120, 120, 120)
-        image[np.hypot(x - GOAL[0], y - GOAL[1]) <= g.goal_radius] = (40, 180, 40)
+        for centre, radius in self.obstacles():
+            image[np.hypot(x - centre[0], y - centre[1]) <= radius] = (120, 120, 120)
+        image[np.hypot(x - GOAL[0], y - GOAL[1]) <= self.geometry.goal_radius] = (40, 180, 40)
         return image
 
     def render(self) -> np.ndarray:
@@ -113,8 +132,8 @@ class BypassEnv(gym.Env):
         return {"pixels": self.render(), "agent_pos": self.pos.astype(np.float32)}
 
     def collided(self) -> bool:
-        """Whether the agent touches the obstacle."""
-        return bool(np.hypot(*(self.pos - OBSTACLE)) < self.geometry.obstacle_radius)
+        """Whether the agent touches an obstacle."""
+        return self.collides(self.pos)
 
     def succeeded(self) -> bool:
         """Whether the agent is at the goal."""
@@ -134,8 +153,8 @@ class BypassEnv(gym.Env):
         before = self.pos.copy()
         self.pos = np.clip(self.pos + action * self.geometry.max_speed, -1.0, 1.0)
         self.steps += 1
-        if self.route == 0 and before[1] < OBSTACLE[1] <= self.pos[1]:
-            self.route = -1 if self.pos[0] < OBSTACLE[0] else 1
+        if self.route == 0 and before[1] < self.crossing_y <= self.pos[1]:
+            self.route = self.route_at(self.pos[0])
         collided, success = self.collided(), self.succeeded()
         terminated = collided or success
         truncated = not terminated and self.steps >= self.max_episode_steps
@@ -171,6 +190,7 @@ def expert_action(pos: np.ndarray, side: int, geometry: BypassGeometry | None = 
 class BypassEnvConfig(EnvConfig):
     """LeRobot env config of the bypass task (``--env.type=cfvla_bypass``)."""
 
+    env_class: ClassVar[type[BypassEnv]] = BypassEnv
     task: str | None = "bypass"
     fps: int = 10
     image_size: int = 32
@@ -193,7 +213,7 @@ class BypassEnvConfig(EnvConfig):
         return {"image_size": self.image_size, "max_episode_steps": self.max_episode_steps}
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:
-        """``{"bypass": {0: vector env of n_envs BypassEnv}}``, always stepped in this process.
+        """``{task: {0: vector env of n_envs env_class}}``, always stepped in this process.
 
         A step is a few microseconds of numpy, while each worker process of an async vector env would import
         torch and LeRobot first (tens of seconds on a small CPU): so ``use_async_envs`` is not used, and said so.
@@ -202,8 +222,8 @@ class BypassEnvConfig(EnvConfig):
             raise ValueError(f"n_envs must be >= 1, got {n_envs}")
         if use_async_envs and n_envs > 1:
             logger.info(
-                f"{BYPASS}: stepping the {n_envs} envs in this process (pure numpy); use_async_envs unused."
+                f"{self.type}: stepping the {n_envs} envs in this process (pure numpy); use_async_envs unused."
             )
         kwargs = self.gym_kwargs
-        vec = gym.vector.SyncVectorEnv([lambda: BypassEnv(**kwargs) for _ in range(n_envs)])
+        vec = gym.vector.SyncVectorEnv([lambda: self.env_class(**kwargs) for _ in range(n_envs)])
         return {self.task or "bypass": {0: vec}}

@@ -1,17 +1,18 @@
-"""Record the bypass task's scripted expert (``--env.type=cfvla_bypass``) as a LeRobotDataset.
+"""Record the scripted expert of the bypass or gates task (``cfvla_bypass`` / ``cfvla_gates``) as a dataset.
 
-Each episode the expert picks a side at random and follows its route; the draw keeps the two routes' counts
-equal (the side with fewer kept episodes, a fair coin when they are even), so that the data's mean action at
-the branch line points into the obstacle rather than toward the more frequent route. The
+Each episode the expert picks a route at random and follows it; the draw keeps the routes' counts equal (one of
+the routes with the fewest kept episodes, uniformly), so that the data's mean action at the branch line points
+into an obstacle rather than toward the more frequent route. The
 executed action (expert action plus optional Gaussian noise, clipped to [-1, 1]; below the branch line the
 noise is along the path only) is recorded with the
 observation it was taken from, in the format a policy sees at evaluation: ``observation.image`` (the env's
 ``pixels``), ``observation.state`` (``agent_pos``), ``action`` and the env's task string. Only successful
-episodes are kept (noise can make the expert clip the obstacle); the summary counts both routes.
+episodes are kept (noise can make the expert clip an obstacle); the summary counts the routes.
 
 Example::
 
     python -m lerobot_policy_cfvla.data.bypass_demos --episodes 100 --root /tmp/bypass_demos
+    python -m lerobot_policy_cfvla.data.bypass_demos --task gates --episodes 200 --root /tmp/gates_demos
 """
 
 from __future__ import annotations
@@ -26,11 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from ..bypass import TASK, BypassEnv, expert_action
+from ..bypass import TASK, BypassEnv
+from ..gates import GatesEnv
 
 logger = logging.getLogger(__name__)
 
 REPO_ID = "local/cfvla_bypass_demos"
+# the tasks this recorder knows (--task) and their envs
+ENVS: dict[str, type[BypassEnv]] = {"bypass": BypassEnv, "gates": GatesEnv}
 
 
 @dataclass
@@ -39,10 +43,11 @@ class BypassSummary:
 
     episodes: int
     frames: int
-    left: int
+    left: int  # episodes on a route left of the middle (route < 0)
     right: int
     attempts: int
     root: str
+    routes: dict[int, int] | None = None  # kept episodes per route
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -74,16 +79,15 @@ def create_dataset(root: Path, image_size: int, repo_id: str = REPO_ID) -> Any:
     )
 
 
-def frame(pixels: np.ndarray, state: np.ndarray, action: np.ndarray) -> dict[str, Any]:
+def frame(pixels: np.ndarray, state: np.ndarray, action: np.ndarray, task: str = TASK) -> dict[str, Any]:
     """One ``add_frame`` entry: the observation (``pixels``, ``agent_pos``) and the action executed from it."""
-    return {"observation.image": pixels, "observation.state": state, "action": action, "task": TASK}
+    return {"observation.image": pixels, "observation.state": state, "action": action, "task": task}
 
 
 def pick_side(kept: dict[int, int], rng: np.random.Generator) -> int:
-    """Pick the next episode's route: the side with fewer kept episodes, a fair coin when both have as many."""
-    if kept[-1] == kept[1]:
-        return int(rng.choice([-1, 1]))
-    return min(kept, key=kept.get)
+    """Pick the next episode's route: the one with the fewest kept episodes, uniformly among those tied."""
+    fewest = [route for route, count in kept.items() if count == min(kept.values())]
+    return fewest[0] if len(fewest) == 1 else int(rng.choice(fewest))
 
 
 def rollout(
@@ -93,7 +97,7 @@ def rollout(
     observation, _ = env.reset(seed=seed)
     frames = []
     for _ in range(env.max_episode_steps):
-        action = expert_action(observation["agent_pos"], side, env.geometry)
+        action = env.expert_action(observation["agent_pos"], side)
         if noise_std:
             noise = noise_std * rng.standard_normal(2)
             if observation["agent_pos"][1] < env.geometry.branch_y:
@@ -112,21 +116,28 @@ def record_bypass_demos(
     seed: int = 0,
     noise_std: float = 0.1,
     image_size: int = 32,
-    max_episode_steps: int = 60,
+    max_episode_steps: int | None = None,
     repo_id: str = REPO_ID,
+    task: str = "bypass",
 ) -> BypassSummary:
-    """Record ``episodes`` successful expert episodes (env seeds from ``seed``) into a new dataset at ``root``."""
+    """Record ``episodes`` successful expert episodes (env seeds from ``seed``) into a new dataset at ``root``.
+
+    ``task`` is a key of ``ENVS``; ``max_episode_steps`` defaults to the env's.
+    """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if task not in ENVS:
+        raise ValueError(f"unknown task {task!r}; choose from {sorted(ENVS)}")
     root = Path(root)
     if root.exists() and any(root.iterdir()):
         raise FileExistsError(f"{root} is not empty: record into a new folder (--root).")
     if root.exists():
         root.rmdir()  # LeRobotDataset.create insists on creating the folder itself
-    env = BypassEnv(image_size=image_size, max_episode_steps=max_episode_steps)
+    steps = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    env = ENVS[task](image_size=image_size, **steps)
     dataset = create_dataset(root, image_size, repo_id)
     rng = np.random.default_rng(seed)
-    kept, frames, sides, attempt = 0, 0, {-1: 0, 1: 0}, 0
+    kept, frames, sides, attempt = 0, 0, dict.fromkeys(env.routes, 0), 0
     while kept < episodes:
         if attempt >= 10 * episodes:
             raise RuntimeError(
@@ -138,11 +149,12 @@ def record_bypass_demos(
         if not success:
             continue
         for observation, action in steps:
-            dataset.add_frame(frame(observation["pixels"], observation["agent_pos"], action))
+            dataset.add_frame(frame(observation["pixels"], observation["agent_pos"], action, env.task))
         dataset.save_episode()
         kept, frames, sides[side] = kept + 1, frames + len(steps), sides[side] + 1
     dataset.finalize()
-    return BypassSummary(kept, frames, sides[-1], sides[1], attempt, str(root))
+    left = sum(n for route, n in sides.items() if route < 0)
+    return BypassSummary(kept, frames, left, kept - left, attempt, str(root), sides)
 
 
 def main(argv: Sequence[str] | None = None) -> BypassSummary:
@@ -155,8 +167,9 @@ def main(argv: Sequence[str] | None = None) -> BypassSummary:
     parser.add_argument("--seed", type=int, default=0, help="attempt k uses env seed SEED+k")
     parser.add_argument("--action-noise-std", type=float, default=0.1)
     parser.add_argument("--image-size", type=int, default=32)
-    parser.add_argument("--max-steps", type=int, default=60)
+    parser.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the env's)")
     parser.add_argument("--repo-id", default=REPO_ID)
+    parser.add_argument("--task", choices=sorted(ENVS), default="bypass")
     args = parser.parse_args(argv)
     summary = record_bypass_demos(
         args.root,
@@ -166,6 +179,7 @@ def main(argv: Sequence[str] | None = None) -> BypassSummary:
         args.image_size,
         args.max_steps,
         args.repo_id,
+        args.task,
     )
     print(json.dumps(summary.as_dict()))
     return summary
