@@ -13,10 +13,12 @@ scored by its mean squared error to it, in the policy's normalised action space:
 
     python benchmarks/map_error.py <flow checkpoint> <checkpoint>[@NFE] ... --dataset-root <LeRobotDataset root>
     python benchmarks/map_error.py --bypass-seed 0 --rows shortcut_ft2,shortcut_ftnfeall2   # the bypass tier's
+    python benchmarks/map_error.py --task gates --bypass-seed 0 --rows shortcut_ft2          # the gates tier's
 
 A checkpoint without ``@NFE`` samples at its saved ``num_inference_steps``. With ``--bypass-seed`` the teacher is
 the bypass tier's ``flow10`` checkpoint of that training seed, each row its cached checkpoint of that seed sampled
-as the row samples, and the data the tier's demos (every checkpoint must be on disk: the tier retrains lost ones).
+as the row samples, and the data the tier's demos (every checkpoint must be on disk: the tier retrains lost ones);
+``--task gates`` reads the same tier on the gates task (``benchmarks/results/gates_full``).
 Prints a table and writes ``--out``.
 """
 
@@ -90,7 +92,13 @@ def parse_target(text: str) -> tuple[str, dict[str, Any]]:
 
 
 def rollout_batch(
-    checkpoint: str, overrides: dict[str, Any], episodes: int, frames: int, task: str, pre: Any
+    checkpoint: str,
+    overrides: dict[str, Any],
+    episodes: int,
+    frames: int,
+    task: str,
+    pre: Any,
+    env: str = "bypass",
 ) -> tuple[dict[str, Any], list[list[float]]]:
     """``frames`` evenly spaced observations of ``episodes`` closed-loop bypass episodes of ``checkpoint`` (the
     states a policy visits, not the demos'), preprocessed, and their raw states."""
@@ -98,7 +106,7 @@ def rollout_batch(
 
     from benchmarks.bypass.runner import PROFILES, evaluate
 
-    profile = replace(PROFILES["full"], eval_episodes=episodes)
+    profile = replace(PROFILES["full"].for_task(env), eval_episodes=episodes)
     data = evaluate(checkpoint, overrides, profile, keep_episode_data=True)["episode_data"]
     observations = {k: v for k, v in data.items() if k.startswith("observation.")}
     available = len(observations["observation.state"])
@@ -107,13 +115,15 @@ def rollout_batch(
     return pre({**batch, "task": [task] * frames}), raw_states(batch["observation.state"])
 
 
-def bypass_targets(seed: int, rows: list[str], results: Path, work_dir: Path) -> tuple[str, list, Path]:
+def bypass_targets(
+    seed: int, rows: list[str], results: Path, work_dir: Path, env: str = "bypass"
+) -> tuple[str, list, Path]:
     """The bypass tier's flow10 checkpoint of ``seed``, ``rows``' checkpoints with their sampling settings, and the
     demos' root, from the tier's cache under ``results``."""
     from benchmarks.bypass.runner import PROFILES, ensure_dataset, tier_row, train_spec
     from benchmarks.common.results import ResultCache
 
-    profile, cache = PROFILES["full"], ResultCache(results / "runs")
+    profile, cache = PROFILES["full"].for_task(env), ResultCache(results / "runs")
 
     def checkpoint(row_id: str) -> str:
         record = cache.get(train_spec(tier_row(row_id), seed, profile))
@@ -121,7 +131,7 @@ def bypass_targets(seed: int, rows: list[str], results: Path, work_dir: Path) ->
         if not path or not Path(path, "config.json").is_file():
             raise SystemExit(
                 f"the bypass tier's {row_id} checkpoint of seed {seed} is not on disk ({path}): "
-                f"run benchmarks/bypass_tier.py --seeds {seed} --rows {row_id} first"
+                f"run benchmarks/bypass_tier.py --task {env} --seeds {seed} --rows {row_id} first"
             )
         return path
 
@@ -142,7 +152,13 @@ def main(argv: list[str] | None = None) -> None:
         "--bypass-seed", type=int, default=None, help="score the bypass tier's rows of this seed"
     )
     parser.add_argument("--rows", default="", help="with --bypass-seed: comma-separated bypass tier rows")
-    parser.add_argument("--results", type=Path, default=Path("benchmarks/results/bypass_full"))
+    parser.add_argument("--task", choices=("bypass", "gates"), default="bypass", help="with --bypass-seed")
+    parser.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        help="the tier's results (default: benchmarks/results/<task>_full)",
+    )
     parser.add_argument(
         "--work-dir", type=Path, default=Path.home() / ".cache" / "lerobot_policy_cfvla" / "bench"
     )
@@ -167,7 +183,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.bypass_seed is not None:
         rows = [r.strip() for r in args.rows.split(",") if r.strip()]
         args.teacher, tier_targets, args.dataset_root = bypass_targets(
-            args.bypass_seed, rows, args.results, args.work_dir
+            args.bypass_seed,
+            rows,
+            args.results or Path(f"benchmarks/results/{args.task}_full"),
+            args.work_dir,
+            args.task,
         )
         targets += tier_targets
     if args.teacher is None or args.dataset_root is None:
@@ -183,7 +203,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.error("--rollouts needs --bypass-seed and a row whose episodes to score on")
         task = str(dataset.meta.tasks.index[0])
         batch, frame_state = rollout_batch(
-            targets[0][1], targets[0][2], args.rollouts, args.frames, task, pre
+            targets[0][1], targets[0][2], args.rollouts, args.frames, task, pre, args.task
         )
         frame_index = None
     else:

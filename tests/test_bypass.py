@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from route_demos import closed_loop, demo_chunks
 
 from lerobot_policy_cfvla.bypass import BYPASS, TASK, BypassEnv, BypassEnvConfig, expert_action
 
@@ -95,54 +96,18 @@ def test_registered_as_a_lerobot_env_type_and_runs_in_lerobots_vector_envs():
         close_envs(envs)
 
 
-def _demo_chunks(episodes, horizon=16):
-    """States and the next ``horizon`` executed actions of noisy expert demos (balanced routes, as recorded)."""
-    from lerobot_policy_cfvla.data.bypass_demos import pick_side, rollout
-
-    env, rng = BypassEnv(), np.random.default_rng(0)
-    states, chunks, kept, attempt = [], [], {-1: 0, 1: 0}, 0
-    while sum(kept.values()) < episodes:
-        side = pick_side(kept, rng)
-        frames, success = rollout(env, attempt, side, 0.1, rng)
-        attempt += 1
-        if not success:
-            continue
-        kept[side] += 1
-        actions = np.stack([a for _, a in frames] + [frames[-1][1]] * horizon)
-        for i, (observation, _) in enumerate(frames):
-            states.append(observation["agent_pos"])
-            chunks.append(actions[i : i + horizon])
-    assert kept[-1] == kept[1]  # the recorder keeps the routes balanced
-    return np.stack(states), np.stack(chunks)
-
-
-def _closed_loop(policy, episodes=40, n_action_steps=8):
-    outcomes = []
-    for seed in range(1000, 1000 + episodes):
-        env, rng = BypassEnv(), np.random.default_rng(seed)
-        observation, _ = env.reset(seed=seed)
-        for t in range(env.max_episode_steps):
-            if t % n_action_steps == 0:
-                chunk = policy(observation["agent_pos"], rng)
-            observation, _, terminated, truncated, info = env.step(chunk[t % n_action_steps])
-            if terminated or truncated:
-                break
-        outcomes.append("success" if info["is_success"] else "collision" if info["collided"] else "timeout")
-    return outcomes
-
-
 def test_a_mean_of_the_demos_policy_collides_in_closed_loop_while_one_that_keeps_a_route_succeeds():
     """The task punishes averaging where a learnt policy would average: a nearest-neighbour regression.
 
     The conditional mean (the average chunk of the 100 nearest demo states) goes straight into the obstacle at
     the branch line; picking one of those neighbours' chunks (a sampler that keeps the modes) succeeds.
     """
-    states, chunks = _demo_chunks(100)
+    states, chunks = demo_chunks(BypassEnv, 100)
 
     def neighbours(position):
         return np.argsort(np.linalg.norm(states - position, axis=1))[:100]
 
-    mean = _closed_loop(lambda p, rng: chunks[neighbours(p)].mean(0))
-    one = _closed_loop(lambda p, rng: chunks[rng.choice(neighbours(p))])
+    mean = closed_loop(BypassEnv, lambda p, rng: chunks[neighbours(p)].mean(0))
+    one = closed_loop(BypassEnv, lambda p, rng: chunks[rng.choice(neighbours(p))])
     assert mean.count("success") <= 0.25 * len(mean) and mean.count("collision") >= 0.75 * len(mean)
     assert one.count("success") >= 0.85 * len(one)

@@ -545,7 +545,7 @@ def run_bypass_benchmark(
         or not), so they are deleted and the new training replaces the record.
         """
         tspec = train_spec(row, seed, profile)
-        out_dir = Path(work_dir) / "checkpoints" / f"bypass-{tspec.key}-seed{seed}"
+        out_dir = Path(work_dir) / "checkpoints" / f"{profile.task}-{tspec.key}-seed{seed}"
         if trained is not None:
             shutil.rmtree(out_dir, ignore_errors=True)
         extra = {}

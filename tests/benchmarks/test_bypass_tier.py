@@ -29,6 +29,41 @@ def test_episode_outcomes_and_routes_from_trajectories():
     assert classify(crash, success=False) == {"outcome": "collision", "route": 0}
 
 
+def test_gates_outcomes_routes_and_shares():
+    from lerobot_policy_cfvla.gates import GatesEnv
+
+    env = GatesEnv()
+    through = np.array([[0.0, -0.8], [0.7, -0.15], [0.76, 0.1], [0.3, 0.7]])
+    assert classify(through, success=True, env=env) == {"outcome": "success", "route": 2}
+    post = np.array([[0.0, -0.8], [0.0, -0.35], [-0.45, -0.05]])
+    assert classify(post, success=False, env=env) == {"outcome": "collision", "route": 0}
+    evaluations = [
+        {
+            "row": "cf",
+            "seed": 0,
+            "result": {"successes": [True, False], "episodes": [classify(through, True, env)] * 2},
+        }
+    ]
+    (entry,) = aggregate(evaluations, [tier_row("cf")], routes=(-2, -1, 1, 2))
+    assert entry["routes"] == {"-2": 0.0, "-1": 0.0, "1": 0.0, "2": 1.0} and entry["right"] == 1.0
+    assert "| 100 (0 / 0 / 0 / 100) |" in table([entry], "gates from left to right")
+
+
+def test_the_gates_task_keys_its_own_trainings_and_keeps_the_bypass_keys():
+    bypass, gates = PROFILES["full"], PROFILES["full"].for_task("gates")
+    assert (gates.task, gates.demos, gates.max_episode_steps) == ("gates", 200, 80)
+    assert gates.env_config().type == "cfvla_gates" and bypass.env_config().type == "cfvla_bypass"
+    flow = tier_row("flow10")
+    assert train_spec(flow, 0, gates).key != train_spec(flow, 0, bypass).key
+    assert train_spec(flow, 0, gates).config["geometry"]["task"] == "gates"
+    # the committed bypass results are found under the keys they were stored with (before the gates task)
+    runs = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "bypass_full" / "runs"
+    for row_id in ("flow10", "cf", "shortcut_ft2"):
+        assert ResultCache(runs).get(train_spec(tier_row(row_id), 0, bypass)) is not None, row_id
+    with pytest.raises(ValueError, match="unknown task"):
+        bypass.for_task("maze")
+
+
 def test_rows_and_cache_keys():
     assert tier_row("diffusion").train["crop_shape"] is None  # 32-pixel images: no 84-pixel random crop
     assert tier_row("cf").train == {

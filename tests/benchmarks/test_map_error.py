@@ -53,3 +53,5 @@ def test_a_target_names_its_nfe_or_keeps_the_saved_one():
 def test_the_bypass_mode_names_a_row_whose_checkpoint_is_gone(tmp_path):
     with pytest.raises(SystemExit, match="shortcut_ft2 checkpoint of seed 0 is not on disk"):
         map_error.bypass_targets(0, ["shortcut_ft2"], tmp_path / "results", tmp_path / "work")
+    with pytest.raises(SystemExit, match=r"bypass_tier\.py --task gates --seeds 1 --rows flow10"):
+        map_error.bypass_targets(1, [], tmp_path / "results", tmp_path / "work", "gates")

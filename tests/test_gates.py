@@ -1,0 +1,134 @@
+"""The gates task: the expert succeeds through every gate, averaging routes fails, LeRobot can run it."""
+
+import json
+
+import numpy as np
+import pytest
+from route_demos import closed_loop, demo_chunks
+
+from lerobot_policy_cfvla.gates import (
+    GATES,
+    GATES_TASK,
+    GatesEnv,
+    GatesEnvConfig,
+    GatesGeometry,
+    gates_expert_action,
+)
+
+
+def run(env, policy, seed=0):
+    """One episode of ``policy(position)``; its last ``info``."""
+    observation, _ = env.reset(seed=seed)
+    for _ in range(env.max_episode_steps):
+        observation, _, terminated, truncated, info = env.step(policy(observation["agent_pos"]))
+        if terminated or truncated:
+            return info
+    raise AssertionError("the episode did not end")
+
+
+def test_gate_centres_and_the_route_of_a_crossing():
+    g = GatesGeometry()
+    assert [g.gate_x(r) for r in (-2, -1, 1, 2)] == [-0.75, -0.25, 0.25, 0.75]
+    with pytest.raises(ValueError, match="route"):
+        g.gate_x(0)
+    with pytest.raises(ValueError, match="route"):
+        g.gate_x(3)
+    env = GatesEnv()
+    assert [env.route_at(x) for x in (-0.9, -0.3, 0.1, 0.6)] == [-2, -1, 1, 2]
+    assert env.collides(np.array([0.5, 0.1])) and not env.collides(np.array([0.25, 0.0]))
+
+
+@pytest.mark.parametrize("route", [-2, -1, 1, 2])
+def test_expert_succeeds_through_its_gate_with_and_without_noise(route):
+    from lerobot_policy_cfvla.data.bypass_demos import rollout
+
+    env = GatesEnv()
+    info = run(env, lambda p: gates_expert_action(p, route))
+    assert info["is_success"] and not info["collided"] and info["route"] == route
+    rng = np.random.default_rng(0)
+    for seed in range(10):
+        frames, success = rollout(env, seed, route, 0.1, rng)  # the recorder's noisy expert
+        assert success and env.route == route and len(frames) < env.max_episode_steps
+
+
+@pytest.mark.parametrize("routes", [(-2, -1), (-1, 1), (1, 2), (-2, -1, 1, 2)])
+def test_the_average_of_neighbouring_expert_routes_from_one_observation_fails(routes):
+    env = GatesEnv()
+    observation, _ = env.reset(seed=0)
+    while (
+        observation["agent_pos"][1] < env.geometry.branch_y - 1e-6
+    ):  # up to the branch line: the routes part
+        observation, *_ = env.step(gates_expert_action(observation["agent_pos"], 1))
+    position = observation["agent_pos"]
+    actions = [gates_expert_action(position, r) for r in routes]
+    assert max(np.abs(a - b).max() for a in actions for b in actions) > 0.3  # distinct routes from one state
+    info = run(env, lambda p: np.mean([gates_expert_action(p, r) for r in routes], axis=0))
+    assert info["collided"] and not info["is_success"] and info["route"] == 0
+
+
+def test_a_mean_policy_collides_and_a_blend_of_two_routes_fails_more_often_than_on_the_bypass_task():
+    """Nearest-neighbour regressions on the demos: the conditional mean (the average chunk of the 100 nearest
+    demo states) hits a post; one of those neighbours' chunks (a sampler that keeps the modes) passes; a 3:1 blend
+    of two neighbours' chunks (a sampler that blurs them) collides more often here than on the bypass task."""
+    from lerobot_policy_cfvla.bypass import BypassEnv
+
+    blends = {}
+    for env_class, episodes in ((GatesEnv, 200), (BypassEnv, 100)):
+        states, chunks = demo_chunks(env_class, episodes)
+
+        def neighbours(position, states=states):
+            return np.argsort(np.linalg.norm(states - position, axis=1))[:100]
+
+        def blend(position, rng, chunks=chunks, neighbours=neighbours):
+            i, j = rng.choice(neighbours(position), 2, replace=False)
+            return 0.75 * chunks[i] + 0.25 * chunks[j]
+
+        blends[env_class] = closed_loop(env_class, blend).count("collision")
+        if env_class is GatesEnv:
+            mean = closed_loop(env_class, lambda p, rng, chunks=chunks: chunks[neighbours(p)].mean(0))
+            one = closed_loop(env_class, lambda p, rng, chunks=chunks: chunks[rng.choice(neighbours(p))])
+            assert mean.count("collision") >= 0.75 * len(mean)
+            assert one.count("success") >= 0.9 * len(one)
+    assert blends[GatesEnv] >= 2 * max(blends[BypassEnv], 1)
+
+
+def test_registered_as_a_lerobot_env_type_and_runs_in_lerobots_vector_envs():
+    from lerobot.envs.configs import EnvConfig
+    from lerobot.envs.factory import make_env
+    from lerobot.envs.utils import close_envs, preprocess_observation
+
+    assert EnvConfig.get_choice_class(GATES) is GatesEnvConfig
+    config = GatesEnvConfig(image_size=16)
+    assert config.type == GATES and config.max_episode_steps == 80
+    envs = make_env(config, n_envs=2)
+    try:
+        vec = envs["gates"][0]
+        observation, _ = vec.reset(seed=[0, 1])
+        assert preprocess_observation(observation)["observation.image"].shape == (2, 3, 16, 16)
+        assert list(vec.call("task_description")) == [GATES_TASK, GATES_TASK]
+        assert isinstance(vec.envs[0], GatesEnv)
+    finally:
+        close_envs(envs)
+
+
+def test_the_wall_is_drawn_and_posts_block_the_whole_width():
+    env = GatesEnv(image_size=32)
+    observation, _ = env.reset(seed=0)
+    row = observation["pixels"][15]  # the row just above y = 0
+    grey = np.all(row == (120, 120, 120), axis=-1)
+    assert 4 <= grey.sum() < 32  # posts, with gaps between them
+    # no way around the wall: the posts at x = +-1 reach the box's edges
+    assert env.collides(np.array([-0.99, 0.0])) and env.collides(np.array([0.99, 0.0]))
+
+
+def test_recorded_demos_use_every_gate_in_equal_numbers(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_policy_cfvla.data.bypass_demos import main
+
+    summary = main(["--task", "gates", "--episodes", "8", "--root", str(tmp_path / "demos")])
+    assert summary.routes == {-2: 2, -1: 2, 1: 2, 2: 2} and (summary.left, summary.right) == (4, 4)
+    dataset = LeRobotDataset("local/cfvla_bypass_demos", root=tmp_path / "demos")
+    assert dataset.num_episodes == 8 and dataset.num_frames == summary.frames
+    assert dataset[0]["task"] == GATES_TASK
+    json.dumps(summary.as_dict())  # the runner's marker holds it
