@@ -296,11 +296,19 @@ class BypassProfile:
 
     def for_task(self, task: str) -> BypassProfile:
         """This profile on ``task``: the gates task records twice the demos (four routes, so each route has as
-        many demos as each of the bypass's two) and allows 80 steps an episode (its longest route takes ~55)."""
+        many demos as each of the bypass's two), allows 80 steps an episode (its longest route takes ~55) and
+        evaluates 5x the episodes (100 per seed on the full profile: 300 per row, enough to separate 15 points;
+        an episode costs milliseconds)."""
         if task == "bypass":
             return replace(self, task=task)
         if task == "gates":
-            return replace(self, task=task, demos=2 * self.demos, max_episode_steps=80)
+            return replace(
+                self,
+                task=task,
+                demos=2 * self.demos,
+                max_episode_steps=80,
+                eval_episodes=5 * self.eval_episodes,
+            )
         raise ValueError(f"unknown task {task!r}; choose 'bypass' or 'gates'")
 
     def geometry(self) -> dict[str, Any]:

@@ -51,7 +51,7 @@ def test_gates_outcomes_routes_and_shares():
 
 def test_the_gates_task_keys_its_own_trainings_and_keeps_the_bypass_keys():
     bypass, gates = PROFILES["full"], PROFILES["full"].for_task("gates")
-    assert (gates.task, gates.demos, gates.max_episode_steps) == ("gates", 200, 80)
+    assert (gates.task, gates.demos, gates.max_episode_steps, gates.eval_episodes) == ("gates", 200, 80, 100)
     assert gates.env_config().type == "cfvla_gates" and bypass.env_config().type == "cfvla_bypass"
     flow = tier_row("flow10")
     assert train_spec(flow, 0, gates).key != train_spec(flow, 0, bypass).key
