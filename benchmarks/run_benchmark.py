@@ -1,9 +1,11 @@
-"""The whole CF-VLA benchmark in one resumable command: synthetic, MetaWorld (pixels and state), bypass.
+"""The whole CF-VLA benchmark in one resumable command: synthetic, MetaWorld (pixels and state), bypass, gates.
 
     python benchmarks/run_benchmark.py --profile quick   # every tier's quick profile
     python benchmarks/run_benchmark.py --profile full    # every tier's full profile (not timed from scratch)
 
-The MetaWorld state tier runs ``sim_tier.py --profile state`` (``state_quick`` for the quick profile).
+The MetaWorld state tier runs ``sim_tier.py --profile state`` (``state_quick`` for the quick profile); the gates
+tier (``bypass_tier.py --task gates``, into ``benchmarks/results/gates_full``) runs in the full profile only, so
+that the quick profile stays a 15-minute smoke run (the bypass tier's quick profile smoke-runs the same code).
 Each tier caches every finished run under its results folder (``benchmarks/results/synthetic_<profile>``,
 ``benchmarks/results/sim_<profile>``, ``benchmarks/results/bypass_<profile>``), so rerunning the command after
 an interruption continues where it stopped. ``--out-root`` and ``--work-dir`` put the results, and the datasets
@@ -32,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-synthetic", action="store_true", help="do not run the synthetic tier")
     parser.add_argument("--skip-bypass", action="store_true", help="do not run the bypass tier")
     parser.add_argument("--skip-state", action="store_true", help="do not run the MetaWorld state tier")
+    parser.add_argument("--skip-gates", action="store_true", help="do not run the gates tier (full profile)")
     parser.add_argument(
         "--out-root",
         type=Path,
@@ -65,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         steps.append(tier("sim_tier.py", state, f"sim_{state}", "--no-progress"))
     if not args.skip_bypass:
         steps.append(tier("bypass_tier.py", args.profile, f"bypass_{args.profile}"))
+    if args.profile == "full" and not args.skip_gates:
+        steps.append(tier("bypass_tier.py", "full", "gates_full", "--task", "gates"))
     total = time.perf_counter()
     for command in steps:
         start = time.perf_counter()

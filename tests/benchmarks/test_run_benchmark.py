@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 
 from benchmarks import bypass_tier, run_benchmark, sim_tier, synthetic_tier
+from benchmarks.bypass.runner import GATES_ROW_IDS, ROW_IDS
 from benchmarks.bypass.runner import PROFILE_ROWS as BYPASS_ROWS
-from benchmarks.bypass.runner import ROW_IDS
 from benchmarks.sim.rows import PROFILE_ROWS as SIM_ROWS
 
 PARSERS = {
@@ -53,6 +53,18 @@ def test_full_profile_defaults_to_the_committed_results_and_stops_at_a_failing_t
     assert "--work-dir" not in ran[0]
 
 
+def test_the_gates_tier_runs_in_the_full_profile_only(monkeypatch, tmp_path):
+    ran = commands(
+        monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", "--out-root", str(tmp_path)]
+    )
+    assert [Path(c[0]).name for c in ran] == ["sim_tier.py", "bypass_tier.py", "bypass_tier.py"]
+    gates = bypass_tier.parse_args(ran[2][1:])
+    assert gates.task == "gates" and Path(gates.out) == tmp_path / "gates_full" and gates.profile == "full"
+    assert bypass_tier.parse_args(ran[1][1:]).task == "bypass"
+    skipped = commands(monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", "--skip-gates"])
+    assert len(skipped) == 2
+
+
 def test_pixel_arguments_go_to_the_pixel_tier_only(monkeypatch):
     ran = commands(monkeypatch, ["--skip-synthetic", "--skip-bypass", "--", "--steps", "7"])
     assert value(ran[0], "--steps") == "7" and "--steps" not in ran[1]
@@ -65,6 +77,8 @@ def test_quick_profiles_select_their_rows_and_every_row_otherwise():
     assert [r.id for r in rows] == list(BYPASS_ROWS["quick"])
     _, rows = bypass_tier.select(bypass_tier.parse_args(["--profile", "full"]))
     assert [r.id for r in rows] == list(ROW_IDS)
+    profile, rows = bypass_tier.select(bypass_tier.parse_args(["--profile", "full", "--task", "gates"]))
+    assert [r.id for r in rows] == list(GATES_ROW_IDS) and profile.task == "gates"
     quick = synthetic_tier.PROFILES["quick"]
     assert synthetic_tier.select_rows(quick, None) == list(synthetic_tier.CORE_ROWS)
     every = [row.id for row in synthetic_tier.TIER_ROWS]
