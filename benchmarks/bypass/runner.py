@@ -34,7 +34,14 @@ from ..sim.dataset import REPO_ID
 from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
 from ..sim.rows import FINETUNE, SIM_ROWS_BY_ID, SimRow, finetune_rows, noise_scale_rows, policy_fields
-from ..sim.train import fine_tuning_base, finetune_command, finished_training, run_training, same_losses
+from ..sim.train import (
+    checkpoint_dir,
+    fine_tuning_base,
+    finetune_command,
+    finished_training,
+    run_training,
+    same_losses,
+)
 from .rollouts import split_episodes, write_union
 
 # 3: the expert branches at a line below the obstacle (BypassGeometry.branch_y) from a fixed start, with
@@ -293,12 +300,18 @@ class BypassProfile:
     eval_start_seed: int = 1000
     eval_batch_size: int = 10
     task: str = "bypass"  # or "gates" (GatesEnv: four gates in a wall); see for_task
+    # Learning curve: checkpoints saved every steps / curve_points steps, each evaluated on curve_eval_episodes
+    # per seed (the profile's eval_episodes when None; the last checkpoint is the final evaluation).
+    curve_points: int = 1
+    curve_eval_episodes: int | None = None
 
     def for_task(self, task: str) -> BypassProfile:
-        """This profile on ``task``: the gates task records twice the demos (four routes, so each route has as
-        many demos as each of the bypass's two), allows 80 steps an episode (its longest route takes ~55) and
+        """This profile on ``task``. The gates task records twice the demos (four routes, so each route has as
+        many demos as each of the bypass's two), allows 80 steps an episode (its longest route takes ~55),
         evaluates 5x the episodes (100 per seed on the full profile: 300 per row, enough to separate 15 points;
-        an episode costs milliseconds)."""
+        an episode costs milliseconds) and trains twice the steps with a learning curve of 6 checkpoints (2 on a
+        smoke profile): at the bypass budget (1500 steps) flow NFE 10 still hit the posts between gates in ~45% of
+        episodes, as often as NFE 2 and NFE 1 (2026-12-23, seeds 0-1, 40 episodes each)."""
         if task == "bypass":
             return replace(self, task=task)
         if task == "gates":
@@ -308,6 +321,8 @@ class BypassProfile:
                 demos=2 * self.demos,
                 max_episode_steps=80,
                 eval_episodes=5 * self.eval_episodes,
+                steps=2 * self.steps,
+                curve_points=6 if self.steps >= 600 else 2,
             )
         raise ValueError(f"unknown task {task!r}; choose 'bypass' or 'gates'")
 
@@ -320,7 +335,7 @@ class BypassProfile:
     def sim_profile(self) -> SimProfile:
         """The same budget as a ``SimProfile`` (what the shared lerobot-train runner and row settings read)."""
         return SimProfile(
-            tasks=("bypass",),
+            tasks=(self.task,),
             seeds=self.seeds,
             demos_per_task=self.demos,
             steps=self.steps,
@@ -329,6 +344,8 @@ class BypassProfile:
             chunk_size=self.chunk_size,
             n_action_steps=self.n_action_steps,
             image_size=self.image_size,
+            curve_points=self.curve_points,
+            curve_eval_episodes=self.curve_eval_episodes,
         )
 
     def env_config(self) -> BypassEnvConfig:
@@ -336,8 +353,17 @@ class BypassProfile:
         return config_class(image_size=self.image_size, max_episode_steps=self.max_episode_steps)
 
     def key_settings(self) -> dict[str, Any]:
-        """The settings a training depends on (the task is in ``geometry()``; evaluation episodes are not)."""
-        return {k: v for k, v in self.as_dict().items() if k not in ("seeds", "eval_episodes", "task")}
+        """The settings a training depends on (the task is in ``geometry()``; evaluation episodes are not; a
+        learning curve adds its checkpoints' spacing, ``save_freq``)."""
+        skip = ("seeds", "eval_episodes", "task", "curve_points", "curve_eval_episodes")
+        settings = {k: v for k, v in self.as_dict().items() if k not in skip}
+        if self.curve_points > 1:
+            settings["save_freq"] = self.steps // self.curve_points
+        return settings
+
+    def curve_steps(self) -> tuple[int, ...]:
+        """The learning curve's checkpoints evaluated before the last (none without a curve)."""
+        return self.sim_profile().curve_steps[:-1]
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -477,6 +503,7 @@ def train_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
         base = train_spec(tier_row(row.init_from), seed, profile)
         config["fields"] = dict(row.train)
         config["init_from"], config["init_steps"] = base.key, row.train_steps(profile.steps)
+        config["profile"].pop("save_freq", None)  # a fine-tuning saves its last checkpoint only
     if rollout_source(row):  # the demos plus closed-loop episodes of that row's evaluated checkpoint
         config["rollouts"] = rollout_settings(row, seed, profile)
     return RunSpec(group="train", row=row.train_id, seed=seed, config=config)
@@ -503,14 +530,33 @@ def eval_spec(row: SimRow, seed: int, profile: BypassProfile) -> RunSpec:
     return RunSpec(group="eval", row=row.id, seed=seed, config=config)
 
 
+def curve_spec(row: SimRow, seed: int, profile: BypassProfile, step: int) -> RunSpec:
+    """Cache identity of one learning-curve evaluation: the checkpoint saved at ``step`` of the training."""
+    config = eval_spec(row, seed, curve_profile(profile)).config | {"curve_step": step}
+    return RunSpec(group="curve", row=row.id, seed=seed, config=config)
+
+
+def curve_profile(profile: BypassProfile) -> BypassProfile:
+    """The profile an intermediate checkpoint is evaluated with (``curve_eval_episodes`` per seed)."""
+    return replace(profile, eval_episodes=profile.curve_eval_episodes or profile.eval_episodes)
+
+
+def curve_steps(row: SimRow, profile: BypassProfile) -> tuple[int, ...]:
+    """The learning-curve steps ``row`` is evaluated at before the last (none for a fine-tuning: its base has them)."""
+    return () if row.init_from or not row.curve else profile.curve_steps()
+
+
 def evaluations_of(cache: ResultCache, tspec: RunSpec, row_ids: list[str]) -> list[Path]:
-    """The cached evaluations of the training ``tspec`` by the rows ``row_ids``, at any number of episodes."""
+    """The cached evaluations of the training ``tspec`` by the rows ``row_ids`` (final and learning-curve ones),
+    at any number of episodes."""
     found, expected = [], json.loads(json.dumps(tspec.config, default=str))  # as the cache stores it
-    for row_id in row_ids:
-        folder = cache.path(RunSpec(group="eval", row=row_id, seed=tspec.seed, config={})).parent
+    for group, row_id in ((g, r) for g in ("eval", "curve") for r in row_ids):
+        folder = cache.path(RunSpec(group=group, row=row_id, seed=tspec.seed, config={})).parent
         for path in sorted(folder.glob(f"seed{tspec.seed}-*.json")):
             config = json.loads(path.read_text()).get("config", {})
-            if {k: v for k, v in config.items() if k not in ("eval_episodes", "infer")} == expected:
+            if {
+                k: v for k, v in config.items() if k not in ("eval_episodes", "infer", "curve_step")
+            } == expected:
                 found.append(path)
     return found
 
@@ -542,7 +588,7 @@ def run_bypass_benchmark(
     groups: dict[str, list[SimRow]] = {}
     for row in rows:
         groups.setdefault(row.train_id, []).append(row)
-    trainings, evaluations = [], []
+    trainings, evaluations, curve = [], [], []
 
     def train(row: SimRow, seed: int, trained: dict | None) -> tuple[dict, bool]:
         """Train ``row`` from step 0 into its checkpoint folder; return (record, same as ``trained``).
@@ -647,4 +693,18 @@ def run_bypass_benchmark(
                     record = cache.put(espec, result, **provenance)
                     log(f"  {row.id:12s} seed {seed}: {sum(result['successes'])}/{len(result['successes'])}")
                 evaluations.append(record)
-    return {"dataset": summary, "trainings": trainings, "evaluations": evaluations}
+            for row in group:  # the learning curve: the training's earlier checkpoints
+                for step in curve_steps(row, profile):
+                    cspec = curve_spec(row, seed, profile, step)
+                    record = cache.get(cspec)
+                    if record is None and run_missing and trained is not None:
+                        run_dir = Path(trained["result"]["checkpoint"]).parents[2]
+                        checkpoint = checkpoint_dir(run_dir, step, profile.steps)
+                        result = eval_fn(str(checkpoint), row.infer, curve_profile(profile))
+                        result["checkpoint"] = str(checkpoint)
+                        record = cache.put(cspec, result, **provenance)
+                        n = len(result["successes"])
+                        log(f"  {row.id:12s} seed {seed} at step {step}: {sum(result['successes'])}/{n}")
+                    if record is not None:
+                        curve.append(record)
+    return {"dataset": summary, "trainings": trainings, "evaluations": evaluations, "curve": curve}

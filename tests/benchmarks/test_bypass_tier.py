@@ -363,3 +363,39 @@ def test_an_on_policy_row_trains_on_the_demos_plus_its_source_rows_closed_loop_e
     trained = len(fake.trained)
     fake.run(profile, [flow10, source, row], cache, tmp_path / "work", "d")  # now up to date: nothing runs
     assert len(fake.trained) == trained and len(fake.rollouts) == 2
+
+
+def test_a_learning_curve_evaluates_each_saved_checkpoint_once_and_a_fine_tuning_has_none(tmp_path):
+    from benchmarks.bypass.runner import curve_spec
+
+    profile = replace(TINY, steps=4, curve_points=2, curve_eval_episodes=3)
+    flow10, flow2, ft = tier_row("flow10"), tier_row("flow2"), tier_row("shortcut_ft2")
+    # the curve's spacing is in the flow training's key, not in the fine-tuning's (it saves its last checkpoint)
+    plain = replace(profile, curve_points=1)
+    assert train_spec(flow10, 0, profile).config["profile"]["save_freq"] == 2
+    assert "save_freq" not in train_spec(flow10, 0, plain).config["profile"]
+    assert "save_freq" not in train_spec(ft, 0, profile).config["profile"]
+    cache, fake, evaluated = ResultCache(tmp_path / "runs"), FakeRuns(), []
+
+    def evaluate(checkpoint, infer, prof):
+        evaluated.append((Path(checkpoint).parent.name, infer, prof.eval_episodes))
+        return fake.eval(checkpoint, infer, prof)
+
+    def run():
+        return run_bypass_benchmark(
+            profile,
+            [flow10, flow2, ft],
+            cache,
+            tmp_path / "work",
+            train_fn=fake.train,
+            eval_fn=evaluate,
+            log=lambda _: None,
+        )
+
+    out = run()
+    at_step_2 = [e for e in evaluated if e[0] == "000002"]
+    assert at_step_2 == [("000002", flow10.infer, 3), ("000002", flow2.infer, 3)]  # curve_eval_episodes each
+    assert len(evaluated) == 5  # + the three final evaluations (flow10, flow2, the fine-tuning)
+    assert sorted(r["row"] for r in out["curve"]) == ["flow10", "flow2"]
+    assert cache.get(curve_spec(flow2, 0, profile, 2))["config"]["curve_step"] == 2
+    assert len(run()["curve"]) == 2 and len(evaluated) == 5  # cached: nothing is evaluated again
