@@ -45,6 +45,7 @@ from benchmarks.common.pairs import pair_verdicts, pairs_table  # noqa: E402
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
 from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.common.stats import success_cell  # noqa: E402
+from benchmarks.sim.report import curve_table, learning_curves, plot_learning_curves  # noqa: E402
 from benchmarks.sim.rows import SimRow, cli_fields, policy_fields  # noqa: E402
 
 # per task: its env type, the routes (in the order the table lists their shares) and what "committed" means
@@ -115,6 +116,19 @@ def table(entries: list[dict], route_names: str = "left / right") -> str:
             f"{100 * e['timeout']:.0f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def tier_curves(outcome: dict, rows: list, profile: BypassProfile) -> dict[str, list[dict]]:
+    """Success per saved checkpoint for each row (``sim.report.learning_curves`` on this tier's records): the
+    curve's evaluations, then the final one (a fine-tuning's at its base's steps plus its own)."""
+
+    def as_task(record: dict) -> dict:
+        return record | {"result": {"tasks": {profile.task: record["result"]["successes"]}}}
+
+    final = {r.id: profile.steps + (r.train_steps(profile.steps) if r.init_from else 0) for r in rows}
+    evaluations = [as_task(r) for r in outcome["evaluations"]]
+    curve = [as_task(r) for r in outcome.get("curve", [])]
+    return learning_curves(evaluations, curve, rows, (profile.task,), final) if curve else {}
 
 
 def route_counts(summary: dict, task: dict) -> str:
@@ -222,6 +236,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     seconds = time.perf_counter() - start
     entries = aggregate(outcome["evaluations"], rows, task["routes"])
+    curves = tier_curves(outcome, rows, profile)
     sim = profile.sim_profile()
     results = {
         "tier": args.task,
@@ -247,6 +262,8 @@ def main(argv: list[str] | None = None) -> None:
         "two-proportion z-test p < 0.05 with each row's variance scaled by its between-seed overdispersion",
         "trainings": outcome["trainings"],
         "evaluations": outcome["evaluations"],
+        "learning_curves": curves,
+        "curve_evaluations": outcome.get("curve", []),
     }
     (out / "bypass_results.json").write_text(json.dumps(results, indent=1))
     train_min = sum(t["result"]["train_seconds"] for t in outcome["trainings"]) / 60
@@ -270,6 +287,23 @@ def main(argv: list[str] | None = None) -> None:
         "neither success nor collision within the step limit.",
         "",
         table(entries, task["route_names"]),
+        *(
+            [
+                "Learning curves (success % [Wilson 95%] of the checkpoints saved every "
+                f"{profile.steps // profile.curve_points} steps, "
+                f"{profile.curve_eval_episodes or profile.eval_episodes} episodes per seed each; the last column is "
+                "the final evaluation; "
+                f"`{args.task}_learning_curves.png`):",
+                "",
+                curve_table(
+                    curves,
+                    {r.id: r.label for r in rows},
+                    sorted({p["step"] for c in curves.values() for p in c}),
+                ),
+            ]
+            if curves
+            else []
+        ),
         "Main pairs (separated when each row's success lies outside the other's Wilson 95% interval and a "
         "z-test, each row's variance widened by its between-seed spread, gives p < 0.05, else the data cannot "
         "say; benchmarks/common/pairs.py. Deterministic rows repeat one trajectory per seed, so their intervals "
@@ -292,6 +326,13 @@ def main(argv: list[str] | None = None) -> None:
         "",
     ]
     (out / "bypass_table.md").write_text("\n".join(lines))
+    if curves:
+        try:
+            plot_learning_curves(
+                curves, {r.id: r.label for r in rows}, out / f"{args.task}_learning_curves.png"
+            )
+        except ImportError:
+            print("matplotlib is not installed: no PNG (pip install matplotlib)")
     print((out / "bypass_table.md").read_text())
 
 

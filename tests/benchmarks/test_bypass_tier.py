@@ -399,3 +399,26 @@ def test_a_learning_curve_evaluates_each_saved_checkpoint_once_and_a_fine_tuning
     assert sorted(r["row"] for r in out["curve"]) == ["flow10", "flow2"]
     assert cache.get(curve_spec(flow2, 0, profile, 2))["config"]["curve_step"] == 2
     assert len(run()["curve"]) == 2 and len(evaluated) == 5  # cached: nothing is evaluated again
+
+
+def test_the_report_turns_curve_and_final_evaluations_into_learning_curves():
+    from benchmarks.bypass_tier import tier_curves
+
+    profile = replace(PROFILES["full"].for_task("gates"), seeds=(0, 1))
+    flow10, ft = tier_row("flow10"), tier_row("shortcut_ft2")
+
+    def record(row, seed, wins, step=None):
+        config = {} if step is None else {"curve_step": step}
+        return {"row": row, "seed": seed, "config": config, "result": {"successes": [True] * wins + [False]}}
+
+    outcome = {
+        "evaluations": [record("flow10", 0, 3), record("flow10", 1, 1), record("shortcut_ft2", 0, 2)],
+        "curve": [record("flow10", 0, 0, step=500), record("flow10", 1, 1, step=500)],
+    }
+    curves = tier_curves(outcome, [flow10, ft], profile)
+    assert [(p["step"], p["seeds"], p["overall"]["successes"]) for p in curves["flow10"]] == [
+        (500, [0, 1], 1),
+        (3000, [0, 1], 4),
+    ]
+    assert [p["step"] for p in curves["shortcut_ft2"]] == [3500]  # its base's steps plus its own
+    assert tier_curves({"evaluations": outcome["evaluations"], "curve": []}, [flow10], profile) == {}
