@@ -196,14 +196,25 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default=None,
         help="evaluation episodes per seed (overrides the profile's)",
     )
+    parser.add_argument(
+        "--curve-points",
+        type=int,
+        default=None,
+        help="learning-curve checkpoints, the last included (overrides the profile's; 1: none; must divide the steps)",
+    )
     return parser.parse_args(argv)
 
 
 def select(args: argparse.Namespace) -> tuple[BypassProfile, list[SimRow]]:
     """The profile with the command line's overrides, and the selected rows (the profile's when none are given)."""
     overrides = {"seeds": tuple(int(x) for x in args.seeds.split(",")) if args.seeds else None}
-    overrides |= {"steps": args.steps, "eval_episodes": args.eval_episodes}
+    overrides |= {"steps": args.steps, "eval_episodes": args.eval_episodes, "curve_points": args.curve_points}
     profile = replace(PROFILES[args.profile].for_task(args.task), **{k: v for k, v in overrides.items() if v})
+    if profile.steps % profile.curve_points:
+        raise SystemExit(
+            f"the learning curve's {profile.curve_points} checkpoints do not divide {profile.steps} steps: "
+            "pass --curve-points with a divisor of --steps (1 for no curve)"
+        )
     default = GATES_ROW_IDS if args.task == "gates" else ROW_IDS
     ids = [r.strip() for r in args.rows.split(",")] if args.rows else PROFILE_ROWS.get(args.profile, default)
     try:
@@ -220,6 +231,7 @@ def main(argv: list[str] | None = None) -> None:
     suffix = (f"_steps{args.steps}" if args.steps else "") + (
         f"_episodes{args.eval_episodes}" if args.eval_episodes else ""
     )
+    suffix += f"_curve{args.curve_points}" if args.curve_points else ""
     out = args.out or Path(f"benchmarks/results/{args.task}_{args.profile}{suffix}")
     task = TASKS[args.task]
     out.mkdir(parents=True, exist_ok=True)

@@ -190,6 +190,8 @@ def main(argv: list[str] | None = None) -> None:
             args.task,
         )
         targets += tier_targets
+    if args.task != "bypass" and args.bypass_seed is None:
+        parser.error("--task names the tier whose rows --bypass-seed scores: give --bypass-seed too")
     if args.teacher is None or args.dataset_root is None:
         parser.error("give a teacher checkpoint and --dataset-root, or --bypass-seed")
     method = json.loads(Path(args.teacher, "config.json").read_text()).get("method")

@@ -3,21 +3,15 @@
 import numpy as np
 
 from lerobot_policy_cfvla.bypass import BypassEnv
-from lerobot_policy_cfvla.data.bypass_demos import pick_side, rollout
+from lerobot_policy_cfvla.data.bypass_demos import expert_episodes
 
 
 def demo_chunks(
     env_class: type[BypassEnv], episodes: int, horizon: int = 16
 ) -> tuple[np.ndarray, np.ndarray]:
     """States and the next ``horizon`` executed actions of noisy expert demos (balanced routes, as recorded)."""
-    env, rng = env_class(), np.random.default_rng(0)
-    states, chunks, kept, attempt = [], [], dict.fromkeys(env.routes, 0), 0
-    while sum(kept.values()) < episodes:
-        side = pick_side(kept, rng)
-        frames, success = rollout(env, attempt, side, 0.1, rng)
-        attempt += 1
-        if not success:
-            continue
+    env, states, chunks, kept = env_class(), [], [], dict.fromkeys(env_class.routes, 0)
+    for side, frames, _ in expert_episodes(env, episodes):
         kept[side] += 1
         actions = np.stack([a for _, a in frames] + [frames[-1][1]] * horizon)
         for i, (observation, _) in enumerate(frames):

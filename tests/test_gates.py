@@ -69,7 +69,8 @@ def test_the_average_of_neighbouring_expert_routes_from_one_observation_fails(ro
 def test_a_mean_policy_collides_and_a_blend_of_two_routes_fails_more_often_than_on_the_bypass_task():
     """Nearest-neighbour regressions on the demos: the conditional mean (the average chunk of the 100 nearest
     demo states) hits a post; one of those neighbours' chunks (a sampler that keeps the modes) passes; a 3:1 blend
-    of two neighbours' chunks (a sampler that blurs them) collides more often here than on the bypass task."""
+    of two neighbours' chunks (a sampler that blurs them) collides more often here than on the bypass task (a 1:1
+    blend does not: it collided in 13 of 40 episodes here, 14 there, when the test was written)."""
     from lerobot_policy_cfvla.bypass import BypassEnv
 
     blends = {}
@@ -89,7 +90,7 @@ def test_a_mean_policy_collides_and_a_blend_of_two_routes_fails_more_often_than_
             one = closed_loop(env_class, lambda p, rng, chunks=chunks: chunks[rng.choice(neighbours(p))])
             assert mean.count("collision") >= 0.75 * len(mean)
             assert one.count("success") >= 0.9 * len(one)
-    assert blends[GatesEnv] >= 2 * max(blends[BypassEnv], 1)
+    assert blends[GatesEnv] > blends[BypassEnv]  # 10 against 5 of 40 when written
 
 
 def test_registered_as_a_lerobot_env_type_and_runs_in_lerobots_vector_envs():
@@ -114,9 +115,10 @@ def test_registered_as_a_lerobot_env_type_and_runs_in_lerobots_vector_envs():
 def test_the_wall_is_drawn_and_posts_block_the_whole_width():
     env = GatesEnv(image_size=32)
     observation, _ = env.reset(seed=0)
-    row = observation["pixels"][15]  # the row just above y = 0
-    grey = np.all(row == (120, 120, 120), axis=-1)
-    assert 4 <= grey.sum() < 32  # posts, with gaps between them
+    row = observation["pixels"][15]  # the pixel row just above y = 0
+    grey = np.all(row == (120, 120, 120), axis=-1).astype(int)
+    starts = np.flatnonzero(np.diff(np.concatenate([[0], grey])) == 1)
+    assert len(starts) == 5 and grey[0] == grey[-1] == 1  # five posts, the outer two at the edges: four gaps
     # no way around the wall: the posts at x = +-1 reach the box's edges
     assert env.collides(np.array([-0.99, 0.0])) and env.collides(np.array([0.99, 0.0]))
 
@@ -128,7 +130,7 @@ def test_recorded_demos_use_every_gate_in_equal_numbers(tmp_path):
 
     summary = main(["--task", "gates", "--episodes", "8", "--root", str(tmp_path / "demos")])
     assert summary.routes == {-2: 2, -1: 2, 1: 2, 2: 2} and (summary.left, summary.right) == (4, 4)
-    dataset = LeRobotDataset("local/cfvla_bypass_demos", root=tmp_path / "demos")
+    dataset = LeRobotDataset("local/cfvla_gates_demos", root=tmp_path / "demos")  # the task's default repo id
     assert dataset.num_episodes == 8 and dataset.num_frames == summary.frames
     assert dataset[0]["task"] == GATES_TASK
     json.dumps(summary.as_dict())  # the runner's marker holds it

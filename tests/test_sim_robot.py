@@ -103,7 +103,7 @@ def test_lerobot_rollout_drives_the_simulated_robot_with_the_checkpoints_select_
             f"--robot.log_path={log}",
             f"--task={TASK}",
             "--fps=20",
-            "--duration=1.5",
+            "--duration=3",  # >= 8 policy steps even on a loaded machine (7 in 1.5 s under two trainings)
             "--play_sounds=false",
         ],
         tmp_path,

@@ -307,7 +307,8 @@ class BypassProfile:
 
     def for_task(self, task: str) -> BypassProfile:
         """This profile on ``task``. The gates task records twice the demos (four routes, so each route has as
-        many demos as each of the bypass's two), allows 80 steps an episode (its longest route takes ~55),
+        many demos as each of the bypass's two), allows 80 steps an episode (the env's default; its outer routes
+        take ~41 steps without noise, up to ~55 with the demos'),
         evaluates 5x the episodes (100 per seed on the full profile: 300 per row, enough to separate 15 points;
         an episode costs milliseconds) and trains twice the steps with a learning curve of 6 checkpoints (2 on a
         smoke profile): at the bypass budget (1500 steps) flow NFE 10 still hit the posts between gates in ~45% of
@@ -319,7 +320,7 @@ class BypassProfile:
                 self,
                 task=task,
                 demos=2 * self.demos,
-                max_episode_steps=80,
+                max_episode_steps=GatesEnvConfig.max_episode_steps,
                 eval_episodes=5 * self.eval_episodes,
                 steps=2 * self.steps,
                 curve_points=6 if self.steps >= 600 else 2,
@@ -583,7 +584,8 @@ def run_bypass_benchmark(
     provenance = provenance or {}
     dataset_root, summary = ensure_dataset(profile, work_dir)
     log(
-        f"dataset {dataset_root}: {summary['episodes']} episodes ({summary['left']} left, {summary['right']} right)"
+        f"dataset {dataset_root}: {summary['episodes']} episodes ({summary['left']} left, {summary['right']} right; "
+        f"per route {summary.get('routes')})"
     )
     groups: dict[str, list[SimRow]] = {}
     for row in rows:
@@ -672,11 +674,27 @@ def run_bypass_benchmark(
             return False
         return trained["result"]["training_data"]["source_losses"] != source_losses(row, seed)
 
+    def evaluate_curve_point(row: SimRow, seed: int, step: int, trained: dict) -> dict | None:
+        """Evaluate the checkpoint ``trained`` saved at ``step`` and cache it; ``None`` (logged) when that checkpoint
+        is not on disk while the final one is (a copy of the final checkpoint only)."""
+        checkpoint = checkpoint_dir(Path(trained["result"]["checkpoint"]).parents[2], step, profile.steps)
+        if not (checkpoint / "config.json").is_file():
+            log(f"  {row.id:12s} seed {seed} at step {step}: no checkpoint at {checkpoint}; not evaluated")
+            return None
+        result = eval_fn(str(checkpoint), row.infer, curve_profile(profile))
+        result["checkpoint"] = str(checkpoint)
+        log(
+            f"  {row.id:12s} seed {seed} at step {step}: {sum(result['successes'])}/{len(result['successes'])}"
+        )
+        return cache.put(curve_spec(row, seed, profile, step), result, **provenance)
+
     for seed in profile.seeds:
         for group in groups.values():
             tspec = train_spec(group[0], seed, profile)
             trained = cache.get(tspec)
-            needed = run_missing and any(cache.get(eval_spec(r, seed, profile)) is None for r in group)
+            specs = [eval_spec(r, seed, profile) for r in group]
+            specs += [curve_spec(r, seed, profile, step) for r in group for step in curve_steps(r, profile)]
+            needed = run_missing and any(cache.get(spec) is None for spec in specs)
             redo = run_missing and stale(group[0], seed, trained)
             if redo or (needed and not finished_training(trained, group[0], profile.steps)):
                 trained, _ = train(group[0], seed, trained)
@@ -695,16 +713,9 @@ def run_bypass_benchmark(
                 evaluations.append(record)
             for row in group:  # the learning curve: the training's earlier checkpoints
                 for step in curve_steps(row, profile):
-                    cspec = curve_spec(row, seed, profile, step)
-                    record = cache.get(cspec)
+                    record = cache.get(curve_spec(row, seed, profile, step))
                     if record is None and run_missing and trained is not None:
-                        run_dir = Path(trained["result"]["checkpoint"]).parents[2]
-                        checkpoint = checkpoint_dir(run_dir, step, profile.steps)
-                        result = eval_fn(str(checkpoint), row.infer, curve_profile(profile))
-                        result["checkpoint"] = str(checkpoint)
-                        record = cache.put(cspec, result, **provenance)
-                        n = len(result["successes"])
-                        log(f"  {row.id:12s} seed {seed} at step {step}: {sum(result['successes'])}/{n}")
+                        record = evaluate_curve_point(row, seed, step, trained)
                     if record is not None:
                         curve.append(record)
     return {"dataset": summary, "trainings": trainings, "evaluations": evaluations, "curve": curve}

@@ -165,6 +165,16 @@ class BypassEnv(gym.Env):
         pass
 
 
+def climb(pos: np.ndarray, branch_y: float, max_speed: float) -> np.ndarray | None:
+    """Return the expert's action below the branch line, or ``None`` on or above it.
+
+    Straight up at most full speed, landing on the line: the same on every route.
+    """
+    if pos[1] < branch_y - 1e-6:
+        return np.array([0.0, min(1.0, (branch_y - pos[1]) / max_speed)], dtype=np.float32)
+    return None
+
+
 def expert_action(pos: np.ndarray, side: int, geometry: BypassGeometry | None = None) -> np.ndarray:
     """Return the scripted expert's action at ``pos`` on route ``side`` (-1 left, +1 right).
 
@@ -173,8 +183,8 @@ def expert_action(pos: np.ndarray, side: int, geometry: BypassGeometry | None = 
     obstacle), then toward the goal; the path keeps ~0.06 clear of the obstacle.
     """
     g = geometry or BypassGeometry()
-    if pos[1] < g.branch_y - 1e-6:
-        return np.array([0.0, min(1.0, (g.branch_y - pos[1]) / g.max_speed)], dtype=np.float32)
+    if (up := climb(pos, g.branch_y, g.max_speed)) is not None:
+        return up
     waypoint = np.array([side * g.waypoint_x, OBSTACLE[1]])
     target = waypoint if pos[1] < OBSTACLE[1] - 1e-6 and abs(pos[0] - waypoint[0]) > 1e-3 else GOAL
     delta = target - pos

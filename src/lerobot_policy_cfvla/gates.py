@@ -1,4 +1,4 @@
-"""``--env.type=cfvla_gates``: a closed-loop task with four routes, where averaging any two of them fails.
+"""``--env.type=cfvla_gates``: a closed-loop task with four close routes, where averaging routes fails.
 
 The bypass task (``bypass.py``) punishes the mean of two routes: a policy that returns E[a | o] collides. A
 few-step sampler that blurs the modes without averaging them fully (flow matching at NFE 2, whose last step
@@ -8,8 +8,9 @@ across the whole width at y = 0 leaves four narrow gates (at x = -0.75, -0.25, 0
 below the wall and must reach the goal above it. The scripted expert picks a gate per episode (at random,
 balanced), flies straight up to a branch line below the wall, then to a point below its gate, up through the
 gate, and to the goal. The average of two neighbouring routes heads for the post between their gates, and the
-average of all four for the middle post: a sampler must commit to one gate, within the first chunk after the
-branch line, to pass.
+average of all four (or of the two inner routes) for the middle post; the average of two routes further apart
+stalls below the wall (their sideways actions cancel). A sampler must commit to one gate, within the first chunk
+after the branch line, to pass.
 
 Everything else is the bypass task's: the point agent, its actions, observations (``agent_pos``, ``pixels``) and
 ``info`` (``is_success``, ``collided``, ``route``: -2, -1, 1, 2 for the gates from left to right, 0 before the
@@ -25,7 +26,7 @@ from typing import ClassVar
 import numpy as np
 from lerobot.envs.configs import EnvConfig
 
-from .bypass import GOAL, BypassEnv, BypassEnvConfig
+from .bypass import GOAL, BypassEnv, BypassEnvConfig, climb
 
 GATES = "cfvla_gates"
 GATES_TASK = "Reach the green goal through one of the gates in the grey wall."
@@ -60,8 +61,8 @@ def gates_expert_action(pos: np.ndarray, route: int, geometry: GatesGeometry | N
     goal; straight at each target, at most full speed, without overshooting it.
     """
     g = geometry or GatesGeometry()
-    if pos[1] < g.branch_y - 1e-6:
-        return np.array([0.0, min(1.0, (g.branch_y - pos[1]) / g.max_speed)], dtype=np.float32)
+    if (up := climb(pos, g.branch_y, g.max_speed)) is not None:
+        return up
     x_gate = g.gate_x(route)
     if pos[1] < -g.approach_y - 1e-6:
         target = np.array([x_gate, -g.approach_y])

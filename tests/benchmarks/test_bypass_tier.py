@@ -196,6 +196,10 @@ class FakeRuns:
         (ckpt.parent / "training_state").mkdir(parents=True)  # a retraining starts in an emptied folder
         ckpt.mkdir()
         (ckpt / "config.json").write_text("{}")
+        for step in prof.curve_steps[:-1] if command is None else ():  # the learning curve's checkpoints
+            saved = checkpoint_dir(out_dir, step, prof.steps)
+            saved.mkdir(parents=True)
+            (saved / "config.json").write_text("{}")
         (ckpt.parent / "training_state" / "training_step.json").write_text(json.dumps({"step": prof.steps}))
         self.trained.append(row.id)
         self.commands.append(command)
@@ -399,6 +403,19 @@ def test_a_learning_curve_evaluates_each_saved_checkpoint_once_and_a_fine_tuning
     assert sorted(r["row"] for r in out["curve"]) == ["flow10", "flow2"]
     assert cache.get(curve_spec(flow2, 0, profile, 2))["config"]["curve_step"] == 2
     assert len(run()["curve"]) == 2 and len(evaluated) == 5  # cached: nothing is evaluated again
+
+    # a copy of the final checkpoint only (the curve's checkpoints gone, their evaluations not cached): the final
+    # evaluations stand, the curve's points are not evaluated on a missing folder, and the log says so
+    cache.path(curve_spec(flow2, 0, profile, 2)).unlink()
+    shutil.rmtree(
+        Path(cache.get(train_spec(flow10, 0, profile))["result"]["checkpoint"]).parents[1] / "000002"
+    )
+    logged = []
+    out = run_bypass_benchmark(
+        profile, [flow10, flow2], cache, tmp_path / "work", fake.train, evaluate, log=logged.append
+    )
+    assert len(evaluated) == 5 and [r["row"] for r in out["curve"]] == ["flow10"]
+    assert any("flow2" in m and "at step 2: no checkpoint" in m for m in logged)
 
 
 def test_the_report_turns_curve_and_final_evaluations_into_learning_curves():

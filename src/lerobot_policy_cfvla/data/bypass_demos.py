@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +33,7 @@ from ..gates import GatesEnv
 logger = logging.getLogger(__name__)
 
 REPO_ID = "local/cfvla_bypass_demos"
+REPO_IDS = {"bypass": REPO_ID, "gates": "local/cfvla_gates_demos"}  # the command line's default per --task
 # the tasks this recorder knows (--task) and their envs
 ENVS: dict[str, type[BypassEnv]] = {"bypass": BypassEnv, "gates": GatesEnv}
 
@@ -110,6 +111,29 @@ def rollout(
     return frames, False
 
 
+def expert_episodes(
+    env: BypassEnv, episodes: int, seed: int = 0, noise_std: float = 0.1
+) -> Iterator[tuple[int, list, int]]:
+    """Yield ``episodes`` successful noisy expert episodes with balanced routes (``pick_side``).
+
+    Each is ``(route, [(observation, executed action), ...], attempts so far)``; attempt k uses env seed
+    ``seed + k``.
+    """
+    rng = np.random.default_rng(seed)
+    kept, attempt = dict.fromkeys(env.routes, 0), 0
+    while sum(kept.values()) < episodes:
+        if attempt >= 10 * episodes:
+            raise RuntimeError(
+                f"the expert succeeded only {sum(kept.values())} of {attempt} times; lower --action-noise-std"
+            )
+        side = pick_side(kept, rng)
+        steps, success = rollout(env, seed + attempt, side, noise_std, rng)
+        attempt += 1
+        if success:
+            kept[side] += 1
+            yield side, steps, attempt
+
+
 def record_bypass_demos(
     root: Path,
     episodes: int,
@@ -136,18 +160,9 @@ def record_bypass_demos(
     steps = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     env = ENVS[task](image_size=image_size, **steps)
     dataset = create_dataset(root, image_size, repo_id)
-    rng = np.random.default_rng(seed)
     kept, frames, sides, attempt = 0, 0, dict.fromkeys(env.routes, 0), 0
-    while kept < episodes:
-        if attempt >= 10 * episodes:
-            raise RuntimeError(
-                f"the expert succeeded only {kept} of {attempt} times; lower --action-noise-std"
-            )
-        side = pick_side(sides, rng)
-        steps, success = rollout(env, seed + attempt, side, noise_std, rng)
-        attempt += 1
-        if not success:
-            continue
+    for side, steps, tried in expert_episodes(env, episodes, seed, noise_std):
+        attempt = tried
         for observation, action in steps:
             dataset.add_frame(frame(observation["pixels"], observation["agent_pos"], action, env.task))
         dataset.save_episode()
@@ -168,7 +183,9 @@ def main(argv: Sequence[str] | None = None) -> BypassSummary:
     parser.add_argument("--action-noise-std", type=float, default=0.1)
     parser.add_argument("--image-size", type=int, default=32)
     parser.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the env's)")
-    parser.add_argument("--repo-id", default=REPO_ID)
+    parser.add_argument(
+        "--repo-id", default=None, help=f"the dataset's repo id (default per task: {REPO_IDS})"
+    )
     parser.add_argument("--task", choices=sorted(ENVS), default="bypass")
     args = parser.parse_args(argv)
     summary = record_bypass_demos(
@@ -178,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> BypassSummary:
         args.action_noise_std,
         args.image_size,
         args.max_steps,
-        args.repo_id,
+        args.repo_id or REPO_IDS[args.task],
         args.task,
     )
     print(json.dumps(summary.as_dict()))
