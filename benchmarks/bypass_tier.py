@@ -63,12 +63,28 @@ TASKS = {
         "route_names": "gates from left to right",
         "committed": "the agent passed the wall through a gate",
         "collided": "it hit a post",
+        "outer_routes": (-2, 2),
     },
 }
+# Mode coverage on the gates task: each pair compares the share of committed episodes through an outer gate (the
+# demos: 50%): does a sampler keep the outer modes, or shrink toward the inner ones near the mean?
+COVERAGE_PAIRS = (
+    ("flow2", "flow10"),
+    ("flow1", "flow10"),
+    ("shortcut_ft2", "flow2"),
+    ("shortcut_ft2", "flow10"),
+    ("shortcut_ft1", "flow1"),
+    ("shortcut_ft4", "flow10"),
+    ("shortcut_ftnfeall2", "flow2"),
+    ("shortcut_ftnfeall1", "flow1"),
+)
 
 
-def aggregate(evaluations: list[dict], rows: list, routes: tuple[int, ...] = (-1, 1)) -> list[dict]:
-    """Per row: success with its Wilson interval, and the outcome / route shares over all episodes."""
+def aggregate(
+    evaluations: list[dict], rows: list, routes: tuple[int, ...] = (-1, 1), outer: tuple[int, ...] = ()
+) -> list[dict]:
+    """Per row: success with its Wilson interval, and the outcome / route shares over all episodes; with ``outer``
+    routes, ``outer``: the share of committed episodes on them (a Wilson cell with per-seed counts)."""
     entries = []
     for row in rows:
         # in seed order: per_seed is read against seeds (pairs.py compares rows on the seeds both ran)
@@ -98,7 +114,31 @@ def aggregate(evaluations: list[dict], rows: list, routes: tuple[int, ...] = (-1
                 "timeout": sum(e["outcome"] == "timeout" for e in episodes) / n,
             }
         )
+        if outer:
+            per_seed = [
+                [
+                    sum(e["route"] in outer for e in r["result"]["episodes"]),
+                    sum(e["route"] != 0 for e in r["result"]["episodes"]),
+                ]
+                for r in records
+            ]
+            if all(
+                c[1] for c in per_seed
+            ):  # every seed committed at least once (else the share is undefined)
+                cell = success_cell(sum(c[0] for c in per_seed), sum(c[1] for c in per_seed))
+                entries[-1]["outer"] = cell | {"per_seed": per_seed}
     return entries
+
+
+def coverage_table(entries: list[dict], verdicts: list[dict]) -> str:
+    """Markdown: each row's outer-gate share of its committed episodes, then the coverage pairs' verdicts."""
+    lines = ["| row | committed episodes | through an outer gate % [Wilson 95%] |", "| --- | --- | --- |"]
+    for e in entries:
+        o = e.get("outer")
+        if o:
+            cell = f"{100 * o['rate']:.0f} [{100 * o['low']:.0f}, {100 * o['high']:.0f}]"
+            lines.append(f"| {e['label']} | {o['episodes']} | {cell} |")
+    return "\n".join(lines) + "\n\n" + pairs_table(verdicts)
 
 
 def table(entries: list[dict], route_names: str = "left / right") -> str:
@@ -247,7 +287,9 @@ def main(argv: list[str] | None = None) -> None:
         run_missing=not args.report_only,
     )
     seconds = time.perf_counter() - start
-    entries = aggregate(outcome["evaluations"], rows, task["routes"])
+    entries = aggregate(outcome["evaluations"], rows, task["routes"], task.get("outer_routes", ()))
+    with_outer = [e for e in entries if "outer" in e]
+    coverage = pair_verdicts(with_outer, "outer", COVERAGE_PAIRS) if task.get("outer_routes") else []
     curves = tier_curves(outcome, rows, profile)
     sim = profile.sim_profile()
     results = {
@@ -270,6 +312,7 @@ def main(argv: list[str] | None = None) -> None:
         },
         "aggregate": entries,
         "pairs": pair_verdicts(entries, "success"),
+        "coverage_pairs": coverage,
         "pairs_rule": "separated: each row's success outside the other's Wilson 95% interval and the pooled "
         "two-proportion z-test p < 0.05 with each row's variance scaled by its between-seed overdispersion",
         "trainings": outcome["trainings"],
@@ -314,6 +357,17 @@ def main(argv: list[str] | None = None) -> None:
                 ),
             ]
             if curves
+            else []
+        ),
+        *(
+            [
+                "Mode coverage: the share of each row's committed episodes that passed through an outer gate "
+                "(the demos: 50%; a sampler that shrinks toward the mean of the routes favours the inner gates), "
+                "and pairs compared on that share by the rule below:",
+                "",
+                coverage_table(entries, coverage),
+            ]
+            if coverage
             else []
         ),
         "Main pairs (separated when each row's success lies outside the other's Wilson 95% interval and a "

@@ -439,3 +439,27 @@ def test_the_report_turns_curve_and_final_evaluations_into_learning_curves():
     ]
     assert [p["step"] for p in curves["shortcut_ft2"]] == [3500]  # its base's steps plus its own
     assert tier_curves({"evaluations": outcome["evaluations"], "curve": []}, [flow10], profile) == {}
+
+
+def test_mode_coverage_counts_outer_gates_among_committed_episodes_and_compares_rows():
+    from benchmarks.bypass_tier import COVERAGE_PAIRS, coverage_table
+    from benchmarks.common.pairs import pair_verdicts
+
+    def evaluation(row, seed, routes):
+        episodes = [{"outcome": "success" if r else "collision", "route": r} for r in routes]
+        return {"row": row, "seed": seed, "result": {"successes": [bool(r) for r in routes], "episodes": episodes}}
+
+    wide, narrow = [2, -2, 1, -1, 0], [1, -1, 1, -1, 2, 0]
+    evaluations = [evaluation("flow10", s, wide * 20) for s in (0, 1)]
+    evaluations += [evaluation("flow2", s, narrow * 20) for s in (0, 1)]
+    evaluations += [evaluation("cf", s, [0] * 10) for s in (0, 1)]  # never committed: no share
+    rows = [tier_row(r) for r in ("flow10", "flow2", "cf")]
+    entries = aggregate(evaluations, rows, routes=(-2, -1, 1, 2), outer=(-2, 2))
+    by_row = {e["row"]: e for e in entries}
+    assert by_row["flow10"]["outer"]["successes"] == 80 and by_row["flow10"]["outer"]["episodes"] == 160
+    assert by_row["flow2"]["outer"]["per_seed"] == [[20, 100], [20, 100]]
+    assert "outer" not in by_row["cf"]
+    (verdict,) = pair_verdicts([by_row["flow10"], by_row["flow2"]], "outer", COVERAGE_PAIRS)
+    assert (verdict["a"], verdict["b"], verdict["verdict"]) == ("flow2", "flow10", "below")
+    text = coverage_table(entries, [verdict])
+    assert "| 160 | 50 [" in text and "| 200 | 20 [" in text and "cf" not in text.split("| row A")[0]
