@@ -447,7 +447,11 @@ def test_mode_coverage_counts_outer_gates_among_committed_episodes_and_compares_
 
     def evaluation(row, seed, routes):
         episodes = [{"outcome": "success" if r else "collision", "route": r} for r in routes]
-        return {"row": row, "seed": seed, "result": {"successes": [bool(r) for r in routes], "episodes": episodes}}
+        return {
+            "row": row,
+            "seed": seed,
+            "result": {"successes": [bool(r) for r in routes], "episodes": episodes},
+        }
 
     wide, narrow = [2, -2, 1, -1, 0], [1, -1, 1, -1, 2, 0]
     evaluations = [evaluation("flow10", s, wide * 20) for s in (0, 1)]
