@@ -127,18 +127,40 @@ def aggregate(
             ):  # every seed committed at least once (else the share is undefined)
                 cell = success_cell(sum(c[0] for c in per_seed), sum(c[1] for c in per_seed))
                 entries[-1]["outer"] = cell | {"per_seed": per_seed}
+            # the same passes over every episode: one denominator for every row, but a row that hits more posts
+            # passes fewer outer gates too
+            all_seeds = [
+                [k, len(r["result"]["episodes"])] for (k, _), r in zip(per_seed, records, strict=True)
+            ]
+            cell = success_cell(sum(c[0] for c in all_seeds), sum(c[1] for c in all_seeds))
+            entries[-1]["outer_of_all"] = cell | {"per_seed": all_seeds}
     return entries
 
 
-def coverage_table(entries: list[dict], verdicts: list[dict]) -> str:
-    """Markdown: each row's outer-gate share of its committed episodes, then the coverage pairs' verdicts."""
-    lines = ["| row | committed episodes | through an outer gate % [Wilson 95%] |", "| --- | --- | --- |"]
+def coverage_table(entries: list[dict], verdicts: list[dict], verdicts_of_all: list[dict] = ()) -> str:
+    """Markdown: each row's outer-gate passes as a share of its committed episodes (per seed too) and of all its
+    episodes, then the coverage pairs' verdicts on each share."""
+
+    def pct(c: dict) -> str:
+        return f"{100 * c['rate']:.0f} [{100 * c['low']:.0f}, {100 * c['high']:.0f}]"
+
+    lines = [
+        "| row | committed episodes | outer gates, % of committed [Wilson 95%] | per seed | outer gates, % of all "
+        "episodes |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     for e in entries:
+        if "outer_of_all" not in e:
+            continue
         o = e.get("outer")
-        if o:
-            cell = f"{100 * o['rate']:.0f} [{100 * o['low']:.0f}, {100 * o['high']:.0f}]"
-            lines.append(f"| {e['label']} | {o['episodes']} | {cell} |")
-    return "\n".join(lines) + "\n\n" + pairs_table(verdicts)
+        seeds = " / ".join(f"{k}/{n}" for k, n in o["per_seed"]) if o else "-"
+        share = pct(o) if o else "- (a seed never passed the wall)"
+        committed = o["episodes"] if o else "-"
+        lines.append(f"| {e['label']} | {committed} | {share} | {seeds} | {pct(e['outer_of_all'])} |")
+    text = "\n".join(lines) + "\n\nOn the share of committed episodes:\n\n" + pairs_table(verdicts)
+    if verdicts_of_all:
+        text += "\nOn the share of all episodes:\n\n" + pairs_table(verdicts_of_all)
+    return text
 
 
 def table(entries: list[dict], route_names: str = "left / right") -> str:
@@ -290,6 +312,9 @@ def main(argv: list[str] | None = None) -> None:
     entries = aggregate(outcome["evaluations"], rows, task["routes"], task.get("outer_routes", ()))
     with_outer = [e for e in entries if "outer" in e]
     coverage = pair_verdicts(with_outer, "outer", COVERAGE_PAIRS) if task.get("outer_routes") else []
+    coverage_of_all = (
+        pair_verdicts(entries, "outer_of_all", COVERAGE_PAIRS) if task.get("outer_routes") else []
+    )
     curves = tier_curves(outcome, rows, profile)
     sim = profile.sim_profile()
     results = {
@@ -313,6 +338,7 @@ def main(argv: list[str] | None = None) -> None:
         "aggregate": entries,
         "pairs": pair_verdicts(entries, "success"),
         "coverage_pairs": coverage,
+        "coverage_pairs_of_all_episodes": coverage_of_all,
         "pairs_rule": "separated: each row's success outside the other's Wilson 95% interval and the pooled "
         "two-proportion z-test p < 0.05 with each row's variance scaled by its between-seed overdispersion",
         "trainings": outcome["trainings"],
@@ -346,8 +372,9 @@ def main(argv: list[str] | None = None) -> None:
             [
                 "Learning curves (success % [Wilson 95%] of the checkpoints saved every "
                 f"{profile.steps // profile.curve_points} steps, "
-                f"{profile.curve_eval_episodes or profile.eval_episodes} episodes per seed each; the last column is "
-                "the final evaluation; "
+                f"{profile.curve_eval_episodes or profile.eval_episodes} episodes per seed each; each row's last "
+                f"point is its final evaluation, at step {profile.steps} or, for a fine-tuning, its base's steps "
+                "plus its own; "
                 f"`{args.task}_learning_curves.png`):",
                 "",
                 curve_table(
@@ -361,13 +388,17 @@ def main(argv: list[str] | None = None) -> None:
         ),
         *(
             [
-                "Mode coverage: the share of each row's committed episodes that passed through an outer gate "
-                "(the demos: 50%; a sampler that shrinks toward the mean of the routes favours the inner gates), "
-                "and pairs compared on that share by the rule below:",
+                "Mode coverage: the passes through an outer gate, as a share of each row's committed episodes "
+                "(the demos: 50%) and of all its episodes. A sampler that shrinks toward the mean of the routes "
+                "favours the inner gates. The share shows which gates a row gets through, not which it aims at: "
+                "an episode that hits a post has no gate, and if outer gates were harder to pass, a less precise "
+                "row would show a lower share without shrinking (the share of all episodes has one denominator "
+                "for every row but falls with success too). The per-gate split is in the table above. Pairs are "
+                "compared by the rule given with the main pairs below:",
                 "",
-                coverage_table(entries, coverage),
+                coverage_table(entries, coverage, coverage_of_all),
             ]
-            if coverage
+            if task.get("outer_routes")
             else []
         ),
         "Main pairs (separated when each row's success lies outside the other's Wilson 95% interval and a "

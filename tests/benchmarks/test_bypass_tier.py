@@ -462,8 +462,10 @@ def test_mode_coverage_counts_outer_gates_among_committed_episodes_and_compares_
     by_row = {e["row"]: e for e in entries}
     assert by_row["flow10"]["outer"]["successes"] == 80 and by_row["flow10"]["outer"]["episodes"] == 160
     assert by_row["flow2"]["outer"]["per_seed"] == [[20, 100], [20, 100]]
-    assert "outer" not in by_row["cf"]
+    assert "outer" not in by_row["cf"] and by_row["cf"]["outer_of_all"]["rate"] == 0
+    assert by_row["flow2"]["outer_of_all"]["per_seed"] == [[20, 120], [20, 120]]
     (verdict,) = pair_verdicts([by_row["flow10"], by_row["flow2"]], "outer", COVERAGE_PAIRS)
     assert (verdict["a"], verdict["b"], verdict["verdict"]) == ("flow2", "flow10", "below")
     text = coverage_table(entries, [verdict])
-    assert "| 160 | 50 [" in text and "| 200 | 20 [" in text and "cf" not in text.split("| row A")[0]
+    assert "| 160 | 50 [" in text and "| 200 | 20 [" in text and "| 20/100 / 20/100 |" in text
+    assert "- (a seed never passed the wall)" in text  # cf: listed, with no share of committed episodes
