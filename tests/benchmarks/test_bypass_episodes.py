@@ -14,3 +14,15 @@ def test_a_time_out_that_flew_past_the_goal_is_told_from_a_collision():
     crash = np.array([[0.0, -0.8], [0.0, -0.5], [0.05, -0.2]])
     row = describe(crash, classify(crash, success=False))
     assert row["outcome"] == "collision" and row["route"] == 0 and not row["passed_goal_height"]
+    assert row["hit_x"] == 0.0  # the bypass task's one obstacle
+
+
+def test_a_gates_collision_names_the_post_it_hit():
+    from lerobot_policy_cfvla.gates import GatesEnv
+
+    env = GatesEnv()
+    between = np.array([[0.0, -0.8], [0.0, -0.35], [0.42, -0.1]])  # into the post between gates 1 and 2
+    row = describe(between, classify(between, False, env), env)
+    assert row["outcome"] == "collision" and row["hit_x"] == 0.5
+    through = np.array([[0.0, -0.8], [0.25, -0.15], [0.25, 0.2], [0.0, 0.8]])
+    assert "hit_x" not in describe(through, classify(through, True, env), env)
