@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections import Counter
 from dataclasses import replace
 from pathlib import Path
@@ -23,9 +24,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from benchmarks.bypass.runner import PROFILES, evaluate
-from benchmarks.common.results import run_metadata
-from lerobot_policy_cfvla.bypass import GOAL, BypassEnv
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script (python benchmarks/bypass_episodes.py), as documented
+    sys.path.insert(0, str(ROOT))
+
+from benchmarks.bypass.runner import PROFILES, evaluate  # noqa: E402
+from benchmarks.common.results import run_metadata  # noqa: E402
+from lerobot_policy_cfvla.bypass import GOAL, BypassEnv  # noqa: E402
 
 
 def describe(states: np.ndarray, episode: dict, env: BypassEnv | None = None) -> dict:
