@@ -76,6 +76,8 @@ COVERAGE_PAIRS = (
     ("shortcut_ft1", "flow1"),
     ("shortcut_ft4", "flow10"),
     ("shortcut_ftnfeall2", "flow2"),
+    ("shortcut_ftnfeall2", "flow10"),
+    ("shortcut_ftnfeall2", "shortcut_ft2"),
     ("shortcut_ftnfeall1", "flow1"),
 )
 
