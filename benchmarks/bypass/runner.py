@@ -311,8 +311,8 @@ class BypassProfile:
         take ~41 steps without noise, up to ~55 with the demos'),
         evaluates 5x the episodes (100 per seed on the full profile: 300 per row, enough to separate 15 points;
         an episode costs milliseconds) and trains twice the steps with a learning curve of 6 checkpoints (2 on a
-        smoke profile): at the bypass budget (1500 steps) flow NFE 10 still hit the posts between gates in ~45% of
-        episodes, as often as NFE 2 and NFE 1 (2026-12-23, seeds 0-1, 40 episodes each)."""
+        smoke profile): at the bypass budget (1500 steps) flow NFE 10 still hit the posts between gates in ~50% of
+        episodes, as often as NFE 2 and NFE 1 (2026-12-23, seeds 0-1, 20 episodes each)."""
         if task == "bypass":
             return replace(self, task=task)
         if task == "gates":
