@@ -48,18 +48,15 @@ from benchmarks.common.stats import success_cell  # noqa: E402
 from benchmarks.sim.report import curve_table, learning_curves, plot_learning_curves  # noqa: E402
 from benchmarks.sim.rows import SimRow, cli_fields, policy_fields  # noqa: E402
 
-# per task: its env type, the routes (in the order the table lists their shares) and what "committed" means
+# per task, what its table says: the routes' names (their order is the env's ``routes``), what "committed" and
+# "collided" mean, and the outer routes whose share measures mode coverage
 TASKS = {
     "bypass": {
-        "env_type": "cfvla_bypass",
-        "routes": (-1, 1),
         "route_names": "left / right",
         "committed": "the agent passed the obstacle on one side",
         "collided": "it hit the obstacle",
     },
     "gates": {
-        "env_type": "cfvla_gates",
-        "routes": (-2, -1, 1, 2),
         "route_names": "gates from left to right",
         "committed": "the agent passed the wall through a gate",
         "collided": "it hit a post",
@@ -124,9 +121,8 @@ def aggregate(
                 ]
                 for r in records
             ]
-            if all(
-                c[1] for c in per_seed
-            ):  # every seed committed at least once (else the share is undefined)
+            # the share is defined only when every seed committed at least once
+            if all(c[1] for c in per_seed):
                 cell = success_cell(sum(c[0] for c in per_seed), sum(c[1] for c in per_seed))
                 entries[-1]["outer"] = cell | {"per_seed": per_seed}
             # the same passes over every episode: one denominator for every row, but a row that hits more posts
@@ -195,13 +191,12 @@ def tier_curves(outcome: dict, rows: list, profile: BypassProfile) -> dict[str, 
     return learning_curves(evaluations, curve, rows, (profile.task,), final) if curve else {}
 
 
-def route_counts(summary: dict, task: dict) -> str:
-    """The demos' episodes per route: "50 left, 50 right" (bypass), "per gate 50 / 50 / 50 / 50" (gates)."""
-    if (
-        "routes" not in summary or len(task["routes"]) == 2
-    ):  # recorded before the summary had per-route counts
+def route_counts(summary: dict, routes: tuple[int, ...]) -> str:
+    """The demos' episodes per route: "50 left, 50 right" (bypass, or a summary recorded before it counted each
+    route), "per gate 50 / 50 / 50 / 50" (gates)."""
+    if "routes" not in summary or len(routes) == 2:
         return f"{summary['left']} left, {summary['right']} right"
-    return "per gate " + " / ".join(str(summary["routes"][str(k)]) for k in task["routes"])
+    return "per gate " + " / ".join(str(summary["routes"][str(k)]) for k in routes)
 
 
 def training_summary(row, sim) -> str:
@@ -298,6 +293,7 @@ def main(argv: list[str] | None = None) -> None:
     suffix += f"_curve{args.curve_points}" if args.curve_points else ""
     out = args.out or Path(f"benchmarks/results/{args.task}_{args.profile}{suffix}")
     task = TASKS[args.task]
+    env_config = profile.env_config()  # the env type and its routes
     out.mkdir(parents=True, exist_ok=True)
     meta = run_metadata()
     start = time.perf_counter()
@@ -311,7 +307,8 @@ def main(argv: list[str] | None = None) -> None:
         run_missing=not args.report_only,
     )
     seconds = time.perf_counter() - start
-    entries = aggregate(outcome["evaluations"], rows, task["routes"], task.get("outer_routes", ()))
+    routes = env_config.env_class.routes
+    entries = aggregate(outcome["evaluations"], rows, routes, task.get("outer_routes", ()))
     with_outer = [e for e in entries if "outer" in e]
     coverage = pair_verdicts(with_outer, "outer", COVERAGE_PAIRS) if task.get("outer_routes") else []
     coverage_of_all = (
@@ -362,7 +359,7 @@ def main(argv: list[str] | None = None) -> None:
         f"{train_min:.1f} min and the evaluations {eval_min:.1f} min (cached runs are not redone).",
         f"Command: `{meta['command']}`",
         "",
-        f"{d['episodes']} expert demos ({route_counts(d, task)}, {d['frames']} frames, action noise "
+        f"{d['episodes']} expert demos ({route_counts(d, routes)}, {d['frames']} frames, action noise "
         f"std {profile.demo_noise_std}); every row trains {profile.steps} steps at batch {profile.batch_size}, "
         f"seeds {list(profile.seeds)}, and is evaluated on {profile.eval_episodes} episodes per seed (env seeds from "
         f"{profile.eval_start_seed}, at most {profile.max_episode_steps} steps). Success % pools the episodes of "
@@ -418,7 +415,7 @@ def main(argv: list[str] | None = None) -> None:
         ],
         "",
         "The same evaluation from the command line: `lerobot-eval --policy.path=<checkpoint> "
-        f"--env.type={task['env_type']} "
+        f"--env.type={env_config.type} "
         f"--env.image_size={profile.image_size} --env.max_episode_steps={profile.max_episode_steps} "
         f"--eval.n_episodes={profile.eval_episodes} --eval.batch_size={n_envs} "
         f"--eval.use_async_envs=false --seed={profile.eval_start_seed}`",

@@ -34,6 +34,7 @@ from ..sim.dataset import REPO_ID
 from ..sim.evaluate import prepare_evaluation
 from ..sim.profile import SimProfile
 from ..sim.rows import FINETUNE, SIM_ROWS_BY_ID, SimRow, finetune_rows, noise_scale_rows, policy_fields
+from ..sim.runner import curve_steps as sim_curve_steps
 from ..sim.train import (
     checkpoint_dir,
     fine_tuning_base,
@@ -362,10 +363,6 @@ class BypassProfile:
             settings["save_freq"] = self.steps // self.curve_points
         return settings
 
-    def curve_steps(self) -> tuple[int, ...]:
-        """The learning curve's checkpoints evaluated before the last (none without a curve)."""
-        return self.sim_profile().curve_steps[:-1]
-
     def as_dict(self) -> dict:
         return asdict(self)
 
@@ -543,8 +540,8 @@ def curve_profile(profile: BypassProfile) -> BypassProfile:
 
 
 def curve_steps(row: SimRow, profile: BypassProfile) -> tuple[int, ...]:
-    """The learning-curve steps ``row`` is evaluated at before the last (none for a fine-tuning: its base has them)."""
-    return () if row.init_from or not row.curve else profile.curve_steps()
+    """The learning-curve steps ``row`` is evaluated at before the last (the MetaWorld tier's rule, on this budget)."""
+    return sim_curve_steps(row, profile.sim_profile())
 
 
 def evaluations_of(cache: ResultCache, tspec: RunSpec, row_ids: list[str]) -> list[Path]:
