@@ -41,7 +41,7 @@ from benchmarks.bypass.runner import (  # noqa: E402
     run_bypass_benchmark,
     tier_row,
 )
-from benchmarks.common.pairs import pair_verdicts, pairs_table  # noqa: E402
+from benchmarks.common.pairs import MAIN_PAIRS, pair_verdicts, pairs_table  # noqa: E402
 from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
 from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.common.stats import success_cell  # noqa: E402
@@ -62,7 +62,15 @@ TASKS = {
         "collided": "it hit a post",
         "outer_routes": (-2, 2),
     },
+    "gates_closed": {
+        "route_names": "gates from left to right",
+        "committed": "the agent passed the wall through a gate",
+        "collided": "it hit a post or a closed gate's plug",
+        "outer_routes": (-2, 2),
+        "layouts": ("open", "inner_closed", "outer_closed"),
+    },
 }
+LAYOUT_NAMES = {"open": "all open", "inner_closed": "inner pair shut", "outer_closed": "outer pair shut"}
 # Mode coverage on the gates task: each pair compares the share of committed episodes through an outer gate (the
 # demos: 50%): does a sampler keep the outer modes, or shrink toward the inner ones near the mean?
 COVERAGE_PAIRS = (
@@ -77,6 +85,9 @@ COVERAGE_PAIRS = (
     ("shortcut_ftnfeall2", "shortcut_ft2"),
     ("shortcut_ftnfeall1", "flow1"),
 )
+
+# Success within each layout of open gates (closed gates): the sampler pairs of the coverage, then the main pairs
+LAYOUT_PAIRS = tuple(dict.fromkeys((*COVERAGE_PAIRS, *MAIN_PAIRS)))
 
 
 def aggregate(
@@ -133,6 +144,68 @@ def aggregate(
             cell = success_cell(sum(c[0] for c in all_seeds), sum(c[1] for c in all_seeds))
             entries[-1]["outer_of_all"] = cell | {"per_seed": all_seeds}
     return entries
+
+
+def in_layout(evaluations: list[dict], layout: str) -> list[dict]:
+    """The evaluation records with only their episodes of ``layout`` (closed gates), successes alike; a record
+    without such episodes is left out."""
+    restricted = []
+    for record in evaluations:
+        result = record["result"]
+        keep = [i for i, e in enumerate(result["episodes"]) if e.get("layout") == layout]
+        if not keep:
+            continue
+        episodes = [result["episodes"][i] for i in keep]
+        successes = [result["successes"][i] for i in keep]
+        restricted.append(record | {"result": result | {"episodes": episodes, "successes": successes}})
+    return restricted
+
+
+def layout_cells(evaluations: list[dict], rows: list, layouts: tuple[str, ...]) -> dict[str, dict[str, dict]]:
+    """Per layout (closed gates), per row: success over the episodes of that layout, a Wilson cell with per-seed
+    counts and the row's seeds (what ``pair_verdicts`` reads); a row without such episodes is left out."""
+    cells: dict[str, dict[str, dict]] = {layout: {} for layout in layouts}
+    for row in rows:
+        records = sorted((r for r in evaluations if r["row"] == row.id), key=lambda r: r["seed"])
+        for layout in layouts:
+            per_seed = []
+            for r in records:
+                outcomes = [e["outcome"] for e in r["result"]["episodes"] if e.get("layout") == layout]
+                per_seed.append([outcomes.count("success"), len(outcomes)])
+            if records and all(n for _, n in per_seed):
+                cell = success_cell(sum(k for k, _ in per_seed), sum(n for _, n in per_seed))
+                cells[layout][row.id] = {
+                    "row": row.id,
+                    "label": row.label,
+                    "seeds": [r["seed"] for r in records],
+                    "success": cell | {"per_seed": per_seed},
+                }
+    return cells
+
+
+def layout_table(cells: dict[str, dict[str, dict]], verdicts: dict[str, list[dict]]) -> str:
+    """Markdown: each row's success per layout, then the main pairs' verdicts within each layout."""
+
+    def pct(c: dict) -> str:
+        return f"{100 * c['rate']:.0f} [{100 * c['low']:.0f}, {100 * c['high']:.0f}] ({c['episodes']})"
+
+    layouts = list(cells)
+    row_ids = list(dict.fromkeys(r for layout in layouts for r in cells[layout]))
+    lines = [
+        "| row | "
+        + " | ".join(f"{LAYOUT_NAMES[k]}: success % [Wilson 95%] (episodes)" for k in layouts)
+        + " |",
+        "| --- |" + " --- |" * len(layouts),
+    ]
+    for row_id in row_ids:
+        label = next(cells[k][row_id]["label"] for k in layouts if row_id in cells[k])
+        row_cells = [pct(cells[k][row_id]["success"]) if row_id in cells[k] else "-" for k in layouts]
+        lines.append(f"| {label} | " + " | ".join(row_cells) + " |")
+    text = "\n".join(lines) + "\n"
+    for layout in layouts:
+        if verdicts.get(layout):
+            text += f"\nWithin the episodes with {LAYOUT_NAMES[layout]}:\n\n" + pairs_table(verdicts[layout])
+    return text
 
 
 def coverage_table(entries: list[dict], verdicts: list[dict], verdicts_of_all: list[dict] = ()) -> str:
@@ -197,6 +270,13 @@ def route_counts(summary: dict, routes: tuple[int, ...]) -> str:
     if "routes" not in summary or len(routes) == 2:
         return f"{summary['left']} left, {summary['right']} right"
     return "per gate " + " / ".join(str(summary["routes"][str(k)]) for k in routes)
+
+
+def layout_counts(summary: dict) -> str:
+    """The demos' episodes per layout of open gates (closed gates; else nothing): "; layouts: all open 98, ..."."""
+    if not summary.get("layouts"):
+        return ""
+    return "; layouts: " + ", ".join(f"{LAYOUT_NAMES[k]} {n}" for k, n in summary["layouts"].items())
 
 
 def training_summary(row, sim) -> str:
@@ -274,7 +354,7 @@ def select(args: argparse.Namespace) -> tuple[BypassProfile, list[SimRow]]:
             f"the learning curve's {profile.curve_points} checkpoints do not divide {profile.steps} steps: "
             "pass --curve-points with a divisor of --steps (1 for no curve)"
         )
-    default = GATES_ROW_IDS if args.task == "gates" else ROW_IDS
+    default = GATES_ROW_IDS if args.task.startswith("gates") else ROW_IDS
     ids = [r.strip() for r in args.rows.split(",")] if args.rows else PROFILE_ROWS.get(args.profile, default)
     try:
         return profile, [tier_row(r) for r in ids]
@@ -309,11 +389,17 @@ def main(argv: list[str] | None = None) -> None:
     seconds = time.perf_counter() - start
     routes = env_config.env_class.routes
     entries = aggregate(outcome["evaluations"], rows, routes, task.get("outer_routes", ()))
-    with_outer = [e for e in entries if "outer" in e]
+    layouts = task.get("layouts", ())
+    # with closed gates, coverage is read where every gate is open (a shut pair leaves no choice)
+    open_only = in_layout(outcome["evaluations"], "open") if layouts else None
+    covered = aggregate(open_only, rows, routes, task["outer_routes"]) if layouts else entries
+    with_outer = [e for e in covered if "outer" in e]
     coverage = pair_verdicts(with_outer, "outer", COVERAGE_PAIRS) if task.get("outer_routes") else []
     coverage_of_all = (
-        pair_verdicts(entries, "outer_of_all", COVERAGE_PAIRS) if task.get("outer_routes") else []
+        pair_verdicts(covered, "outer_of_all", COVERAGE_PAIRS) if task.get("outer_routes") else []
     )
+    by_layout = layout_cells(outcome["evaluations"], rows, layouts)
+    layout_pairs = {k: pair_verdicts(list(c.values()), "success", LAYOUT_PAIRS) for k, c in by_layout.items()}
     curves = tier_curves(outcome, rows, profile)
     sim = profile.sim_profile()
     results = {
@@ -338,6 +424,8 @@ def main(argv: list[str] | None = None) -> None:
         "pairs": pair_verdicts(entries, "success"),
         "coverage_pairs": coverage,
         "coverage_pairs_of_all_episodes": coverage_of_all,
+        "success_by_layout": by_layout,
+        "pairs_by_layout": layout_pairs,
         "pairs_rule": "separated: each row's success outside the other's Wilson 95% interval and the pooled "
         "two-proportion z-test p < 0.05 with each row's variance scaled by its between-seed overdispersion",
         "trainings": outcome["trainings"],
@@ -359,8 +447,8 @@ def main(argv: list[str] | None = None) -> None:
         f"{train_min:.1f} min and the evaluations {eval_min:.1f} min (cached runs are not redone).",
         f"Command: `{meta['command']}`",
         "",
-        f"{d['episodes']} expert demos ({route_counts(d, routes)}, {d['frames']} frames, action noise "
-        f"std {profile.demo_noise_std}); every row trains {profile.steps} steps at batch {profile.batch_size}, "
+        f"{d['episodes']} expert demos ({route_counts(d, routes)}{layout_counts(d)}, {d['frames']} frames, action "
+        f"noise std {profile.demo_noise_std}); every row trains {profile.steps} steps at batch {profile.batch_size}, "
         f"seeds {list(profile.seeds)}, and is evaluated on {profile.eval_episodes} episodes per seed (env seeds from "
         f"{profile.eval_start_seed}, at most {profile.max_episode_steps} steps). Success % pools the episodes of "
         f"all seeds (Wilson 95%); committed = {task['committed']}; collided = {task['collided']}; timed out = "
@@ -387,15 +475,28 @@ def main(argv: list[str] | None = None) -> None:
         ),
         *(
             [
+                "Success per layout of open gates (each episode's layout is drawn at reset: a third all open, "
+                "a third with the inner pair shut, a third with the outer pair shut; a sampler that drifts from the "
+                "outer gates toward the inner ones fails where the inner pair is shut). Pairs by the rule given "
+                "with the main pairs below:",
+                "",
+                layout_table(by_layout, layout_pairs),
+            ]
+            if layouts
+            else []
+        ),
+        *(
+            [
                 "Mode coverage: the passes through an outer gate, as a share of each row's committed episodes "
                 "(the demos: 50%) and of all its episodes. A sampler that shrinks toward the mean of the routes "
                 "favours the inner gates. The share shows which gates a row gets through, not which it aims at: "
                 "an episode that hits a post has no gate, and if outer gates were harder to pass, a less precise "
                 "row would show a lower share without shrinking (the share of all episodes has one denominator "
                 "for every row but falls with success too). The per-gate split is in the table above. Pairs are "
-                "compared by the rule given with the main pairs below:",
+                "compared by the rule given with the main pairs below"
+                + (" (only the episodes with every gate open count here):" if layouts else ":"),
                 "",
-                coverage_table(entries, coverage, coverage_of_all),
+                coverage_table(covered, coverage, coverage_of_all),
             ]
             if task.get("outer_routes")
             else []
@@ -416,7 +517,8 @@ def main(argv: list[str] | None = None) -> None:
         "",
         "The same evaluation from the command line: `lerobot-eval --policy.path=<checkpoint> "
         f"--env.type={env_config.type} "
-        f"--env.image_size={profile.image_size} --env.max_episode_steps={profile.max_episode_steps} "
+        + (f"--env.closure_prob={profile.closure_prob:.4g} " if profile.closure_prob else "")
+        + f"--env.image_size={profile.image_size} --env.max_episode_steps={profile.max_episode_steps} "
         f"--eval.n_episodes={profile.eval_episodes} --eval.batch_size={n_envs} "
         f"--eval.use_async_envs=false --seed={profile.eval_start_seed}`",
         "",

@@ -1,36 +1,53 @@
 """Noisy expert demos and a closed-loop runner for the route tasks (bypass, gates), shared by their tests."""
 
+from collections import Counter
+from collections.abc import Callable
+
 import numpy as np
 
 from lerobot_policy_cfvla.bypass import BypassEnv
 from lerobot_policy_cfvla.data.bypass_demos import expert_episodes
 
 
+def features(observation: dict[str, np.ndarray]) -> np.ndarray:
+    """What a nearest-neighbour policy compares: the position, and the gates' open flags (x10, so that neighbours
+    share the layout) when the task closes gates."""
+    flags = observation.get("environment_state")
+    return (
+        observation["agent_pos"] if flags is None else np.concatenate([observation["agent_pos"], 10 * flags])
+    )
+
+
 def demo_chunks(
-    env_class: type[BypassEnv], episodes: int, horizon: int = 16
+    make_env: Callable[[], BypassEnv], episodes: int, horizon: int = 16
 ) -> tuple[np.ndarray, np.ndarray]:
-    """States and the next ``horizon`` executed actions of noisy expert demos (balanced routes, as recorded)."""
-    env, states, chunks, kept = env_class(), [], [], dict.fromkeys(env_class.routes, 0)
+    """``features`` and the next ``horizon`` executed actions of noisy expert demos (balanced routes, as
+    recorded); ``make_env`` is an env class or any callable that returns an env."""
+    env, states, chunks, kept = make_env(), [], [], Counter()
     for side, frames, _ in expert_episodes(env, episodes):
-        kept[side] += 1
+        kept[(tuple(features(frames[0][0])[2:]), side)] += 1
         actions = np.stack([a for _, a in frames] + [frames[-1][1]] * horizon)
         for i, (observation, _) in enumerate(frames):
-            states.append(observation["agent_pos"])
+            states.append(features(observation))
             chunks.append(actions[i : i + horizon])
-    assert len(set(kept.values())) == 1  # the recorder keeps the routes balanced
+    for layout in {layout for layout, _ in kept}:  # the recorder keeps the routes balanced in each layout
+        counts = [n for (other, _), n in kept.items() if other == layout]
+        assert max(counts) - min(counts) <= (0 if len(kept) == len(env.routes) else 1), kept
     return np.stack(states), np.stack(chunks)
 
 
-def closed_loop(env_class: type[BypassEnv], policy, episodes: int = 40, n_action_steps: int = 8) -> list[str]:
-    """Each episode's outcome (success / collision / timeout) when ``policy(position, rng)`` returns chunks of
+def closed_loop(
+    make_env: Callable[[], BypassEnv], policy, episodes: int = 40, n_action_steps: int = 8
+) -> list[str]:
+    """Each episode's outcome (success / collision / timeout) when ``policy(features, rng)`` returns chunks of
     which the first ``n_action_steps`` actions are executed."""
     outcomes = []
     for seed in range(1000, 1000 + episodes):
-        env, rng = env_class(), np.random.default_rng(seed)
+        env, rng = make_env(), np.random.default_rng(seed)
         observation, _ = env.reset(seed=seed)
         for t in range(env.max_episode_steps):
             if t % n_action_steps == 0:
-                chunk = policy(observation["agent_pos"], rng)
+                chunk = policy(features(observation), rng)
             observation, _, terminated, truncated, info = env.step(chunk[t % n_action_steps])
             if terminated or truncated:
                 break

@@ -1,6 +1,8 @@
 """The gates task: the expert succeeds through every gate, averaging routes fails, LeRobot can run it."""
 
 import json
+from collections import Counter
+from functools import partial
 
 import numpy as np
 import pytest
@@ -9,10 +11,12 @@ from route_demos import closed_loop, demo_chunks
 from lerobot_policy_cfvla.gates import (
     GATES,
     GATES_TASK,
+    LAYOUTS,
     GatesEnv,
     GatesEnvConfig,
     GatesGeometry,
     gates_expert_action,
+    layout_of,
 )
 
 
@@ -134,3 +138,112 @@ def test_recorded_demos_use_every_gate_in_equal_numbers(tmp_path):
     assert dataset.num_episodes == 8 and dataset.num_frames == summary.frames
     assert dataset[0]["task"] == GATES_TASK
     json.dumps(summary.as_dict())  # the runner's marker holds it
+
+
+# --- closed gates (closure_prob > 0): losing the outer modes costs success ------------------------------------
+
+
+def closing(closure_prob=2 / 3):
+    return partial(GatesEnv, closure_prob=closure_prob)
+
+
+def test_closure_draws_the_layouts_and_shows_them_in_the_state_and_the_image():
+    env = GatesEnv(closure_prob=2 / 3)
+    seen = Counter()
+    for seed in range(300):
+        observation, _ = env.reset(seed=seed)
+        seen[env.layout] += 1
+        assert layout_of(observation["environment_state"]) == env.layout
+        assert env.open_routes == LAYOUTS[env.layout]
+        row = observation["pixels"][15]  # the pixel row just above y = 0
+        grey = np.all(row == (120, 120, 120), axis=-1).astype(int)
+        assert np.count_nonzero(np.diff(grey) == 1) == len(env.open_routes)  # one gap per open gate
+    assert set(seen) == set(LAYOUTS) and 70 <= seen["open"] <= 130  # a third open (100 expected)
+    assert abs(seen["inner_closed"] - seen["outer_closed"]) <= 40
+    plain = (
+        GatesEnv()
+    )  # without closures nothing is drawn: the observation and the random stream are the task's
+    observation, _ = plain.reset(seed=0)
+    assert "environment_state" not in observation and plain.layout == "open"
+    with pytest.raises(ValueError, match="closure_prob"):
+        GatesEnv(closure_prob=1.5)
+
+
+@pytest.mark.parametrize("layout", ["inner_closed", "outer_closed"])
+def test_a_closed_gate_is_shut_and_the_expert_passes_the_open_ones(layout):
+    env, seed = GatesEnv(closure_prob=1.0), 0
+    while env.reset(seed=seed) and env.layout != layout:
+        seed += 1
+    g = env.geometry
+    for route in env.routes:
+        through_the_gap = [np.array([g.gate_x(route) + dx, 0.0]) for dx in np.linspace(-0.1, 0.1, 9)]
+        closed = route not in env.open_routes
+        assert all(env.collides(p) for p in through_the_gap) == closed
+        if closed:
+            with pytest.raises(ValueError, match="closed"):
+                env.expert_action(np.array([0.0, -0.3]), route)
+            # the unclosed task's expert heads for the shut gate and hits its plug
+            info = run(env, lambda p, route=route: gates_expert_action(p, route), seed=seed)
+            assert info["collided"] and not info["is_success"]
+        else:
+            info = run(env, lambda p, route=route: env.expert_action(p, route), seed=seed)
+            assert info["is_success"] and info["route"] == route
+    open_pair = env.open_routes  # their average hits the middle post (inner pair) or stalls below the wall
+    info = run(env, lambda p: np.mean([env.expert_action(p, r) for r in open_pair], axis=0), seed=seed)
+    assert not info["is_success"] and info["route"] == 0 and info["collided"] == (layout == "outer_closed")
+
+
+def test_with_closed_gates_a_mean_policy_collides_and_one_that_keeps_the_modes_succeeds():
+    """Nearest-neighbour regressions on demos with closures (neighbours share the layout): the mean of the
+    neighbours' chunks collides; one neighbour's chunk passes in every layout, and so the demos tell the layouts
+    apart."""
+    states, chunks = demo_chunks(closing(), 240)
+
+    def neighbours(state):
+        return np.argsort(np.linalg.norm(states - state, axis=1))[:60]
+
+    mean = closed_loop(closing(), lambda s, rng: chunks[neighbours(s)].mean(0))
+    one = closed_loop(closing(), lambda s, rng: chunks[rng.choice(neighbours(s))])
+    assert mean.count("collision") >= 0.75 * len(mean)
+    assert one.count("success") >= 0.9 * len(one)
+
+
+def test_recorded_demos_with_closures_hold_the_gate_flags_and_balance_routes_per_layout(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_policy_cfvla.data.bypass_demos import main
+
+    argv = ["--task", "gates", "--closure-prob", "0.67", "--episodes", "12", "--root", str(tmp_path / "d")]
+    summary = main(argv)
+    assert sum(summary.layouts.values()) == 12 and set(summary.layouts) <= set(LAYOUTS)
+    dataset = LeRobotDataset("local/cfvla_gates_demos", root=tmp_path / "d")
+    assert dataset.meta.features["observation.environment_state"]["names"] == [
+        "gate_-2_open",
+        "gate_-1_open",
+        "gate_1_open",
+        "gate_2_open",
+    ]
+    layouts = Counter()
+    for episode in range(dataset.num_episodes):
+        first = dataset[int(dataset.meta.episodes["dataset_from_index"][episode])]
+        layouts[layout_of(first["observation.environment_state"].numpy())] += 1
+    assert layouts == Counter(summary.layouts)
+    with pytest.raises(SystemExit):
+        main(["--closure-prob", "0.5", "--episodes", "2", "--root", str(tmp_path / "bypass")])
+
+
+def test_the_config_declares_the_gate_flags_and_lerobot_maps_them():
+    from lerobot.envs.factory import make_env
+    from lerobot.envs.utils import close_envs, env_to_policy_features, preprocess_observation
+
+    assert "environment_state" not in GatesEnvConfig().features
+    config = GatesEnvConfig(image_size=16, closure_prob=0.5)
+    assert env_to_policy_features(config)["observation.environment_state"].shape == (4,)
+    envs = make_env(config, n_envs=2)
+    try:
+        observation, _ = envs["gates"][0].reset(seed=[0, 1])
+        assert preprocess_observation(observation)["observation.environment_state"].shape == (2, 4)
+    finally:
+        close_envs(envs)
+    with pytest.raises(ValueError, match="closure_prob"):
+        GatesEnvConfig(closure_prob=-0.1)

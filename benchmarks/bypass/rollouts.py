@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from lerobot_policy_cfvla.data.bypass_demos import create_dataset, frame
+from lerobot_policy_cfvla.bypass import TASK
+from lerobot_policy_cfvla.data.bypass_demos import ENV_STATE, create_dataset, observation_frame
 
 from ..sim.dataset import REPO_ID
 
@@ -31,7 +32,8 @@ STATS = Path("meta") / "stats.json"
 
 def split_episodes(data: dict[str, Any], episodes: int) -> list[dict[str, np.ndarray]]:
     """The first ``episodes`` episodes of ``eval_policy``'s episode data, each as the demos record one:
-    ``{"pixels": (T, H, W, 3) uint8, "state", "action"}``, the observation and the action the env executed from it.
+    ``{"pixels": (T, H, W, 3) uint8, "state", "action"}`` (and ``"environment_state"`` when the env has one, the
+    gates' flags), the observation and the action the env executed from it.
 
     - Its images are the env's pixels scaled to [0, 1] channel-first (``preprocess_observation``); they go back to
       the env's uint8 pixels exactly (each is k / 255 in float32).
@@ -49,21 +51,42 @@ def split_episodes(data: dict[str, Any], episodes: int) -> list[dict[str, np.nda
         raise ValueError(f"the episode data holds {len(ids)} episodes, fewer than the {episodes} asked for")
     pixels = torch.round(images.permute(0, 2, 3, 1) * 255).clamp(0, 255).to(torch.uint8).numpy()
     states, actions = data["observation.state"].numpy(), np.clip(data["action"].numpy(), -1.0, 1.0)
+    env_states = data[ENV_STATE].numpy() if ENV_STATE in data else None
     out = []
     for i in ids[:episodes]:
         taken = np.flatnonzero(index == i)[:-1]  # every frame but the final observation
         out.append({"pixels": pixels[taken], "state": states[taken], "action": actions[taken]})
+        if env_states is not None:
+            out[-1]["environment_state"] = env_states[taken]
     return out
 
 
-def write_rollouts(episodes: list[dict[str, np.ndarray]], root: Path, image_size: int) -> None:
-    """The episodes as a new LeRobotDataset at ``root``, in the demos' features, frame rate and task."""
+def write_rollouts(
+    episodes: list[dict[str, np.ndarray]],
+    root: Path,
+    image_size: int,
+    task: str = TASK,
+    env_state_names: list[str] | tuple[str, ...] = (),
+) -> None:
+    """The episodes as a new LeRobotDataset at ``root``, in the demos' features (``env_state_names``: their
+    ``observation.environment_state`` entries, if any), frame rate and ``task``."""
     if not episodes:
         raise ValueError("no episodes to write")
-    dataset = create_dataset(root, image_size, REPO_ID)
+    if bool(env_state_names) != ("environment_state" in episodes[0]):
+        raise ValueError(
+            f"the demos record {ENV_STATE} {list(env_state_names)} but the episodes do not, or the reverse: "
+            "roll out in the env the demos were recorded in"
+        )
+    dataset = create_dataset(root, image_size, REPO_ID, env_state_names)
     for episode in episodes:
-        for pixels, state, action in zip(episode["pixels"], episode["state"], episode["action"], strict=True):
-            dataset.add_frame(frame(pixels, state.astype(np.float32), action.astype(np.float32)))
+        for i, action in enumerate(episode["action"]):
+            observation = {
+                "pixels": episode["pixels"][i],
+                "agent_pos": episode["state"][i].astype(np.float32),
+            }
+            if env_state_names:
+                observation["environment_state"] = episode["environment_state"][i].astype(np.float32)
+            dataset.add_frame(observation_frame(observation, action.astype(np.float32), task))
         dataset.save_episode()
     dataset.finalize()
 
@@ -80,8 +103,11 @@ def write_union(
         raise FileExistsError(f"{root} exists: write the union into a new folder")
     parts = root.with_name(root.name + ".rollouts")
     shutil.rmtree(parts, ignore_errors=True)
-    write_rollouts(episodes, parts, image_size)
     demos = LeRobotDataset(REPO_ID, root=demos_root)
+    (task,) = demos.meta.tasks.index  # the env's one task string
+    write_rollouts(
+        episodes, parts, image_size, task, demos.meta.features.get(ENV_STATE, {}).get("names") or ()
+    )
     merged = merge_datasets(
         [demos, LeRobotDataset(REPO_ID, root=parts)], output_repo_id=REPO_ID, output_dir=root
     )

@@ -24,10 +24,11 @@ import numpy as np
 import torch
 from lerobot.envs.utils import close_envs
 from lerobot.scripts.lerobot_eval import eval_policy
+from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_policy_cfvla.bypass import BypassEnv, BypassEnvConfig, BypassGeometry
 from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
-from lerobot_policy_cfvla.gates import GatesEnvConfig, GatesGeometry
+from lerobot_policy_cfvla.gates import GatesEnv, GatesEnvConfig, GatesGeometry, layout_of
 
 from ..common.results import ResultCache, RunSpec, config_key
 from ..sim.dataset import REPO_ID
@@ -283,6 +284,9 @@ GATES_ROW_IDS = (
 )
 
 
+CLOSURE_PROB = 2 / 3  # gates_closed: a third of the episodes each all open, inner pair shut, outer pair shut
+
+
 @dataclass(frozen=True)
 class BypassProfile:
     """Every setting (besides the row and the seed) that a bypass-tier result depends on."""
@@ -300,11 +304,16 @@ class BypassProfile:
     demo_seed: int = 0
     eval_start_seed: int = 1000
     eval_batch_size: int = 10
-    task: str = "bypass"  # or "gates" (GatesEnv: four gates in a wall); see for_task
+    task: str = (
+        "bypass"  # or "gates" (GatesEnv: four gates in a wall), "gates_closed" (some shut); see for_task
+    )
     # Learning curve: checkpoints saved every steps / curve_points steps, each evaluated on curve_eval_episodes
     # per seed (the profile's eval_episodes when None; the last checkpoint is the final evaluation).
     curve_points: int = 1
     curve_eval_episodes: int | None = None
+    closure_prob: float = (
+        0.0  # gates_closed: the share of episodes with a pair of gates closed (in geometry())
+    )
 
     def for_task(self, task: str) -> BypassProfile:
         """This profile on ``task``. The gates task records twice the demos (four routes, so each route has as
@@ -326,12 +335,24 @@ class BypassProfile:
                 steps=2 * self.steps,
                 curve_points=6 if self.steps >= 600 else 2,
             )
-        raise ValueError(f"unknown task {task!r}; choose 'bypass' or 'gates'")
+        if task == "gates_closed":
+            # the gates task's budget, with 3x its demos: a third of them all open (about the gates task's 50 per
+            # gate on the full profile), a third each with the inner or the outer pair shut (about 100 per gate)
+            gates = self.for_task("gates")
+            return replace(gates, task=task, closure_prob=CLOSURE_PROB, demos=3 * gates.demos)
+        raise ValueError(f"unknown task {task!r}; choose 'bypass', 'gates' or 'gates_closed'")
+
+    @property
+    def env_task(self) -> str:
+        """The recorder's task (``bypass_demos --task``): the gates task with or without closed gates."""
+        return "gates" if self.task == "gates_closed" else self.task
 
     def geometry(self) -> dict[str, Any]:
         """The task's geometry as the cache keys hold it (the bypass task's as before the gates task existed)."""
         if self.task == "gates":
             return {"task": "gates", **asdict(GatesGeometry())}
+        if self.task == "gates_closed":
+            return {"task": self.task, **asdict(GatesGeometry()), "closure_prob": self.closure_prob}
         return asdict(BypassGeometry())
 
     def sim_profile(self) -> SimProfile:
@@ -351,13 +372,15 @@ class BypassProfile:
         )
 
     def env_config(self) -> BypassEnvConfig:
-        config_class = GatesEnvConfig if self.task == "gates" else BypassEnvConfig
-        return config_class(image_size=self.image_size, max_episode_steps=self.max_episode_steps)
+        sizes = {"image_size": self.image_size, "max_episode_steps": self.max_episode_steps}
+        if self.env_task == "gates":
+            return GatesEnvConfig(**sizes, closure_prob=self.closure_prob)
+        return BypassEnvConfig(**sizes)
 
     def key_settings(self) -> dict[str, Any]:
         """The settings a training depends on (the task is in ``geometry()``; evaluation episodes are not; a
         learning curve adds its checkpoints' spacing, ``save_freq``)."""
-        skip = ("seeds", "eval_episodes", "task", "curve_points", "curve_eval_episodes")
+        skip = ("seeds", "eval_episodes", "task", "curve_points", "curve_eval_episodes", "closure_prob")
         settings = {k: v for k, v in self.as_dict().items() if k not in skip}
         if self.curve_points > 1:
             settings["save_freq"] = self.steps // self.curve_points
@@ -415,7 +438,8 @@ def ensure_dataset(profile: BypassProfile, work_dir: Path) -> tuple[Path, dict]:
         image_size=profile.image_size,
         max_episode_steps=profile.max_episode_steps,
         repo_id=REPO_ID,
-        task=profile.task,
+        task=profile.env_task,
+        closure_prob=profile.closure_prob,
     ).as_dict()
     marker.write_text(json.dumps({"settings": settings, "summary": summary}, indent=1))
     return root, json.loads(json.dumps(summary))  # as a later run reads it from the marker (str route keys)
@@ -471,7 +495,14 @@ def evaluate(
     successes = [bool(e["success"]) for e in info["per_episode"]]
     per_episode = [states[index == i] for i in range(len(successes))]
     env = env_config.env_class(image_size=profile.image_size, max_episode_steps=profile.max_episode_steps)
-    outcomes = [classify(s, success, env) for s, success in zip(per_episode, successes, strict=True)]
+    # closed gates: each episode's layout, from its first frame's gate flags (its plugs are obstacles too)
+    flags = episodes[OBS_ENV_STATE].numpy() if OBS_ENV_STATE in episodes else None
+    outcomes = []
+    for i, (s, success) in enumerate(zip(per_episode, successes, strict=True)):
+        layout = None if flags is None else layout_of(flags[index == i][0])
+        if layout is not None and isinstance(env, GatesEnv):
+            env.use_layout(layout)
+        outcomes.append(classify(s, success, env) | ({} if layout is None else {"layout": layout}))
     result = {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
     if keep_episode_data:
         result["episode_data"] = episodes

@@ -103,6 +103,14 @@ class BypassEnv(gym.Env):
         """Return the scripted expert's action at ``pos`` on ``route`` (one of ``routes``)."""
         return expert_action(pos, route, self.geometry)
 
+    @property
+    def open_routes(self) -> tuple[int, ...]:
+        """The routes the expert may take this episode (every route; a task that closes some overrides it)."""
+        return self.routes
+
+    def start_episode(self) -> None:
+        """Draw what a new episode varies (nothing here), right after ``reset`` seeds ``np_random``."""
+
     def collides(self, pos: np.ndarray) -> bool:
         """Whether an agent at ``pos`` touches an obstacle."""
         return any(np.hypot(*(pos - centre)) < radius for centre, radius in self.obstacles())
@@ -142,6 +150,7 @@ class BypassEnv(gym.Env):
     # --- gym API ----------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         super().reset(seed=seed)
+        self.start_episode()
         jitter = self.geometry.start_jitter
         self.pos = START + self.np_random.uniform(-jitter, jitter, size=2)
         self.steps = 0

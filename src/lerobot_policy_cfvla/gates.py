@@ -12,10 +12,19 @@ average of all four (or of the two inner routes) for the middle post; the averag
 stalls below the wall (their sideways actions cancel). A sampler must commit to one gate, within the first chunk
 after the branch line, to pass.
 
+Closed gates (``closure_prob`` > 0, ``--env.closure_prob``): here flow NFE 2 passed the outer gates less often
+than the demos (it shrinks toward the inner ones, nearer the mean), yet lost no success, since every gate is as
+passable. With probability ``closure_prob`` an episode closes a pair of gates instead, the inner pair or the outer
+pair (evenly; a closed gate is plugged by a post at its centre), and the expert picks one of the two open gates.
+Then a sampler that drifts from the outer gates toward the inner ones collides whenever the inner pair is shut:
+losing modes costs success. Which gates are open is in the image and in ``environment_state`` (one flag per gate,
+1 open, from left to right; LeRobot maps it to ``observation.environment_state``), so a policy can know it.
+
 Everything else is the bypass task's: the point agent, its actions, observations (``agent_pos``, ``pixels``) and
 ``info`` (``is_success``, ``collided``, ``route``: -2, -1, 1, 2 for the gates from left to right, 0 before the
 wall). Importing the plugin registers the type: ``lerobot-eval --env.type=cfvla_gates --policy.path=...``.
-Record demonstrations with ``python -m lerobot_policy_cfvla.data.bypass_demos --task gates``.
+Record demonstrations with ``python -m lerobot_policy_cfvla.data.bypass_demos --task gates`` (closed gates:
+``--closure-prob``).
 """
 
 from __future__ import annotations
@@ -23,13 +32,31 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+import gymnasium as gym
 import numpy as np
+from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import OBS_ENV_STATE
 
 from .bypass import GOAL, BypassEnv, BypassEnvConfig, climb
 
 GATES = "cfvla_gates"
 GATES_TASK = "Reach the green goal through one of the gates in the grey wall."
+# which gates an episode leaves open: every one, or (with closure_prob) the outer pair or the inner pair
+LAYOUTS: dict[str, tuple[int, ...]] = {
+    "open": (-2, -1, 1, 2),
+    "inner_closed": (-2, 2),
+    "outer_closed": (-1, 1),
+}
+
+
+def layout_of(open_flags: np.ndarray) -> str:
+    """Return the layout whose open gates ``open_flags`` (``environment_state``, left to right) flag with 1."""
+    open_routes = tuple(r for r, flag in zip(LAYOUTS["open"], open_flags, strict=True) if flag > 0.5)
+    for name, routes in LAYOUTS.items():
+        if routes == open_routes:
+            return name
+    raise ValueError(f"no layout leaves the gates {open_routes} open (flags {list(open_flags)})")
 
 
 @dataclass(frozen=True)
@@ -84,19 +111,65 @@ class GatesEnv(BypassEnv):
     crossing_y: ClassVar[float] = 0.0
 
     def __init__(
-        self, image_size: int = 32, max_episode_steps: int = 80, geometry: GatesGeometry | None = None
+        self,
+        image_size: int = 32,
+        max_episode_steps: int = 80,
+        geometry: GatesGeometry | None = None,
+        closure_prob: float = 0.0,
     ) -> None:
+        if not 0.0 <= closure_prob <= 1.0:
+            raise ValueError(f"closure_prob is a probability, in [0, 1]; got {closure_prob}")
+        self.closure_prob = closure_prob
+        self.layout = "open"
         super().__init__(image_size, max_episode_steps, geometry or GatesGeometry())
         self.task_description = self.task = GATES_TASK
+        if closure_prob > 0:
+            self.observation_space["environment_state"] = gym.spaces.Box(0.0, 1.0, (len(self.routes),))
+
+    @property
+    def open_routes(self) -> tuple[int, ...]:
+        return LAYOUTS[self.layout]
+
+    def start_episode(self) -> None:
+        """Draw the episode's layout: with ``closure_prob`` the inner or the outer pair closed (evenly).
+
+        Nothing is drawn at ``closure_prob`` 0, so the random stream (and every episode) is the unclosed task's.
+        """
+        if self.closure_prob == 0:
+            return
+        layout = "open"
+        if self.np_random.random() < self.closure_prob:
+            layout = ("inner_closed", "outer_closed")[int(self.np_random.integers(2))]
+        self.use_layout(layout)
+
+    def use_layout(self, layout: str) -> None:
+        """Open the gates of ``layout`` (a key of ``LAYOUTS``) and close the others, until the next reset."""
+        if layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {layout!r}; choose from {sorted(LAYOUTS)}")
+        if layout != self.layout:
+            self.layout = layout
+            self._background = self._draw_background()
 
     def obstacles(self) -> list[tuple[np.ndarray, float]]:
-        return [(np.array([x, 0.0]), self.geometry.post_radius) for x in self.geometry.post_x]
+        """Return the posts, and a plug (a post at the gate's centre, overlapping both neighbours) per closed gate."""
+        g = self.geometry
+        closed = [g.gate_x(r) for r in self.routes if r not in self.open_routes]
+        return [(np.array([x, 0.0]), g.post_radius) for x in (*g.post_x, *closed)]
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        observation = super()._observation()
+        if self.closure_prob > 0:
+            flags = [float(r in self.open_routes) for r in self.routes]
+            observation["environment_state"] = np.array(flags, dtype=np.float32)
+        return observation
 
     def route_at(self, x: float) -> int:
         """Return the gate nearest ``x`` (-2, -1, 1, 2 from left to right)."""
         return min(self.routes, key=lambda r: abs(self.geometry.gate_x(r) - x))
 
     def expert_action(self, pos: np.ndarray, route: int) -> np.ndarray:
+        if route not in self.open_routes:
+            raise ValueError(f"gate {route} is closed this episode ({self.layout}); open: {self.open_routes}")
         return gates_expert_action(pos, route, self.geometry)
 
 
@@ -108,3 +181,20 @@ class GatesEnvConfig(BypassEnvConfig):
     env_class: ClassVar[type[BypassEnv]] = GatesEnv
     task: str | None = "gates"
     max_episode_steps: int = 80
+    closure_prob: float = 0.0  # the share of episodes with the inner or the outer pair of gates closed
+
+    def __post_init__(self) -> None:
+        """Validate ``closure_prob``; declare the gates' flags (``environment_state``) when gates can close."""
+        if not 0.0 <= self.closure_prob <= 1.0:
+            raise ValueError(
+                f"--env.closure_prob is the share of episodes with closed gates, in [0, 1]; got {self.closure_prob}"
+            )
+        super().__post_init__()
+        if self.closure_prob > 0:
+            n_gates = len(self.env_class.routes)
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(n_gates,))
+            self.features_map["environment_state"] = OBS_ENV_STATE
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return super().gym_kwargs | {"closure_prob": self.closure_prob}

@@ -67,3 +67,26 @@ def test_the_union_holds_demos_and_rollouts_with_the_demos_statistics(tmp_path):
     assert not (tmp_path / "union.rollouts").exists()
     with pytest.raises(FileExistsError, match="new folder"):
         write_union(demos, split_episodes(data, 2), tmp_path / "union", 16)
+
+
+def test_a_union_with_closed_gates_keeps_the_gate_flags_and_the_gates_task(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_policy_cfvla.gates import GATES_TASK
+
+    demos = tmp_path / "demos"
+    summary = record_bypass_demos(demos, 3, image_size=16, task="gates", closure_prob=1.0)
+    data, _, _ = eval_like([4, 6])
+    flags = torch.tensor(
+        [[1.0, 0.0, 0.0, 1.0]] * 5 + [[0.0, 1.0, 1.0, 0.0]] * 7
+    )  # inner shut, then outer shut
+    with pytest.raises(ValueError, match="environment_state"):  # rollouts without the flags the demos have
+        write_union(demos, split_episodes(data, 2), tmp_path / "no_flags", 16)
+    data["observation.environment_state"] = flags
+    episodes = split_episodes(data, 2)
+    assert episodes[1]["environment_state"].tolist() == [[0.0, 1.0, 1.0, 0.0]] * 6  # the final frame dropped
+    write_union(demos, episodes, tmp_path / "union", 16)
+    union = LeRobotDataset(REPO_ID, root=tmp_path / "union")
+    rollout_frame = union[summary.frames + 4]  # the second rollout's first frame
+    assert rollout_frame["observation.environment_state"].tolist() == [0.0, 1.0, 1.0, 0.0]
+    assert rollout_frame["task"] == union[0]["task"] == GATES_TASK

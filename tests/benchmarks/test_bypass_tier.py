@@ -16,6 +16,7 @@ from benchmarks.bypass.runner import (
     train_spec,
 )
 from benchmarks.bypass_tier import aggregate, table
+from benchmarks.common.pairs import pair_verdicts
 from benchmarks.common.results import ResultCache
 from benchmarks.sim.train import checkpoint_dir
 
@@ -469,3 +470,64 @@ def test_mode_coverage_counts_outer_gates_among_committed_episodes_and_compares_
     text = coverage_table(entries, [verdict])
     assert "| 160 | 50 [" in text and "| 200 | 20 [" in text and "| 20/100 / 20/100 |" in text
     assert "- (a seed never passed the wall)" in text  # cf: listed, with no share of committed episodes
+
+
+def test_the_closed_gates_task_keys_its_own_trainings_and_keeps_the_gates_keys():
+    gates, closed = PROFILES["full"].for_task("gates"), PROFILES["full"].for_task("gates_closed")
+    assert (closed.env_task, closed.demos, closed.steps, closed.eval_episodes) == ("gates", 600, 3000, 100)
+    assert 0 < closed.closure_prob < 1 and gates.closure_prob == 0
+    assert closed.env_config().closure_prob == closed.closure_prob and gates.env_config().closure_prob == 0
+    assert "observation.environment_state" in closed.env_config().features_map.values()
+    flow = tier_row("flow10")
+    assert train_spec(flow, 0, closed).key != train_spec(flow, 0, gates).key
+    assert train_spec(flow, 0, closed).config["geometry"]["closure_prob"] == closed.closure_prob
+    assert "closure_prob" not in train_spec(flow, 0, closed).config["profile"]  # in the geometry only
+    # the committed gates results are found under the keys they were stored with (before closed gates)
+    runs = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "gates_full" / "runs"
+    for row_id in ("flow10", "cf", "shortcut_ft2"):
+        assert ResultCache(runs).get(train_spec(tier_row(row_id), 0, gates)) is not None, row_id
+
+
+def test_success_per_layout_and_a_plug_collision_told_from_a_time_out():
+    from benchmarks.bypass_tier import LAYOUT_PAIRS, in_layout, layout_cells, layout_table
+    from lerobot_policy_cfvla.gates import GatesEnv
+
+    env = GatesEnv(closure_prob=1.0)
+    into_the_plug = np.array([[0.0, -0.8], [0.25, -0.3], [0.25, -0.12]])  # the inner gate at x = 0.25, shut
+    assert (
+        classify(into_the_plug, False, env=env)["outcome"] == "timeout"
+    )  # all open: it has not hit anything
+    env.use_layout("inner_closed")
+    assert classify(into_the_plug, False, env=env)["outcome"] == "collision"
+
+    def evaluation(row, seed, layouts_and_successes):
+        episodes = [
+            {"outcome": "success" if ok else "collision", "route": 0, "layout": k}
+            for k, ok in layouts_and_successes
+        ]
+        return {
+            "row": row,
+            "seed": seed,
+            "result": {"successes": [ok for _, ok in layouts_and_successes], "episodes": episodes},
+        }
+
+    good = [("open", True), ("inner_closed", True), ("outer_closed", True)] * 30
+    drifting = [("open", True), ("inner_closed", False), ("outer_closed", True)] * 30
+    evaluations = [evaluation("flow10", s, good) for s in (0, 1)] + [
+        evaluation("flow2", s, drifting) for s in (0, 1)
+    ]
+    rows = [tier_row("flow10"), tier_row("flow2"), tier_row("cf")]
+    cells = layout_cells(evaluations, rows, ("open", "inner_closed", "outer_closed"))
+    assert set(cells["inner_closed"]) == {"flow10", "flow2"}  # cf has no episodes: left out
+    assert cells["inner_closed"]["flow2"]["success"]["per_seed"] == [[0, 30], [0, 30]]
+    assert cells["open"]["flow2"]["success"]["rate"] == 1.0
+    restricted = in_layout(evaluations, "inner_closed")
+    assert [len(r["result"]["episodes"]) for r in restricted] == [30] * 4
+    assert not any(restricted[2]["result"]["successes"])
+    assert in_layout([evaluation("cf", 0, [("open", True)])], "inner_closed") == []  # none of that layout
+    verdicts = {k: pair_verdicts(list(c.values()), "success", LAYOUT_PAIRS) for k, c in cells.items()}
+    (inner,) = verdicts["inner_closed"]
+    assert (inner["a"], inner["b"], inner["verdict"]) == ("flow2", "flow10", "below")
+    text = layout_table(cells, verdicts)
+    assert "| flow NFE 2 (same ckpt) | 100 [" in text and "| 0 [0, 6] (60) |" in text
+    assert "Within the episodes with inner pair shut:" in text

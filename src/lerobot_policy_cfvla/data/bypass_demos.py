@@ -2,7 +2,9 @@
 
 Each episode the expert picks a route at random and follows it; the draw keeps the routes' counts equal (one of
 the routes with the fewest kept episodes, uniformly), so that the data's mean action at the branch line points
-into an obstacle rather than toward the more frequent route. The
+into an obstacle rather than toward the more frequent route. With closed gates (gates task, ``--closure-prob``)
+the expert picks among the episode's open gates, balanced within each layout, and the gates' flags are recorded
+as ``observation.environment_state``. The
 executed action (expert action plus optional Gaussian noise, clipped to [-1, 1]; below the branch line the
 noise is along the path only) is recorded with the
 observation it was taken from, in the format a policy sees at evaluation: ``observation.image`` (the env's
@@ -13,6 +15,8 @@ Example::
 
     python -m lerobot_policy_cfvla.data.bypass_demos --episodes 100 --root /tmp/bypass_demos
     python -m lerobot_policy_cfvla.data.bypass_demos --task gates --episodes 200 --root /tmp/gates_demos
+    python -m lerobot_policy_cfvla.data.bypass_demos --task gates --closure-prob 0.67 --episodes 300 \
+        --root /tmp/gates_closed_demos
 """
 
 from __future__ import annotations
@@ -28,11 +32,12 @@ from typing import Any
 import numpy as np
 
 from ..bypass import TASK, BypassEnv
-from ..gates import GatesEnv
+from ..gates import GatesEnv, layout_of
 
 logger = logging.getLogger(__name__)
 
 REPO_ID = "local/cfvla_bypass_demos"
+ENV_STATE = "observation.environment_state"
 REPO_IDS = {"bypass": REPO_ID, "gates": "local/cfvla_gates_demos"}  # the command line's default per --task
 # the tasks this recorder knows (--task) and their envs
 ENVS: dict[str, type[BypassEnv]] = {"bypass": BypassEnv, "gates": GatesEnv}
@@ -49,14 +54,15 @@ class BypassSummary:
     attempts: int
     root: str
     routes: dict[int, int] | None = None  # kept episodes per route
+    layouts: dict[str, int] | None = None  # kept episodes per layout of open gates (gates with closures only)
 
     def as_dict(self) -> dict:
         return asdict(self)
 
 
-def dataset_features(image_size: int) -> dict:
-    """LeRobotDataset features of the bypass demos."""
-    return {
+def dataset_features(image_size: int, env_state_names: Sequence[str] = ()) -> dict:
+    """LeRobotDataset features of the bypass demos (with ``observation.environment_state`` when names are given)."""
+    features = {
         "observation.image": {
             "dtype": "image",
             "shape": (image_size, image_size, 3),
@@ -65,9 +71,20 @@ def dataset_features(image_size: int) -> dict:
         "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
         "action": {"dtype": "float32", "shape": (2,), "names": ["vx", "vy"]},
     }
+    if env_state_names:
+        shape = (len(env_state_names),)
+        features[ENV_STATE] = {"dtype": "float32", "shape": shape, "names": list(env_state_names)}
+    return features
 
 
-def create_dataset(root: Path, image_size: int, repo_id: str = REPO_ID) -> Any:
+def env_state_names(env: BypassEnv) -> list[str]:
+    """Return the names of ``env``'s ``environment_state`` entries (one open flag per gate; none if it has none)."""
+    if "environment_state" not in env.observation_space.spaces:
+        return []
+    return [f"gate_{route}_open" for route in env.routes]
+
+
+def create_dataset(root: Path, image_size: int, repo_id: str = REPO_ID, env_state: Sequence[str] = ()) -> Any:
     """Create an image LeRobotDataset at ``root`` in the demos' features and frame rate (the env's)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -75,7 +92,7 @@ def create_dataset(root: Path, image_size: int, repo_id: str = REPO_ID) -> Any:
         repo_id=repo_id,
         fps=BypassEnv.metadata["render_fps"],
         root=root,
-        features=dataset_features(image_size),
+        features=dataset_features(image_size, env_state),
         use_videos=False,
     )
 
@@ -83,6 +100,14 @@ def create_dataset(root: Path, image_size: int, repo_id: str = REPO_ID) -> Any:
 def frame(pixels: np.ndarray, state: np.ndarray, action: np.ndarray, task: str = TASK) -> dict[str, Any]:
     """One ``add_frame`` entry: the observation (``pixels``, ``agent_pos``) and the action executed from it."""
     return {"observation.image": pixels, "observation.state": state, "action": action, "task": task}
+
+
+def observation_frame(observation: dict[str, np.ndarray], action: np.ndarray, task: str) -> dict[str, Any]:
+    """``frame`` of an env observation, with its ``environment_state`` when it has one."""
+    entry = frame(observation["pixels"], observation["agent_pos"], action, task)
+    if "environment_state" in observation:
+        entry[ENV_STATE] = observation["environment_state"]
+    return entry
 
 
 def pick_side(kept: dict[int, int], rng: np.random.Generator) -> int:
@@ -117,20 +142,25 @@ def expert_episodes(
     """Yield ``episodes`` successful noisy expert episodes with balanced routes (``pick_side``).
 
     Each is ``(route, [(observation, executed action), ...], attempts so far)``; attempt k uses env seed
-    ``seed + k``.
+    ``seed + k``. The route is one of the episode's open routes (``env.open_routes`` after the reset), balanced
+    among the episodes with the same open routes.
     """
     rng = np.random.default_rng(seed)
-    kept, attempt = dict.fromkeys(env.routes, 0), 0
-    while sum(kept.values()) < episodes:
+    kept: dict[tuple[int, ...], dict[int, int]] = {}  # open routes -> kept episodes per route
+    attempt, total = 0, 0
+    while total < episodes:
         if attempt >= 10 * episodes:
             raise RuntimeError(
-                f"the expert succeeded only {sum(kept.values())} of {attempt} times; lower --action-noise-std"
+                f"the expert succeeded only {total} of {attempt} times; lower --action-noise-std"
             )
-        side = pick_side(kept, rng)
+        env.reset(seed=seed + attempt)  # the episode's layout (the rollout's reset draws the same)
+        counts = kept.setdefault(env.open_routes, dict.fromkeys(env.open_routes, 0))
+        side = pick_side(counts, rng)
         steps, success = rollout(env, seed + attempt, side, noise_std, rng)
         attempt += 1
         if success:
-            kept[side] += 1
+            counts[side] += 1
+            total += 1
             yield side, steps, attempt
 
 
@@ -143,33 +173,44 @@ def record_bypass_demos(
     max_episode_steps: int | None = None,
     repo_id: str = REPO_ID,
     task: str = "bypass",
+    closure_prob: float = 0.0,
 ) -> BypassSummary:
     """Record ``episodes`` successful expert episodes (env seeds from ``seed``) into a new dataset at ``root``.
 
-    ``task`` is a key of ``ENVS``; ``max_episode_steps`` defaults to the env's.
+    ``task`` is a key of ``ENVS``; ``max_episode_steps`` defaults to the env's; ``closure_prob`` (gates only) is
+    the share of episodes with a pair of gates closed.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if task not in ENVS:
         raise ValueError(f"unknown task {task!r}; choose from {sorted(ENVS)}")
+    if closure_prob and task != "gates":
+        raise ValueError(
+            f"closed gates (closure_prob={closure_prob}) exist on the gates task only (--task gates)"
+        )
     root = Path(root)
     if root.exists() and any(root.iterdir()):
         raise FileExistsError(f"{root} is not empty: record into a new folder (--root).")
     if root.exists():
         root.rmdir()  # LeRobotDataset.create insists on creating the folder itself
-    steps = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    env = ENVS[task](image_size=image_size, **steps)
-    dataset = create_dataset(root, image_size, repo_id)
-    kept, frames, sides, attempt = 0, 0, dict.fromkeys(env.routes, 0), 0
+    kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    if closure_prob:
+        kwargs["closure_prob"] = closure_prob
+    env = ENVS[task](image_size=image_size, **kwargs)
+    dataset = create_dataset(root, image_size, repo_id, env_state_names(env))
+    kept, frames, sides, attempt, layouts = 0, 0, dict.fromkeys(env.routes, 0), 0, {}
     for side, steps, tried in expert_episodes(env, episodes, seed, noise_std):
         attempt = tried
         for observation, action in steps:
-            dataset.add_frame(frame(observation["pixels"], observation["agent_pos"], action, env.task))
+            dataset.add_frame(observation_frame(observation, action, env.task))
         dataset.save_episode()
         kept, frames, sides[side] = kept + 1, frames + len(steps), sides[side] + 1
+        if "environment_state" in steps[0][0]:
+            layout = layout_of(steps[0][0]["environment_state"])
+            layouts[layout] = layouts.get(layout, 0) + 1
     dataset.finalize()
     left = sum(n for route, n in sides.items() if route < 0)
-    return BypassSummary(kept, frames, left, kept - left, attempt, str(root), sides)
+    return BypassSummary(kept, frames, left, kept - left, attempt, str(root), sides, layouts or None)
 
 
 def main(argv: Sequence[str] | None = None) -> BypassSummary:
@@ -187,7 +228,15 @@ def main(argv: Sequence[str] | None = None) -> BypassSummary:
         "--repo-id", default=None, help=f"the dataset's repo id (default per task: {REPO_IDS})"
     )
     parser.add_argument("--task", choices=sorted(ENVS), default="bypass")
+    parser.add_argument(
+        "--closure-prob",
+        type=float,
+        default=0.0,
+        help="gates task: the share of episodes with the inner or the outer pair of gates closed",
+    )
     args = parser.parse_args(argv)
+    if args.closure_prob and args.task != "gates":
+        parser.error("--closure-prob needs --task gates (only the gates task has gates to close)")
     summary = record_bypass_demos(
         args.root,
         args.episodes,
@@ -197,6 +246,7 @@ def main(argv: Sequence[str] | None = None) -> BypassSummary:
         args.max_steps,
         args.repo_id or REPO_IDS[args.task],
         args.task,
+        args.closure_prob,
     )
     print(json.dumps(summary.as_dict()))
     return summary
