@@ -88,3 +88,53 @@ def test_lerobot_eval_runs_the_bypass_env_type(tmp_path):
     )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2 and [t["task_group"] for t in info["per_task"]] == ["bypass"]
+
+
+def test_lerobot_eval_runs_the_gates_env_with_closed_gates_and_names_the_flag_when_it_is_missing(tmp_path):
+    """A lite policy trained on closed-gates demos reads the gate flags (observation.environment_state) and
+    `lerobot-eval --env.type=cfvla_gates --env.closure_prob=1` runs it; the env without closures does not give the
+    flags, and the run fails with a message that says which feature is missing and which option gives it."""
+    import os
+    import subprocess
+
+    from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
+
+    record_bypass_demos(
+        tmp_path / "dataset", 4, image_size=16, repo_id="local/cfvla_tiny", task="gates", closure_prob=1.0
+    )
+    args = [a for a in TINY_LITE_ARGS if "task_when_missing" not in a and "image_size" not in a]
+    run_cli(
+        [
+            str(BIN / "lerobot-train"),
+            *args,
+            "--policy.lite_image_size=16",
+            *train_args(tmp_path / "dataset", tmp_path / "train", 2, 2, 4),
+        ],
+        tmp_path,
+    )
+    pretrained = tmp_path / "train" / "checkpoints" / "000002" / "pretrained_model"
+    config = json.loads((pretrained / "config.json").read_text())
+    assert config["input_features"]["observation.environment_state"]["shape"] == [4]
+    evaluate = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={pretrained}",
+        "--policy.device=cpu",
+        "--env.type=cfvla_gates",
+        "--env.image_size=16",
+        "--env.max_episode_steps=20",
+        "--eval.n_episodes=2",
+        "--eval.batch_size=2",
+    ]
+    run_cli([*evaluate, "--env.closure_prob=1.0", f"--output_dir={tmp_path / 'eval'}"], tmp_path)
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 2
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    proc = subprocess.run(
+        [*evaluate, f"--output_dir={tmp_path / 'eval_open'}"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode != 0
+    assert "observation.environment_state" in proc.stderr and "--env.closure_prob" in proc.stderr
