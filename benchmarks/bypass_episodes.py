@@ -7,6 +7,7 @@ stall.
 
     python benchmarks/bypass_episodes.py <checkpoint> --policy num_inference_steps=2 --episodes 50
     python benchmarks/bypass_episodes.py <checkpoint> --task gates --episodes 100 --out episodes.json
+    python benchmarks/bypass_episodes.py <checkpoint> --task gates_closed --episodes 100   # per layout too
 
 On the gates task the collisions' posts tell a sampler that shrinks toward the mean of the routes (it hits the
 posts between gates, x = 0 and +-0.5) from one that is imprecise at the outer gates (x = +-1).
@@ -31,12 +32,16 @@ if str(ROOT) not in sys.path:  # run as a script (python benchmarks/bypass_episo
 from benchmarks.bypass.runner import PROFILES, evaluate  # noqa: E402
 from benchmarks.common.results import run_metadata  # noqa: E402
 from lerobot_policy_cfvla.bypass import GOAL, BypassEnv  # noqa: E402
+from lerobot_policy_cfvla.gates import GatesEnv  # noqa: E402
 
 
 def describe(states: np.ndarray, episode: dict, env: BypassEnv | None = None) -> dict:
     """One episode's summary from its agent positions (T, 2) and its ``classify`` record; a collision names the
-    obstacle it hit (``hit_x``: the x of the nearest obstacle's centre; ``env`` defaults to the bypass task's)."""
+    obstacle it hit (``hit_x``: the x of the nearest obstacle's centre, a closed gate's plug included when the
+    record names its ``layout``; ``env`` defaults to the bypass task's)."""
     env = env or BypassEnv()
+    if "layout" in episode and isinstance(env, GatesEnv):
+        env.use_layout(episode["layout"])
     distance = np.linalg.norm(states - GOAL, axis=1)
     summary = {
         **episode,
@@ -61,7 +66,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--profile", choices=sorted(PROFILES), default="full")
-    parser.add_argument("--task", choices=("bypass", "gates"), default="bypass")
+    parser.add_argument("--task", choices=("bypass", "gates", "gates_closed"), default="bypass")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None, help="also write the episodes and counts as JSON")
     args = parser.parse_args(argv)
@@ -78,6 +83,11 @@ def main(argv: list[str] | None = None) -> None:
         "routes": dict(Counter(r["route"] for r in rows)),
         "collisions_by_obstacle_x": dict(sorted(Counter(r["hit_x"] for r in rows if "hit_x" in r).items())),
     }
+    if any("layout" in r for r in rows):
+        counts["outcomes_by_layout"] = {
+            layout: dict(Counter(r["outcome"] for r in rows if r["layout"] == layout))
+            for layout in sorted({r["layout"] for r in rows})
+        }
     print(", ".join(f"{k}: {v}" for k, v in counts.items()))
     if args.out:
         meta = run_metadata(["python", "benchmarks/bypass_episodes.py", *(argv or [])])

@@ -26,3 +26,15 @@ def test_a_gates_collision_names_the_post_it_hit():
     assert row["outcome"] == "collision" and row["hit_x"] == 0.5
     through = np.array([[0.0, -0.8], [0.25, -0.15], [0.25, 0.2], [0.0, 0.8]])
     assert "hit_x" not in describe(through, classify(through, True, env), env)
+
+
+def test_a_collision_with_a_closed_gates_plug_names_the_plug():
+    from lerobot_policy_cfvla.gates import GatesEnv
+
+    env = GatesEnv(closure_prob=1.0)
+    into_the_plug = np.array([[0.0, -0.8], [0.25, -0.3], [0.25, -0.12]])  # inner gate at x = 0.25
+    env.use_layout("inner_closed")
+    episode = classify(into_the_plug, False, env) | {"layout": "inner_closed"}
+    env.use_layout("open")  # describe reads the layout from the record, whatever the env showed last
+    row = describe(into_the_plug, episode, env)
+    assert row["outcome"] == "collision" and row["hit_x"] == 0.25
