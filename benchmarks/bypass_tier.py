@@ -163,7 +163,8 @@ def in_layout(evaluations: list[dict], layout: str) -> list[dict]:
 
 def layout_cells(evaluations: list[dict], rows: list, layouts: tuple[str, ...]) -> dict[str, dict[str, dict]]:
     """Per layout (closed gates), per row: success over the episodes of that layout, a Wilson cell with per-seed
-    counts and the row's seeds (what ``pair_verdicts`` reads); a row without such episodes is left out."""
+    counts and the row's seeds (what ``pair_verdicts`` reads); a row with a seed that met no episode of the layout
+    is left out of that layout (its seeds would not match its cell)."""
     cells: dict[str, dict[str, dict]] = {layout: {} for layout in layouts}
     for row in rows:
         records = sorted((r for r in evaluations if r["row"] == row.id), key=lambda r: r["seed"])
@@ -184,7 +185,7 @@ def layout_cells(evaluations: list[dict], rows: list, layouts: tuple[str, ...]) 
 
 
 def layout_table(cells: dict[str, dict[str, dict]], verdicts: dict[str, list[dict]]) -> str:
-    """Markdown: each row's success per layout, then the main pairs' verdicts within each layout."""
+    """Markdown: each row's success per layout, then the verdicts within each layout (``LAYOUT_PAIRS``)."""
 
     def pct(c: dict) -> str:
         return f"{100 * c['rate']:.0f} [{100 * c['low']:.0f}, {100 * c['high']:.0f}] ({c['episodes']})"
@@ -517,7 +518,7 @@ def main(argv: list[str] | None = None) -> None:
         "",
         "The same evaluation from the command line: `lerobot-eval --policy.path=<checkpoint> "
         f"--env.type={env_config.type} "
-        + (f"--env.closure_prob={profile.closure_prob:.4g} " if profile.closure_prob else "")
+        + (f"--env.closure_prob={profile.closure_prob!r} " if profile.closure_prob else "")
         + f"--env.image_size={profile.image_size} --env.max_episode_steps={profile.max_episode_steps} "
         f"--eval.n_episodes={profile.eval_episodes} --eval.batch_size={n_envs} "
         f"--eval.use_async_envs=false --seed={profile.eval_start_seed}`",

@@ -30,9 +30,11 @@ def demo_chunks(
         for i, (observation, _) in enumerate(frames):
             states.append(features(observation))
             chunks.append(actions[i : i + horizon])
-    for layout in {layout for layout, _ in kept}:  # the recorder keeps the routes balanced in each layout
-        counts = [n for (other, _), n in kept.items() if other == layout]
-        assert max(counts) - min(counts) <= (0 if len(kept) == len(env.routes) else 1), kept
+    layouts = {layout for layout, _ in kept}
+    for layout in layouts:  # the recorder keeps the routes balanced in each layout: each open route, taken
+        open_routes = [r for r, flag in zip(env.routes, layout or [1] * len(env.routes), strict=True) if flag]
+        counts = [kept.get((layout, r), 0) for r in open_routes]
+        assert min(counts) > 0 and max(counts) - min(counts) <= (0 if len(layouts) == 1 else 1), kept
     return np.stack(states), np.stack(chunks)
 
 

@@ -160,11 +160,11 @@ def test_closure_draws_the_layouts_and_shows_them_in_the_state_and_the_image():
         assert np.count_nonzero(np.diff(grey) == 1) == len(env.open_routes)  # one gap per open gate
     assert set(seen) == set(LAYOUTS) and 70 <= seen["open"] <= 130  # a third open (100 expected)
     assert abs(seen["inner_closed"] - seen["outer_closed"]) <= 40
-    plain = (
-        GatesEnv()
-    )  # without closures nothing is drawn: the observation and the random stream are the task's
-    observation, _ = plain.reset(seed=0)
-    assert "environment_state" not in observation and plain.layout == "open"
+    # without closures nothing is drawn (the random stream is the task's: the pinned demos test below)
+    plain = GatesEnv()
+    plain.use_layout("inner_closed")
+    observation, _ = plain.reset(seed=0)  # a reset opens every gate again
+    assert "environment_state" not in observation and plain.layout == "open" and len(plain.obstacles()) == 5
     with pytest.raises(ValueError, match="closure_prob"):
         GatesEnv(closure_prob=1.5)
 
@@ -216,6 +216,7 @@ def test_recorded_demos_with_closures_hold_the_gate_flags_and_balance_routes_per
     argv = ["--task", "gates", "--closure-prob", "0.67", "--episodes", "12", "--root", str(tmp_path / "d")]
     summary = main(argv)
     assert sum(summary.layouts.values()) == 12 and set(summary.layouts) <= set(LAYOUTS)
+    env = GatesEnv()
     dataset = LeRobotDataset("local/cfvla_gates_demos", root=tmp_path / "d")
     assert dataset.meta.features["observation.environment_state"]["names"] == [
         "gate_-2_open",
@@ -223,11 +224,21 @@ def test_recorded_demos_with_closures_hold_the_gate_flags_and_balance_routes_per
         "gate_1_open",
         "gate_2_open",
     ]
-    layouts = Counter()
+    layouts, routes = Counter(), Counter()
     for episode in range(dataset.num_episodes):
-        first = dataset[int(dataset.meta.episodes["dataset_from_index"][episode])]
-        layouts[layout_of(first["observation.environment_state"].numpy())] += 1
+        start = int(dataset.meta.episodes["dataset_from_index"][episode])
+        end = int(dataset.meta.episodes["dataset_to_index"][episode])
+        layout = layout_of(dataset[start]["observation.environment_state"].numpy())
+        states = np.stack([dataset[i]["observation.state"].numpy() for i in range(start, end)])
+        crossing = np.flatnonzero(states[:, 1] >= 0)[0]
+        route = env.route_at(states[crossing, 0])
+        assert route in LAYOUTS[layout]  # through an open gate
+        layouts[layout] += 1
+        routes[(layout, route)] += 1
     assert layouts == Counter(summary.layouts)
+    for layout in layouts:  # balanced within each layout: its open gates' counts differ by at most one
+        counts = [routes[(layout, r)] for r in LAYOUTS[layout]]
+        assert max(counts) - min(counts) <= 1, routes
     with pytest.raises(SystemExit):
         main(["--closure-prob", "0.5", "--episodes", "2", "--root", str(tmp_path / "bypass")])
 
@@ -247,3 +258,24 @@ def test_the_config_declares_the_gate_flags_and_lerobot_maps_them():
         close_envs(envs)
     with pytest.raises(ValueError, match="closure_prob"):
         GatesEnvConfig(closure_prob=-0.1)
+
+
+def test_without_closures_the_recorded_episodes_are_the_ones_recorded_before_closures_existed():
+    """The demos (and so every cached bypass / gates training) are unchanged by closed gates: a hash of the first
+    8 noisy expert episodes of each task, pinned when closures were added (equal to the code before them)."""
+    import hashlib
+
+    from lerobot_policy_cfvla.bypass import BypassEnv
+    from lerobot_policy_cfvla.data.bypass_demos import expert_episodes
+
+    digests = {}
+    for env_class in (BypassEnv, GatesEnv):
+        digest = hashlib.sha256()
+        for side, frames, _ in expert_episodes(env_class(), 8):
+            digest.update(np.int64(side).tobytes())
+            for observation, action in frames:
+                digest.update(observation["pixels"].tobytes())
+                digest.update(observation["agent_pos"].tobytes())
+                digest.update(action.tobytes())
+        digests[env_class.__name__] = digest.hexdigest()[:16]
+    assert digests == {"BypassEnv": "a6c96924fee78ec8", "GatesEnv": "3854fdcdf8bda72f"}

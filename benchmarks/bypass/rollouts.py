@@ -104,7 +104,12 @@ def write_union(
     parts = root.with_name(root.name + ".rollouts")
     shutil.rmtree(parts, ignore_errors=True)
     demos = LeRobotDataset(REPO_ID, root=demos_root)
-    (task,) = demos.meta.tasks.index  # the env's one task string
+    tasks = list(demos.meta.tasks.index)
+    if len(tasks) != 1:
+        raise ValueError(
+            f"the demos at {demos_root} hold {len(tasks)} tasks {tasks}; a route task's demos hold one"
+        )
+    task = tasks[0]  # the env's one task string
     write_rollouts(
         episodes, parts, image_size, task, demos.meta.features.get(ENV_STATE, {}).get("names") or ()
     )

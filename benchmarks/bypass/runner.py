@@ -311,9 +311,16 @@ class BypassProfile:
     # per seed (the profile's eval_episodes when None; the last checkpoint is the final evaluation).
     curve_points: int = 1
     curve_eval_episodes: int | None = None
-    closure_prob: float = (
-        0.0  # gates_closed: the share of episodes with a pair of gates closed (in geometry())
-    )
+    # gates_closed: the share of episodes with a pair of gates closed (in the cache keys through geometry())
+    closure_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        # on another task, closed gates would train and evaluate under the open task's cache keys
+        if (self.task == "gates_closed") != (self.closure_prob > 0):
+            raise ValueError(
+                f"closure_prob={self.closure_prob} on task {self.task!r}: closed gates are the gates_closed task "
+                "(for_task('gates_closed')), and that task needs closure_prob > 0"
+            )
 
     def for_task(self, task: str) -> BypassProfile:
         """This profile on ``task``. The gates task records twice the demos (four routes, so each route has as

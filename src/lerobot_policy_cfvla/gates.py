@@ -133,9 +133,11 @@ class GatesEnv(BypassEnv):
     def start_episode(self) -> None:
         """Draw the episode's layout: with ``closure_prob`` the inner or the outer pair closed (evenly).
 
-        Nothing is drawn at ``closure_prob`` 0, so the random stream (and every episode) is the unclosed task's.
+        Nothing is drawn at ``closure_prob`` 0 (every gate opens again), so the random stream, and every episode,
+        is the unclosed task's.
         """
         if self.closure_prob == 0:
+            self.use_layout("open")
             return
         layout = "open"
         if self.np_random.random() < self.closure_prob:

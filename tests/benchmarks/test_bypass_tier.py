@@ -531,3 +531,34 @@ def test_success_per_layout_and_a_plug_collision_told_from_a_time_out():
     text = layout_table(cells, verdicts)
     assert "| flow NFE 2 (same ckpt) | 100 [" in text and "| 0 [0, 6] (60) |" in text
     assert "Within the episodes with inner pair shut:" in text
+
+
+def test_a_profile_with_closed_gates_on_another_task_is_refused():
+    with pytest.raises(ValueError, match="gates_closed"):
+        replace(PROFILES["full"].for_task("gates"), closure_prob=0.5)
+    with pytest.raises(ValueError, match="closure_prob > 0"):
+        replace(PROFILES["full"].for_task("gates_closed"), closure_prob=0.0)
+
+
+def test_evaluate_reads_each_episodes_layout_from_its_first_frame_and_classifies_with_its_plugs(monkeypatch):
+    import torch
+
+    import benchmarks.bypass.runner as runner
+
+    path = [[0.0, -0.8], [0.25, -0.3], [0.25, -0.12]]  # into the inner gate at x = 0.25
+    inner_shut, all_open = [1.0, 0.0, 0.0, 1.0], [1.0] * 4
+    episodes = {
+        "episode_index": torch.tensor([0, 0, 0, 1, 1, 1]),
+        "observation.state": torch.tensor(path + path),
+        "observation.environment_state": torch.tensor([inner_shut] * 3 + [all_open] * 3),
+    }
+    info = {"episodes": episodes, "per_episode": [{"success": False}, {"success": False}]}
+    monkeypatch.setattr(runner, "prepare_evaluation", lambda *a, **k: ({"gates": {0: None}}, *[None] * 5))
+    monkeypatch.setattr(runner, "eval_policy", lambda **kwargs: info)
+    monkeypatch.setattr(runner, "close_envs", lambda envs: None)
+    profile = replace(PROFILES["quick"].for_task("gates_closed"), eval_episodes=2)
+    result = runner.evaluate("unused", {}, profile)
+    assert result["episodes"] == [
+        {"outcome": "collision", "route": 0, "layout": "inner_closed"},  # its plug
+        {"outcome": "timeout", "route": 0, "layout": "open"},  # the same path with every gate open
+    ]

@@ -35,12 +35,12 @@ class LiteContext:
     padding: Tensor  # (B, N) True where a token is padding
 
 
-def _require(batch: dict, key: str, input_feature: bool = False) -> Tensor:
+def _require(batch: dict, key: str) -> Tensor:
     if key not in batch:
         source = (
             f" '{key}' is one of the policy's input features (config.input_features): evaluate it on an env or "
             "dataset that provides it (for cfvla_gates trained with closed gates, pass --env.closure_prob)."
-            if input_feature
+            if key == OBS_ENV_STATE
             else ""
         )
         raise KeyError(
@@ -263,7 +263,7 @@ class LiteBackbone(Backbone):
         token_ids, token_mask = trim_trailing_padding(token_ids, token_mask)
         parts = self._image_tokens(batch)
         for i, key in enumerate(self.state_keys):
-            state = _require(batch, key, input_feature=True)  # (B, S)
+            state = _require(batch, key)  # (B, S)
             parts.append((self.state_proj[str(i)](state) + self.state_type[i])[:, None])
         length = token_ids.shape[1]
         parts.append(self.token_embed(token_ids) + self.token_pos[:length])
