@@ -440,7 +440,7 @@ def main(argv: list[str] | None = None) -> None:
     d = outcome["dataset"]
     n_envs = min(profile.eval_batch_size, profile.eval_episodes)
     lines = [
-        f"# {args.task.capitalize()} tier ({args.profile} profile)",
+        f"# {args.task.replace('_', ' ').capitalize()} tier ({args.profile} profile)",
         "",
         f"Commit `{meta['git_commit'][:12]}`{' (with local changes)' if meta['git_dirty'] else ''}, "
         f"{meta['machine']['processor']}, {meta['machine']['cpu_count']} CPUs, torch {meta['torch']}, lerobot "
