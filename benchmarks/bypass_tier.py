@@ -477,8 +477,9 @@ def main(argv: list[str] | None = None) -> None:
         *(
             [
                 "Success per layout of open gates (each episode's layout is drawn at reset: a third all open, "
-                "a third with the inner pair shut, a third with the outer pair shut; a sampler that drifts from the "
-                "outer gates toward the inner ones fails where the inner pair is shut). Pairs by the rule given "
+                "a third with the inner pair shut, a third with the outer pair shut; with the inner pair shut a "
+                "sampler that drifted from the outer gates toward the inner ones would collide). Pairs by the rule "
+                "given "
                 "with the main pairs below:",
                 "",
                 layout_table(by_layout, layout_pairs),

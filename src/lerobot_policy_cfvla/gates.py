@@ -16,9 +16,11 @@ Closed gates (``closure_prob`` > 0, ``--env.closure_prob``): here flow NFE 2 pas
 than the demos (it shrinks toward the inner ones, nearer the mean), yet lost no success, since every gate is as
 passable. With probability ``closure_prob`` an episode closes a pair of gates instead, the inner pair or the outer
 pair (evenly; a closed gate is plugged by a post at its centre), and the expert picks one of the two open gates.
-Then a sampler that drifts from the outer gates toward the inner ones collides whenever the inner pair is shut:
-losing modes costs success. Which gates are open is in the image and in ``environment_state`` (one flag per gate,
-1 open, from left to right; LeRobot maps it to ``observation.environment_state``), so a policy can know it.
+A sampler that drifts from the outer gates toward the inner ones was meant to collide whenever the inner pair
+is shut, so that losing modes would cost success; the first probe (README, Benchmarks) found that flow NFE 2
+drifts only toward the observation's own open gates, and did not. Which gates are open is in the image and in
+``environment_state`` (one flag per gate, 1 open, from left to right; LeRobot maps it to
+``observation.environment_state``), so a policy can know it.
 
 Everything else is the bypass task's: the point agent, its actions, observations (``agent_pos``, ``pixels``) and
 ``info`` (``is_success``, ``collided``, ``route``: -2, -1, 1, 2 for the gates from left to right, 0 before the
