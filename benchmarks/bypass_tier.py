@@ -47,6 +47,7 @@ from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.common.stats import success_cell  # noqa: E402
 from benchmarks.sim.report import curve_table, learning_curves, plot_learning_curves  # noqa: E402
 from benchmarks.sim.rows import SimRow, cli_fields, policy_fields  # noqa: E402
+from lerobot_policy_cfvla.gates import LAYOUTS  # noqa: E402
 
 # per task, what its table says: the routes' names (their order is the env's ``routes``), what "committed" and
 # "collided" mean, and the outer routes whose share measures mode coverage
@@ -67,7 +68,7 @@ TASKS = {
         "committed": "the agent passed the wall through a gate",
         "collided": "it hit a post or a closed gate's plug",
         "outer_routes": (-2, 2),
-        "layouts": ("open", "inner_closed", "outer_closed"),
+        "layouts": tuple(LAYOUTS),
     },
 }
 LAYOUT_NAMES = {"open": "all open", "inner_closed": "inner pair shut", "outer_closed": "outer pair shut"}
@@ -162,25 +163,14 @@ def in_layout(evaluations: list[dict], layout: str) -> list[dict]:
 
 
 def layout_cells(evaluations: list[dict], rows: list, layouts: tuple[str, ...]) -> dict[str, dict[str, dict]]:
-    """Per layout (closed gates), per row: success over the episodes of that layout, a Wilson cell with per-seed
-    counts and the row's seeds (what ``pair_verdicts`` reads); a row with a seed that met no episode of the layout
-    is left out of that layout (its seeds would not match its cell)."""
-    cells: dict[str, dict[str, dict]] = {layout: {} for layout in layouts}
-    for row in rows:
-        records = sorted((r for r in evaluations if r["row"] == row.id), key=lambda r: r["seed"])
-        for layout in layouts:
-            per_seed = []
-            for r in records:
-                outcomes = [e["outcome"] for e in r["result"]["episodes"] if e.get("layout") == layout]
-                per_seed.append([outcomes.count("success"), len(outcomes)])
-            if records and all(n for _, n in per_seed):
-                cell = success_cell(sum(k for k, _ in per_seed), sum(n for _, n in per_seed))
-                cells[layout][row.id] = {
-                    "row": row.id,
-                    "label": row.label,
-                    "seeds": [r["seed"] for r in records],
-                    "success": cell | {"per_seed": per_seed},
-                }
+    """Per layout (closed gates), per row: ``aggregate``'s entry over the episodes of that layout (its ``success``
+    cell with per-seed counts and its seeds, what ``pair_verdicts`` reads); a row with a seed that met no episode of
+    the layout is left out of that layout (its seeds would not match its cell)."""
+    seeds = {row.id: sorted(r["seed"] for r in evaluations if r["row"] == row.id) for row in rows}
+    cells: dict[str, dict[str, dict]] = {}
+    for layout in layouts:
+        entries = aggregate(in_layout(evaluations, layout), rows)
+        cells[layout] = {e["row"]: e for e in entries if e["seeds"] == seeds[e["row"]]}
     return cells
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from lerobot.utils.constants import OBS_ENV_STATE
 
 from ..bypass import TASK, BypassEnv
 from ..gates import GatesEnv, layout_of
@@ -37,7 +38,7 @@ from ..gates import GatesEnv, layout_of
 logger = logging.getLogger(__name__)
 
 REPO_ID = "local/cfvla_bypass_demos"
-ENV_STATE = "observation.environment_state"
+ENV_STATE = OBS_ENV_STATE  # the demos' key of the gates' flags (LeRobot's name)
 REPO_IDS = {"bypass": REPO_ID, "gates": "local/cfvla_gates_demos"}  # the command line's default per --task
 # the tasks this recorder knows (--task) and their envs
 ENVS: dict[str, type[BypassEnv]] = {"bypass": BypassEnv, "gates": GatesEnv}
