@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script (python benchmarks/bypass_episodes.py), as documented
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.bypass.runner import PROFILES, evaluate  # noqa: E402
+from benchmarks.bypass.runner import PROFILES, TASK_NAMES, evaluate  # noqa: E402
 from benchmarks.common.results import run_metadata  # noqa: E402
 from lerobot_policy_cfvla.bypass import GOAL, BypassEnv  # noqa: E402
 from lerobot_policy_cfvla.gates import GatesEnv  # noqa: E402
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--profile", choices=sorted(PROFILES), default="full")
-    parser.add_argument("--task", choices=("bypass", "gates", "gates_closed"), default="bypass")
+    parser.add_argument("--task", choices=TASK_NAMES, default="bypass")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None, help="also write the episodes and counts as JSON")
     args = parser.parse_args(argv)

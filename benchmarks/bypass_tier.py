@@ -69,6 +69,28 @@ TASKS = {
         "collided": "it hit a post or a closed gate's plug",
         "outer_routes": (-2, 2),
         "layouts": tuple(LAYOUTS),
+        "layout_caption": "a third all open, a third with the inner pair shut, a third with the outer pair shut; "
+        "with the inner pair shut a sampler that drifted from the outer gates toward the inner ones would collide",
+    },
+    "gates_hidden_inner": {
+        "route_names": "gates from left to right",
+        "committed": "the agent passed the wall through a gate",
+        "collided": "it hit a post or a closed gate's unseen plug",
+        "outer_routes": (-2, 2),
+        "layouts": ("open", "inner_closed"),
+        "layout_caption": "half all open, half with the inner pair shut, unseen by the policy; with the inner "
+        "pair shut only an outer gate passes, so a row's success there is the share of its episodes that aim "
+        "outward (the demos' 75%) times its execution",
+    },
+    "gates_hidden_outer": {
+        "route_names": "gates from left to right",
+        "committed": "the agent passed the wall through a gate",
+        "collided": "it hit a post or a closed gate's unseen plug",
+        "outer_routes": (-2, 2),
+        "layouts": ("open", "outer_closed"),
+        "layout_caption": "half all open, half with the outer pair shut, unseen by the policy (the mirror of "
+        "gates_hidden_inner); with the outer pair shut only an inner gate passes, so a row's success there is "
+        "the share of its episodes that aim inward (the demos' 75%) times its execution",
     },
 }
 LAYOUT_NAMES = {"open": "all open", "inner_closed": "inner pair shut", "outer_closed": "outer pair shut"}
@@ -261,6 +283,22 @@ def route_counts(summary: dict, routes: tuple[int, ...]) -> str:
     if "routes" not in summary or len(routes) == 2:
         return f"{summary['left']} left, {summary['right']} right"
     return "per gate " + " / ".join(str(summary["routes"][str(k)]) for k in routes)
+
+
+def outer_share(summary: dict, outer: tuple[int, ...]) -> float:
+    """The share of the demos' episodes through an ``outer`` gate (``summary['routes']``: episodes per route)."""
+    routes = {int(k): n for k, n in (summary.get("routes") or {}).items()}
+    return sum(routes.get(r, 0) for r in outer) / max(1, sum(routes.values()))
+
+
+def closure_flags(profile: BypassProfile) -> str:
+    """The ``--env.*`` flags of the profile's closed gates for ``lerobot-eval`` ("" on a task without)."""
+    if not profile.closure_prob:
+        return ""
+    flags = f"--env.closure_prob={profile.closure_prob!r} "
+    if profile.closed_pair != "either":
+        flags += f"--env.closed_pair={profile.closed_pair} "
+    return flags + ("--env.closure_hidden=true " if profile.closure_hidden else "")
 
 
 def layout_counts(summary: dict) -> str:
@@ -466,11 +504,8 @@ def main(argv: list[str] | None = None) -> None:
         ),
         *(
             [
-                "Success per layout of open gates (each episode's layout is drawn at reset: a third all open, "
-                "a third with the inner pair shut, a third with the outer pair shut; with the inner pair shut a "
-                "sampler that drifted from the outer gates toward the inner ones would collide). Pairs by the rule "
-                "given "
-                "with the main pairs below:",
+                f"Success per layout of open gates (each episode's layout is drawn at reset: "
+                f"{task.get('layout_caption')}). Pairs by the rule given with the main pairs below:",
                 "",
                 layout_table(by_layout, layout_pairs),
             ]
@@ -480,7 +515,8 @@ def main(argv: list[str] | None = None) -> None:
         *(
             [
                 "Mode coverage: the passes through an outer gate, as a share of each row's committed episodes "
-                "(the demos: 50%) and of all its episodes. A sampler that shrinks toward the mean of the routes "
+                f"(the demos, over all their episodes: {outer_share(d, task.get('outer_routes', ())):.0%}) and of "
+                "all its episodes. A sampler that shrinks toward the mean of the routes "
                 "favours the inner gates. The share shows which gates a row gets through, not which it aims at: "
                 "an episode that hits a post has no gate, and if outer gates were harder to pass, a less precise "
                 "row would show a lower share without shrinking (the share of all episodes has one denominator "
@@ -509,7 +545,7 @@ def main(argv: list[str] | None = None) -> None:
         "",
         "The same evaluation from the command line: `lerobot-eval --policy.path=<checkpoint> "
         f"--env.type={env_config.type} "
-        + (f"--env.closure_prob={profile.closure_prob!r} " if profile.closure_prob else "")
+        + closure_flags(profile)
         + f"--env.image_size={profile.image_size} --env.max_episode_steps={profile.max_episode_steps} "
         f"--eval.n_episodes={profile.eval_episodes} --eval.batch_size={n_envs} "
         f"--eval.use_async_envs=false --seed={profile.eval_start_seed}`",

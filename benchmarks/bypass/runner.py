@@ -28,7 +28,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_policy_cfvla.bypass import BypassEnv, BypassEnvConfig, BypassGeometry
 from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
-from lerobot_policy_cfvla.gates import GatesEnv, GatesEnvConfig, GatesGeometry, layout_of
+from lerobot_policy_cfvla.gates import GatesEnvConfig, GatesGeometry, layout_of
 
 from ..common.results import ResultCache, RunSpec, config_key
 from ..sim.dataset import REPO_ID
@@ -285,6 +285,15 @@ GATES_ROW_IDS = (
 
 
 CLOSURE_PROB = 2 / 3  # gates_closed: a third of the episodes each all open, inner pair shut, outer pair shut
+# the tasks with closed gates (GatesEnv's closure settings): shown closures, either pair (a third of the
+# episodes each all open, inner pair shut, outer pair shut); hidden closures of the inner pair in half the
+# episodes, and its mirror, the outer pair (see gates.py)
+CLOSED_TASKS: dict[str, dict[str, Any]] = {
+    "gates_closed": {"closure_prob": CLOSURE_PROB, "closed_pair": "either", "closure_hidden": False},
+    "gates_hidden_inner": {"closure_prob": 0.5, "closed_pair": "inner", "closure_hidden": True},
+    "gates_hidden_outer": {"closure_prob": 0.5, "closed_pair": "outer", "closure_hidden": True},
+}
+TASK_NAMES = ("bypass", "gates", *CLOSED_TASKS)
 
 
 @dataclass(frozen=True)
@@ -304,23 +313,29 @@ class BypassProfile:
     demo_seed: int = 0
     eval_start_seed: int = 1000
     eval_batch_size: int = 10
-    task: str = (
-        "bypass"  # or "gates" (GatesEnv: four gates in a wall), "gates_closed" (some shut); see for_task
-    )
+    task: str = "bypass"  # or "gates" (GatesEnv: four gates in a wall), or one of CLOSED_TASKS; see for_task
     # Learning curve: checkpoints saved every steps / curve_points steps, each evaluated on curve_eval_episodes
     # per seed (the profile's eval_episodes when None; the last checkpoint is the final evaluation).
     curve_points: int = 1
     curve_eval_episodes: int | None = None
-    # gates_closed: the share of episodes with a pair of gates closed (in the cache keys through geometry())
+    # CLOSED_TASKS: the share of episodes with a pair of gates closed, which pair, and whether the closures are
+    # hidden (in the cache keys through geometry())
     closure_prob: float = 0.0
+    closed_pair: str = "either"
+    closure_hidden: bool = False
 
     def __post_init__(self) -> None:
         # on another task, closed gates would train and evaluate under the open task's cache keys
-        if (self.task == "gates_closed") != (self.closure_prob > 0):
+        shaped = self.closure_prob > 0 or self.closed_pair != "either" or self.closure_hidden
+        if (self.task in CLOSED_TASKS) != shaped or (shaped and self.closure_prob == 0):
             raise ValueError(
-                f"closure_prob={self.closure_prob} on task {self.task!r}: closed gates are the gates_closed task "
-                "(for_task('gates_closed')), and that task needs closure_prob > 0"
+                f"closures {self.closures()} on task {self.task!r}: closed gates are the tasks "
+                f"{sorted(CLOSED_TASKS)} (for_task), and those need closure_prob > 0"
             )
+
+    def closures(self) -> dict[str, Any]:
+        """The closure settings (``GatesEnv``'s keyword arguments)."""
+        return {k: getattr(self, k) for k in ("closure_prob", "closed_pair", "closure_hidden")}
 
     def for_task(self, task: str) -> BypassProfile:
         """This profile on ``task``. The gates task records twice the demos (four routes, so each route has as
@@ -329,7 +344,9 @@ class BypassProfile:
         evaluates 5x the episodes (100 per seed on the full profile: 300 per row, enough to separate 15 points;
         an episode costs milliseconds) and trains twice the steps with a learning curve of 6 checkpoints (2 on a
         smoke profile): at the bypass budget (1500 steps) flow NFE 10 still hit the posts between gates in ~50% of
-        episodes, as often as NFE 2 and NFE 1 (2026-12-23, seeds 0-1, 20 episodes each)."""
+        episodes, as often as NFE 2 and NFE 1 (2026-12-23, seeds 0-1, 20 episodes each). The tasks with closed
+        gates record 3x the gates task's demos; the hidden ones evaluate 3x its episodes too (300 per seed), since
+        there a row's gate choice moves its success by a fraction of its execution's."""
         if task == "bypass":
             return replace(self, task=task)
         if task == "gates":
@@ -342,24 +359,28 @@ class BypassProfile:
                 steps=2 * self.steps,
                 curve_points=6 if self.steps >= 600 else 2,
             )
-        if task == "gates_closed":
-            # the gates task's budget, with 3x its demos: a third of them all open (about the gates task's 50 per
-            # gate on the full profile), a third each with the inner or the outer pair shut (about 100 per gate)
+        if task in CLOSED_TASKS:
+            # the gates task's budget, with 3x its demos (gates_closed: a third of them all open, about the gates
+            # task's 50 per gate on the full profile, a third each with the inner or the outer pair shut)
             gates = self.for_task("gates")
-            return replace(gates, task=task, closure_prob=CLOSURE_PROB, demos=3 * gates.demos)
-        raise ValueError(f"unknown task {task!r}; choose 'bypass', 'gates' or 'gates_closed'")
+            closures = CLOSED_TASKS[task]
+            episodes = 3 * gates.eval_episodes if closures["closure_hidden"] else gates.eval_episodes
+            return replace(gates, task=task, demos=3 * gates.demos, eval_episodes=episodes, **closures)
+        raise ValueError(f"unknown task {task!r}; choose from {list(TASK_NAMES)}")
 
     @property
     def env_task(self) -> str:
         """The recorder's task (``bypass_demos --task``): the gates task with or without closed gates."""
-        return "gates" if self.task == "gates_closed" else self.task
+        return "gates" if self.task in CLOSED_TASKS else self.task
 
     def geometry(self) -> dict[str, Any]:
         """The task's geometry as the cache keys hold it (the bypass task's as before the gates task existed)."""
         if self.task == "gates":
             return {"task": "gates", **asdict(GatesGeometry())}
-        if self.task == "gates_closed":
+        if self.task == "gates_closed":  # its keys as before hidden closures existed
             return {"task": self.task, **asdict(GatesGeometry()), "closure_prob": self.closure_prob}
+        if self.task in CLOSED_TASKS:
+            return {"task": self.task, **asdict(GatesGeometry()), **self.closures()}
         return asdict(BypassGeometry())
 
     def sim_profile(self) -> SimProfile:
@@ -381,13 +402,13 @@ class BypassProfile:
     def env_config(self) -> BypassEnvConfig:
         sizes = {"image_size": self.image_size, "max_episode_steps": self.max_episode_steps}
         if self.env_task == "gates":
-            return GatesEnvConfig(**sizes, closure_prob=self.closure_prob)
+            return GatesEnvConfig(**sizes, **self.closures())
         return BypassEnvConfig(**sizes)
 
     def key_settings(self) -> dict[str, Any]:
         """The settings a training depends on (the task is in ``geometry()``; evaluation episodes are not; a
         learning curve adds its checkpoints' spacing, ``save_freq``)."""
-        skip = ("seeds", "eval_episodes", "task", "curve_points", "curve_eval_episodes", "closure_prob")
+        skip = ("seeds", "eval_episodes", "task", "curve_points", "curve_eval_episodes", *self.closures())
         settings = {k: v for k, v in self.as_dict().items() if k not in skip}
         if self.curve_points > 1:
             settings["save_freq"] = self.steps // self.curve_points
@@ -446,7 +467,7 @@ def ensure_dataset(profile: BypassProfile, work_dir: Path) -> tuple[Path, dict]:
         max_episode_steps=profile.max_episode_steps,
         repo_id=REPO_ID,
         task=profile.env_task,
-        closure_prob=profile.closure_prob,
+        **profile.closures(),
     ).as_dict()
     marker.write_text(json.dumps({"settings": settings, "summary": summary}, indent=1))
     return root, json.loads(json.dumps(summary))  # as a later run reads it from the marker (str route keys)
@@ -501,14 +522,21 @@ def evaluate(
     states = episodes["observation.state"].numpy()
     successes = [bool(e["success"]) for e in info["per_episode"]]
     per_episode = [states[index == i] for i in range(len(successes))]
-    env = env_config.env_class(image_size=profile.image_size, max_episode_steps=profile.max_episode_steps)
-    # closed gates: each episode's layout, from its first frame's gate flags (its plugs are obstacles too)
+    env = env_config.env_class(**env_config.gym_kwargs)
+    # closed gates: each episode's layout, drawn again by a reset with its seed (its plugs are obstacles too),
+    # and checked against its first frame's gate flags where the policy saw them
     flags = episodes[OBS_ENV_STATE].numpy() if OBS_ENV_STATE in episodes else None
     outcomes = []
     for i, (s, success) in enumerate(zip(per_episode, successes, strict=True)):
-        layout = None if flags is None else layout_of(flags[index == i][0])
-        if layout is not None and isinstance(env, GatesEnv):
-            env.use_layout(layout)
+        layout = None
+        if profile.closure_prob:
+            env.reset(seed=info["per_episode"][i]["seed"])
+            layout = env.layout
+            if flags is not None and layout_of(flags[index == i][0]) != layout:
+                raise RuntimeError(
+                    f"episode {i}: its seed draws the layout {layout!r} but its frames flag "
+                    f"{layout_of(flags[index == i][0])!r}; eval_policy's seeds no longer match its episodes"
+                )
         outcomes.append(classify(s, success, env) | ({} if layout is None else {"layout": layout}))
     result = {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
     if keep_episode_data:

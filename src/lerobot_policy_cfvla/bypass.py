@@ -95,6 +95,10 @@ class BypassEnv(gym.Env):
         """Return the round obstacles: ``[(centre, radius), ...]``."""
         return [(OBSTACLE, self.geometry.obstacle_radius)]
 
+    def drawn_obstacles(self) -> list[tuple[np.ndarray, float]]:
+        """Return the obstacles the image shows (every one here; a task with unseen obstacles overrides it)."""
+        return self.obstacles()
+
     def route_at(self, x: float) -> int:
         """Return the route of an agent crossing ``crossing_y`` at ``x``: -1 left of the obstacle, +1 right."""
         return -1 if x < OBSTACLE[0] else 1
@@ -123,7 +127,7 @@ class BypassEnv(gym.Env):
     def _draw_background(self) -> np.ndarray:
         x, y = self._pixel_grid()
         image = np.full((self.image_size, self.image_size, 3), 255, dtype=np.uint8)
-        for centre, radius in self.obstacles():
+        for centre, radius in self.drawn_obstacles():
             image[np.hypot(x - centre[0], y - centre[1]) <= radius] = (120, 120, 120)
         image[np.hypot(x - GOAL[0], y - GOAL[1]) <= self.geometry.goal_radius] = (40, 180, 40)
         return image

@@ -22,6 +22,14 @@ drifts only toward the observation's own open gates, and did not. Which gates ar
 ``environment_state`` (one flag per gate, 1 open, from left to right; LeRobot maps it to
 ``observation.environment_state``), so a policy can know it.
 
+Hidden closures (``closure_hidden``, ``--env.closure_hidden=true``, with ``closed_pair`` ``inner`` or ``outer``):
+the plugs are neither drawn nor flagged, so no policy can see them, while the expert (who knows the layout) still
+goes through an open gate. Which gate the demos take then carries what the expert knew: with the inner pair shut
+in half the episodes, the demos pass an outer gate 3 times in 4, and a policy that samples the demos' gates picks
+an open one 7 times in 8 (one that takes the inner gates only, 1 in 2). Here a sampler's mode weights are its
+success: one that loses the outer modes collides more with the inner pair hidden-shut, and less with the outer
+pair hidden-shut (``closed_pair="outer"``, the mirror task, to tell the effect from a choice that favours a row).
+
 Everything else is the bypass task's: the point agent, its actions, observations (``agent_pos``, ``pixels``) and
 ``info`` (``is_success``, ``collided``, ``route``: -2, -1, 1, 2 for the gates from left to right, 0 before the
 wall). Importing the plugin registers the type: ``lerobot-eval --env.type=cfvla_gates --policy.path=...``.
@@ -50,6 +58,24 @@ LAYOUTS: dict[str, tuple[int, ...]] = {
     "inner_closed": (-2, 2),
     "outer_closed": (-1, 1),
 }
+# closed_pair: which layouts a closure draws (evenly)
+CLOSED_PAIRS: dict[str, tuple[str, ...]] = {
+    "either": ("inner_closed", "outer_closed"),
+    "inner": ("inner_closed",),
+    "outer": ("outer_closed",),
+}
+
+
+def check_closures(closure_prob: float, closed_pair: str, closure_hidden: bool, prefix: str = "") -> None:
+    """Raise ValueError naming the bad closure setting (``prefix``: how the user spells the fields, e.g. --env.)."""
+    if not 0.0 <= closure_prob <= 1.0:
+        raise ValueError(
+            f"{prefix}closure_prob is the share of episodes with closed gates, in [0, 1]; got {closure_prob}"
+        )
+    if closed_pair not in CLOSED_PAIRS:
+        raise ValueError(f"{prefix}closed_pair must be one of {sorted(CLOSED_PAIRS)}; got {closed_pair!r}")
+    if closure_hidden and closure_prob == 0:
+        raise ValueError(f"{prefix}closure_hidden hides closed gates: set {prefix}closure_prob > 0 too")
 
 
 def layout_of(open_flags: np.ndarray) -> str:
@@ -118,32 +144,40 @@ class GatesEnv(BypassEnv):
         max_episode_steps: int = 80,
         geometry: GatesGeometry | None = None,
         closure_prob: float = 0.0,
+        closed_pair: str = "either",
+        closure_hidden: bool = False,
     ) -> None:
-        if not 0.0 <= closure_prob <= 1.0:
-            raise ValueError(f"closure_prob is a probability, in [0, 1]; got {closure_prob}")
+        check_closures(closure_prob, closed_pair, closure_hidden)
         self.closure_prob = closure_prob
+        self.closed_pair = closed_pair
+        self.closure_hidden = closure_hidden
         self.layout = "open"
         super().__init__(image_size, max_episode_steps, geometry or GatesGeometry())
         self.task_description = self.task = GATES_TASK
-        if closure_prob > 0:
+        if self.shows_layout:
             self.observation_space["environment_state"] = gym.spaces.Box(0.0, 1.0, (len(self.routes),))
+
+    @property
+    def shows_layout(self) -> bool:
+        """Whether the observation flags the open gates (``environment_state``): gates can close, not hidden."""
+        return self.closure_prob > 0 and not self.closure_hidden
 
     @property
     def open_routes(self) -> tuple[int, ...]:
         return LAYOUTS[self.layout]
 
     def start_episode(self) -> None:
-        """Draw the episode's layout: with ``closure_prob`` the inner or the outer pair closed (evenly).
+        """Draw the episode's layout: with ``closure_prob`` a pair closed (``closed_pair``: either, evenly).
 
         Nothing is drawn at ``closure_prob`` 0 (every gate opens again), so the random stream, and every episode,
-        is the unclosed task's.
+        is the unclosed task's; a single closable pair draws no pair.
         """
         if self.closure_prob == 0:
             self.use_layout("open")
             return
-        layout = "open"
+        layout, choices = "open", CLOSED_PAIRS[self.closed_pair]
         if self.np_random.random() < self.closure_prob:
-            layout = ("inner_closed", "outer_closed")[int(self.np_random.integers(2))]
+            layout = choices[int(self.np_random.integers(len(choices)))] if len(choices) > 1 else choices[0]
         self.use_layout(layout)
 
     def use_layout(self, layout: str) -> None:
@@ -160,9 +194,15 @@ class GatesEnv(BypassEnv):
         closed = [g.gate_x(r) for r in self.routes if r not in self.open_routes]
         return [(np.array([x, 0.0]), g.post_radius) for x in (*g.post_x, *closed)]
 
+    def drawn_obstacles(self) -> list[tuple[np.ndarray, float]]:
+        """Return the obstacles the image shows: every one, or the wall's posts only when closures are hidden."""
+        if self.closure_hidden:
+            return [(np.array([x, 0.0]), self.geometry.post_radius) for x in self.geometry.post_x]
+        return self.obstacles()
+
     def _observation(self) -> dict[str, np.ndarray]:
         observation = super()._observation()
-        if self.closure_prob > 0:
+        if self.shows_layout:
             flags = [float(r in self.open_routes) for r in self.routes]
             observation["environment_state"] = np.array(flags, dtype=np.float32)
         return observation
@@ -185,20 +225,22 @@ class GatesEnvConfig(BypassEnvConfig):
     env_class: ClassVar[type[BypassEnv]] = GatesEnv
     task: str | None = "gates"
     max_episode_steps: int = 80
-    closure_prob: float = 0.0  # the share of episodes with the inner or the outer pair of gates closed
+    closure_prob: float = 0.0  # the share of episodes with a pair of gates closed
+    closed_pair: str = (
+        "either"  # which pair a closure shuts: "either" (inner or outer, evenly), "inner", "outer"
+    )
+    closure_hidden: bool = False  # closed gates neither drawn nor flagged (the expert still avoids them)
 
     def __post_init__(self) -> None:
-        """Validate ``closure_prob``; declare the gates' flags (``environment_state``) when gates can close."""
-        if not 0.0 <= self.closure_prob <= 1.0:
-            raise ValueError(
-                f"--env.closure_prob is the share of episodes with closed gates, in [0, 1]; got {self.closure_prob}"
-            )
+        """Validate the closures; declare the gates' flags (``environment_state``) when the layout is shown."""
+        check_closures(self.closure_prob, self.closed_pair, self.closure_hidden, prefix="--env.")
         super().__post_init__()
-        if self.closure_prob > 0:
+        if self.closure_prob > 0 and not self.closure_hidden:
             n_gates = len(self.env_class.routes)
             self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(n_gates,))
             self.features_map["environment_state"] = OBS_ENV_STATE
 
     @property
     def gym_kwargs(self) -> dict:
-        return super().gym_kwargs | {"closure_prob": self.closure_prob}
+        names = ("closure_prob", "closed_pair", "closure_hidden")
+        return super().gym_kwargs | {name: getattr(self, name) for name in names}

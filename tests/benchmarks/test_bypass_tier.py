@@ -540,25 +540,53 @@ def test_a_profile_with_closed_gates_on_another_task_is_refused():
         replace(PROFILES["full"].for_task("gates_closed"), closure_prob=0.0)
 
 
-def test_evaluate_reads_each_episodes_layout_from_its_first_frame_and_classifies_with_its_plugs(monkeypatch):
+def seed_of(profile, layout: str) -> int:
+    """The first env seed from 1000 whose reset draws ``layout`` on ``profile``'s env."""
+    env = profile.env_config().env_class(**profile.env_config().gym_kwargs)
+    return next(s for s in range(1000, 1100) if env.reset(seed=s) and env.layout == layout)
+
+
+def evaluate_two_paths(monkeypatch, task: str, seeds: list[int], flags: list | None) -> dict:
+    """``evaluate`` on two recorded episodes (into the inner gate at x = 0.25, neither a success) of ``seeds``."""
     import torch
 
     import benchmarks.bypass.runner as runner
 
-    path = [[0.0, -0.8], [0.25, -0.3], [0.25, -0.12]]  # into the inner gate at x = 0.25
-    inner_shut, all_open = [1.0, 0.0, 0.0, 1.0], [1.0] * 4
-    episodes = {
-        "episode_index": torch.tensor([0, 0, 0, 1, 1, 1]),
-        "observation.state": torch.tensor(path + path),
-        "observation.environment_state": torch.tensor([inner_shut] * 3 + [all_open] * 3),
-    }
-    info = {"episodes": episodes, "per_episode": [{"success": False}, {"success": False}]}
+    path = [[0.0, -0.8], [0.25, -0.3], [0.25, -0.12]]
+    episodes = {"episode_index": torch.tensor([0, 0, 0, 1, 1, 1]), "observation.state": torch.tensor(path + path)}
+    if flags is not None:
+        episodes["observation.environment_state"] = torch.tensor([flags[0]] * 3 + [flags[1]] * 3)
+    info = {"episodes": episodes, "per_episode": [{"success": False, "seed": s} for s in seeds]}
     monkeypatch.setattr(runner, "prepare_evaluation", lambda *a, **k: ({"gates": {0: None}}, *[None] * 5))
     monkeypatch.setattr(runner, "eval_policy", lambda **kwargs: info)
     monkeypatch.setattr(runner, "close_envs", lambda envs: None)
-    profile = replace(PROFILES["quick"].for_task("gates_closed"), eval_episodes=2)
-    result = runner.evaluate("unused", {}, profile)
+    profile = replace(PROFILES["quick"].for_task(task), eval_episodes=2)
+    return runner.evaluate("unused", {}, profile)
+
+
+def test_evaluate_draws_each_episodes_layout_from_its_seed_and_classifies_with_its_plugs(monkeypatch):
+    profile = PROFILES["quick"].for_task("gates_closed")
+    seeds = [seed_of(profile, "inner_closed"), seed_of(profile, "open")]
+    inner_shut, all_open = [1.0, 0.0, 0.0, 1.0], [1.0] * 4
+    result = evaluate_two_paths(monkeypatch, "gates_closed", seeds, [inner_shut, all_open])
     assert result["episodes"] == [
         {"outcome": "collision", "route": 0, "layout": "inner_closed"},  # its plug
         {"outcome": "timeout", "route": 0, "layout": "open"},  # the same path with every gate open
+    ]
+
+
+def test_evaluate_refuses_frames_whose_flags_contradict_their_seeds_layout(monkeypatch):
+    profile = PROFILES["quick"].for_task("gates_closed")
+    seeds = [seed_of(profile, "inner_closed"), seed_of(profile, "open")]
+    with pytest.raises(RuntimeError, match="seeds no longer match"):
+        evaluate_two_paths(monkeypatch, "gates_closed", seeds, [[1.0] * 4, [1.0] * 4])
+
+
+def test_evaluate_finds_hidden_layouts_the_frames_do_not_show(monkeypatch):
+    profile = PROFILES["quick"].for_task("gates_hidden_inner")
+    seeds = [seed_of(profile, "inner_closed"), seed_of(profile, "open")]
+    result = evaluate_two_paths(monkeypatch, "gates_hidden_inner", seeds, None)
+    assert [(e["outcome"], e["layout"]) for e in result["episodes"]] == [
+        ("collision", "inner_closed"),  # the unseen plug
+        ("timeout", "open"),
     ]

@@ -4,7 +4,7 @@ Each episode the expert picks a route at random and follows it; the draw keeps t
 the routes with the fewest kept episodes, uniformly), so that the data's mean action at the branch line points
 into an obstacle rather than toward the more frequent route. With closed gates (gates task, ``--closure-prob``)
 the expert picks among the episode's open gates, balanced within each layout, and the gates' flags are recorded
-as ``observation.environment_state``. The
+as ``observation.environment_state`` (unless ``--hide-closures``: then neither image nor data show them). The
 executed action (expert action plus optional Gaussian noise, clipped to [-1, 1]; below the branch line the
 noise is along the path only) is recorded with the
 observation it was taken from, in the format a policy sees at evaluation: ``observation.image`` (the env's
@@ -17,6 +17,8 @@ Example::
     python -m lerobot_policy_cfvla.data.bypass_demos --task gates --episodes 200 --root /tmp/gates_demos
     python -m lerobot_policy_cfvla.data.bypass_demos --task gates --closure-prob 0.67 --episodes 300 \
         --root /tmp/gates_closed_demos
+    python -m lerobot_policy_cfvla.data.bypass_demos --task gates --closure-prob 0.5 --closed-pair inner \
+        --hide-closures --episodes 600 --root /tmp/gates_hidden_demos
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import numpy as np
 from lerobot.utils.constants import OBS_ENV_STATE
 
 from ..bypass import TASK, BypassEnv
-from ..gates import GatesEnv, layout_of
+from ..gates import CLOSED_PAIRS, GatesEnv, check_closures
 
 logger = logging.getLogger(__name__)
 
@@ -175,11 +177,14 @@ def record_bypass_demos(
     repo_id: str = REPO_ID,
     task: str = "bypass",
     closure_prob: float = 0.0,
+    closed_pair: str = "either",
+    closure_hidden: bool = False,
 ) -> BypassSummary:
     """Record ``episodes`` successful expert episodes (env seeds from ``seed``) into a new dataset at ``root``.
 
     ``task`` is a key of ``ENVS``; ``max_episode_steps`` defaults to the env's; ``closure_prob`` (gates only) is
-    the share of episodes with a pair of gates closed.
+    the share of episodes with a pair of gates closed, ``closed_pair`` which pair, and ``closure_hidden`` whether
+    the closures go unseen (not drawn, no ``observation.environment_state``; see ``GatesEnv``).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -189,6 +194,7 @@ def record_bypass_demos(
         raise ValueError(
             f"closed gates (closure_prob={closure_prob}) exist on the gates task only (--task gates)"
         )
+    check_closures(closure_prob, closed_pair, closure_hidden, prefix="--")
     root = Path(root)
     if root.exists() and any(root.iterdir()):
         raise FileExistsError(f"{root} is not empty: record into a new folder (--root).")
@@ -196,7 +202,7 @@ def record_bypass_demos(
         root.rmdir()  # LeRobotDataset.create insists on creating the folder itself
     kwargs: dict[str, Any] = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     if closure_prob:
-        kwargs["closure_prob"] = closure_prob
+        kwargs |= {"closure_prob": closure_prob, "closed_pair": closed_pair, "closure_hidden": closure_hidden}
     env = ENVS[task](image_size=image_size, **kwargs)
     dataset = create_dataset(root, image_size, repo_id, env_state_names(env))
     kept, frames, sides, attempt, layouts = 0, 0, dict.fromkeys(env.routes, 0), 0, {}
@@ -206,9 +212,8 @@ def record_bypass_demos(
             dataset.add_frame(observation_frame(observation, action, env.task))
         dataset.save_episode()
         kept, frames, sides[side] = kept + 1, frames + len(steps), sides[side] + 1
-        if "environment_state" in steps[0][0]:
-            layout = layout_of(steps[0][0]["environment_state"])
-            layouts[layout] = layouts.get(layout, 0) + 1
+        if closure_prob:  # the episode's layout (shown or hidden), as the rollout's reset drew it
+            layouts[env.layout] = layouts.get(env.layout, 0) + 1
     dataset.finalize()
     left = sum(n for route, n in sides.items() if route < 0)
     return BypassSummary(kept, frames, left, kept - left, attempt, str(root), sides, layouts or None)
@@ -233,11 +238,24 @@ def main(argv: Sequence[str] | None = None) -> BypassSummary:
         "--closure-prob",
         type=float,
         default=0.0,
-        help="gates task: the share of episodes with the inner or the outer pair of gates closed",
+        help="gates task: the share of episodes with a pair of gates closed",
+    )
+    parser.add_argument(
+        "--closed-pair",
+        choices=sorted(CLOSED_PAIRS),
+        default="either",
+        help="which pair a closure shuts (either: the inner or the outer, evenly)",
+    )
+    parser.add_argument(
+        "--hide-closures",
+        action="store_true",
+        help="closed gates are neither drawn nor recorded (the expert still avoids them)",
     )
     args = parser.parse_args(argv)
     if args.closure_prob and args.task != "gates":
         parser.error("--closure-prob needs --task gates (only the gates task has gates to close)")
+    if (args.hide_closures or args.closed_pair != "either") and not args.closure_prob:
+        parser.error("--closed-pair and --hide-closures shape closed gates: give --closure-prob > 0 too")
     summary = record_bypass_demos(
         args.root,
         args.episodes,
@@ -248,6 +266,8 @@ def main(argv: Sequence[str] | None = None) -> BypassSummary:
         args.repo_id or REPO_IDS[args.task],
         args.task,
         args.closure_prob,
+        args.closed_pair,
+        args.hide_closures,
     )
     print(json.dumps(summary.as_dict()))
     return summary
