@@ -9,6 +9,7 @@ import pytest
 from route_demos import closed_loop, demo_chunks
 
 from lerobot_policy_cfvla.gates import (
+    CLOSED_PAIRS,
     GATES,
     GATES_TASK,
     LAYOUTS,
@@ -243,6 +244,64 @@ def test_recorded_demos_with_closures_hold_the_gate_flags_and_balance_routes_per
         main(["--closure-prob", "0.5", "--episodes", "2", "--root", str(tmp_path / "bypass")])
 
 
+@pytest.mark.parametrize("pair", ["inner", "outer"])
+def test_hidden_closures_are_neither_drawn_nor_flagged_yet_block_their_gates(pair):
+    env = GatesEnv(closure_prob=0.5, closed_pair=pair, closure_hidden=True)
+    shown = GatesEnv()
+    seen = Counter()
+    for seed in range(200):
+        observation, _ = env.reset(seed=seed)
+        seen[env.layout] += 1
+        assert (
+            "environment_state" not in observation and "environment_state" not in env.observation_space.spaces
+        )
+        assert np.array_equal(
+            observation["pixels"], shown.reset(seed=seed)[0]["pixels"]
+        )  # the open wall's image
+    assert set(seen) == {"open", CLOSED_PAIRS[pair][0]} and 70 <= seen["open"] <= 130
+    env.use_layout(CLOSED_PAIRS[pair][0])
+    g = env.geometry
+    for route in env.routes:
+        closed = route not in env.open_routes
+        assert env.collides(np.array([g.gate_x(route), 0.0])) == closed
+        assert (abs(route) == 1) == closed if pair == "inner" else (abs(route) == 2) == closed
+    with pytest.raises(ValueError, match="closure_prob > 0"):
+        GatesEnv(closure_hidden=True)
+    with pytest.raises(ValueError, match="closed_pair"):
+        GatesEnv(closure_prob=0.5, closed_pair="left")
+
+
+def test_with_hidden_inner_closures_the_demos_gates_carry_the_experts_knowledge(tmp_path):
+    """Recorded with the inner pair hidden-shut in half the episodes: no flags in the data, about 3 in 4 demos
+    through an outer gate; a policy that draws its gate from the demos' gates passes about 7 in 8 episodes (the
+    module docstring), one that draws from the inner gates only about 1 in 2."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from lerobot_policy_cfvla.data.bypass_demos import main
+
+    argv = ["--task", "gates", "--closure-prob", "0.5", "--closed-pair", "inner", "--hide-closures"]
+    summary = main([*argv, "--episodes", "40", "--root", str(tmp_path / "d")])
+    assert set(summary.layouts) == {"open", "inner_closed"} and sum(summary.layouts.values()) == 40
+    dataset = LeRobotDataset("local/cfvla_gates_demos", root=tmp_path / "d")
+    assert "observation.environment_state" not in dataset.meta.features
+    outer = (summary.routes[-2] + summary.routes[2]) / 40
+    expected = (summary.layouts["open"] * 0.5 + summary.layouts["inner_closed"]) / 40
+    assert abs(outer - expected) <= 0.05 and outer >= 0.6
+    env, rng = GatesEnv(closure_prob=0.5, closed_pair="inner", closure_hidden=True), np.random.default_rng(0)
+    demo_gates = [r for r, n in summary.routes.items() for _ in range(n)]
+
+    def success_rate(gates):
+        wins = 0
+        for seed in range(200):
+            route = int(rng.choice(gates))
+            wins += run(env, lambda p, route=route: gates_expert_action(p, route), seed=seed)["is_success"]
+        return wins / 200
+
+    assert success_rate(demo_gates) >= 0.75 and success_rate([-1, 1]) <= 0.65
+    with pytest.raises(SystemExit):
+        main(["--task", "gates", "--hide-closures", "--episodes", "2", "--root", str(tmp_path / "x")])
+
+
 def test_the_config_declares_the_gate_flags_and_lerobot_maps_them():
     from lerobot.envs.factory import make_env
     from lerobot.envs.utils import close_envs, env_to_policy_features, preprocess_observation
@@ -258,6 +317,13 @@ def test_the_config_declares_the_gate_flags_and_lerobot_maps_them():
         close_envs(envs)
     with pytest.raises(ValueError, match="closure_prob"):
         GatesEnvConfig(closure_prob=-0.1)
+    hidden = GatesEnvConfig(closure_prob=0.5, closed_pair="outer", closure_hidden=True)
+    assert "environment_state" not in hidden.features  # hidden closures: nothing for a policy to read
+    assert hidden.gym_kwargs["closed_pair"] == "outer" and hidden.gym_kwargs["closure_hidden"] is True
+    with pytest.raises(ValueError, match=r"--env\.closure_prob > 0"):
+        GatesEnvConfig(closure_hidden=True)
+    with pytest.raises(ValueError, match=r"--env\.closed_pair"):
+        GatesEnvConfig(closure_prob=0.5, closed_pair="both")
 
 
 def test_without_closures_the_recorded_episodes_are_the_ones_recorded_before_closures_existed():

@@ -538,6 +538,45 @@ def test_a_profile_with_closed_gates_on_another_task_is_refused():
         replace(PROFILES["full"].for_task("gates"), closure_prob=0.5)
     with pytest.raises(ValueError, match="closure_prob > 0"):
         replace(PROFILES["full"].for_task("gates_closed"), closure_prob=0.0)
+    with pytest.raises(ValueError, match="gates_hidden_inner"):  # hidden closures on the open task's keys
+        replace(PROFILES["full"].for_task("gates"), closure_hidden=True)
+    with pytest.raises(ValueError, match="closure_prob > 0"):
+        replace(PROFILES["full"].for_task("gates_hidden_inner"), closure_prob=0.0)
+
+
+def test_the_hidden_closure_tasks_key_their_own_trainings_and_keep_the_closed_gates_keys():
+    closed = PROFILES["full"].for_task("gates_closed")
+    inner, outer = (
+        PROFILES["full"].for_task("gates_hidden_inner"),
+        PROFILES["full"].for_task("gates_hidden_outer"),
+    )
+    assert (inner.env_task, inner.demos, inner.steps, inner.eval_episodes) == ("gates", 600, 3000, 300)
+    assert inner.closures() == {"closure_prob": 0.5, "closed_pair": "inner", "closure_hidden": True}
+    assert outer.closures() == {"closure_prob": 0.5, "closed_pair": "outer", "closure_hidden": True}
+    config = inner.env_config()
+    assert (config.closed_pair, config.closure_hidden) == ("inner", True)
+    assert "observation.environment_state" not in config.features_map.values()  # the policy cannot see it
+    flow = tier_row("flow10")
+    keys = {train_spec(flow, 0, p).key for p in (closed, inner, outer)}
+    assert len(keys) == 3
+    assert train_spec(flow, 0, inner).config["geometry"]["closed_pair"] == "inner"
+    # the committed closed-gates results are found under the keys they were stored with (before hidden closures)
+    runs = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "gates_closed_probe" / "runs"
+    for row_id in ("flow10", "shortcut_ft2"):
+        assert ResultCache(runs).get(train_spec(tier_row(row_id), 0, closed)) is not None, row_id
+
+
+def test_the_lerobot_eval_line_names_the_closure_flags():
+    from benchmarks.bypass_tier import closure_flags, outer_share
+
+    assert closure_flags(PROFILES["full"].for_task("gates")) == ""
+    assert (
+        closure_flags(PROFILES["full"].for_task("gates_closed")).strip()
+        == "--env.closure_prob=0.6666666666666666"
+    )
+    flags = closure_flags(PROFILES["full"].for_task("gates_hidden_outer")).split()
+    assert flags == ["--env.closure_prob=0.5", "--env.closed_pair=outer", "--env.closure_hidden=true"]
+    assert outer_share({"routes": {"-2": 30, "-1": 10, "1": 10, "2": 30}}, (-2, 2)) == 0.75
 
 
 def seed_of(profile, layout: str) -> int:
@@ -553,7 +592,10 @@ def evaluate_two_paths(monkeypatch, task: str, seeds: list[int], flags: list | N
     import benchmarks.bypass.runner as runner
 
     path = [[0.0, -0.8], [0.25, -0.3], [0.25, -0.12]]
-    episodes = {"episode_index": torch.tensor([0, 0, 0, 1, 1, 1]), "observation.state": torch.tensor(path + path)}
+    episodes = {
+        "episode_index": torch.tensor([0, 0, 0, 1, 1, 1]),
+        "observation.state": torch.tensor(path + path),
+    }
     if flags is not None:
         episodes["observation.environment_state"] = torch.tensor([flags[0]] * 3 + [flags[1]] * 3)
     info = {"episodes": episodes, "per_episode": [{"success": False, "seed": s} for s in seeds]}
