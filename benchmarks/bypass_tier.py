@@ -49,6 +49,21 @@ from benchmarks.sim.report import curve_table, learning_curves, plot_learning_cu
 from benchmarks.sim.rows import SimRow, cli_fields, policy_fields  # noqa: E402
 from lerobot_policy_cfvla.gates import LAYOUTS  # noqa: E402
 
+
+def hidden_task(shut: str, passing: str, note: str = "") -> dict:
+    """The ``TASKS`` entry of a task whose ``shut`` pair of gates closes, unseen, in half the episodes."""
+    return {
+        "route_names": "gates from left to right",
+        "committed": "the agent passed the wall through a gate",
+        "collided": "it hit a post or a closed gate's unseen plug",
+        "outer_routes": (-2, 2),
+        "layouts": ("open", f"{shut}_closed"),
+        "layout_caption": f"half all open, half with the {shut} pair shut, unseen by the policy{note}; with the "
+        f"{shut} pair shut only an {passing} gate passes, so a row's success there is the share of its episodes "
+        f"that aim at an {passing} gate (the demos: about 3 in 4) times its execution",
+    }
+
+
 # per task, what its table says: the routes' names (their order is the env's ``routes``), what "committed" and
 # "collided" mean, and the outer routes whose share measures mode coverage
 TASKS = {
@@ -72,26 +87,8 @@ TASKS = {
         "layout_caption": "a third all open, a third with the inner pair shut, a third with the outer pair shut; "
         "with the inner pair shut a sampler that drifted from the outer gates toward the inner ones would collide",
     },
-    "gates_hidden_inner": {
-        "route_names": "gates from left to right",
-        "committed": "the agent passed the wall through a gate",
-        "collided": "it hit a post or a closed gate's unseen plug",
-        "outer_routes": (-2, 2),
-        "layouts": ("open", "inner_closed"),
-        "layout_caption": "half all open, half with the inner pair shut, unseen by the policy; with the inner "
-        "pair shut only an outer gate passes, so a row's success there is the share of its episodes that aim "
-        "outward (the demos' 75%) times its execution",
-    },
-    "gates_hidden_outer": {
-        "route_names": "gates from left to right",
-        "committed": "the agent passed the wall through a gate",
-        "collided": "it hit a post or a closed gate's unseen plug",
-        "outer_routes": (-2, 2),
-        "layouts": ("open", "outer_closed"),
-        "layout_caption": "half all open, half with the outer pair shut, unseen by the policy (the mirror of "
-        "gates_hidden_inner); with the outer pair shut only an inner gate passes, so a row's success there is "
-        "the share of its episodes that aim inward (the demos' 75%) times its execution",
-    },
+    "gates_hidden_inner": hidden_task("inner", "outer"),
+    "gates_hidden_outer": hidden_task("outer", "inner", " (the mirror of gates_hidden_inner)"),
 }
 LAYOUT_NAMES = {"open": "all open", "inner_closed": "inner pair shut", "outer_closed": "outer pair shut"}
 # Mode coverage on the gates task: each pair compares the share of committed episodes through an outer gate (the

@@ -18,7 +18,8 @@ scored by its mean squared error to it, in the policy's normalised action space:
 A checkpoint without ``@NFE`` samples at its saved ``num_inference_steps``. With ``--bypass-seed`` the teacher is
 the bypass tier's ``flow10`` checkpoint of that training seed, each row its cached checkpoint of that seed sampled
 as the row samples, and the data the tier's demos (every checkpoint must be on disk: the tier retrains lost ones);
-``--task gates`` reads the same tier on the gates task (``benchmarks/results/gates_full``).
+``--task gates`` reads the same tier on the gates task (``benchmarks/results/gates_full``); ``--task gates_closed``
+and the hidden-closure tasks likewise (the closed-gates probe: ``--results benchmarks/results/gates_closed_probe``).
 Prints a table and writes ``--out``.
 """
 
@@ -35,6 +36,7 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from torch.utils.data import default_collate
 
+from benchmarks.bypass.runner import TASK_NAMES
 from benchmarks.common.results import run_metadata
 from benchmarks.sim.dataset import REPO_ID
 from benchmarks.sim.evaluate import load_policy
@@ -152,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
         "--bypass-seed", type=int, default=None, help="score the bypass tier's rows of this seed"
     )
     parser.add_argument("--rows", default="", help="with --bypass-seed: comma-separated bypass tier rows")
-    parser.add_argument("--task", choices=("bypass", "gates"), default="bypass", help="with --bypass-seed")
+    parser.add_argument("--task", choices=TASK_NAMES, default="bypass", help="with --bypass-seed")
     parser.add_argument(
         "--results",
         type=Path,
