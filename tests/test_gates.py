@@ -267,11 +267,13 @@ def test_hidden_closures_are_neither_drawn_nor_flagged_yet_block_their_gates(pai
         assert (abs(route) == 1) == closed if pair == "inner" else (abs(route) == 2) == closed
     with pytest.raises(ValueError, match="closure_prob > 0"):
         GatesEnv(closure_hidden=True)
+    with pytest.raises(ValueError, match="closure_prob > 0"):  # a pair to shut, yet no gate ever closes
+        GatesEnv(closed_pair=pair)
     with pytest.raises(ValueError, match="closed_pair"):
         GatesEnv(closure_prob=0.5, closed_pair="left")
 
 
-def test_with_hidden_inner_closures_the_demos_gates_carry_the_experts_knowledge(tmp_path):
+def test_with_hidden_inner_closures_the_demos_gates_carry_the_experts_knowledge(tmp_path, capsys):
     """Recorded with the inner pair hidden-shut in half the episodes: no flags in the data, about 3 in 4 demos
     through an outer gate; a policy that draws its gate from the demos' gates passes about 7 in 8 episodes (the
     module docstring), one that draws from the inner gates only about 1 in 2."""
@@ -298,8 +300,13 @@ def test_with_hidden_inner_closures_the_demos_gates_carry_the_experts_knowledge(
         return wins / 200
 
     assert success_rate(demo_gates) >= 0.75 and success_rate([-1, 1]) <= 0.65
-    with pytest.raises(SystemExit):
-        main(["--task", "gates", "--hide-closures", "--episodes", "2", "--root", str(tmp_path / "x")])
+    for bad, flag in (
+        (["--hide-closures"], "--hide-closures"),
+        (["--closure-prob", "1.5"], "--closure-prob"),
+    ):
+        with pytest.raises(SystemExit):
+            main(["--task", "gates", *bad, "--episodes", "2", "--root", str(tmp_path / "x")])
+        assert flag in capsys.readouterr().err  # the error spells the flag as the command line does
 
 
 def test_the_config_declares_the_gate_flags_and_lerobot_maps_them():

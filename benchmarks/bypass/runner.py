@@ -42,7 +42,7 @@ from ..sim.train import (
     finetune_command,
     finished_training,
     run_training,
-    same_losses,
+    store_training,
 )
 from .rollouts import split_episodes, write_union
 
@@ -332,6 +332,14 @@ class BypassProfile:
                 f"closures {self.closures()} on task {self.task!r}: closed gates are the tasks "
                 f"{sorted(CLOSED_TASKS)} (for_task), and those need closure_prob > 0"
             )
+        # a task's name is its kind of closure (gates_closed keys on closure_prob alone: another pair would share
+        # its keys); closure_prob may vary (it is in every closed task's keys)
+        kind = {k: v for k, v in CLOSED_TASKS.get(self.task, {}).items() if k != "closure_prob"}
+        if any(getattr(self, k) != v for k, v in kind.items()):
+            raise ValueError(
+                f"task {self.task!r} closes gates with {kind}, not {self.closures()}: start from "
+                f"for_task({self.task!r}), or pick the task with those closures ({sorted(CLOSED_TASKS)})"
+            )
 
     def closures(self) -> dict[str, Any]:
         """The closure settings (``GatesEnv``'s keyword arguments)."""
@@ -492,7 +500,8 @@ def evaluate(
     keep_states: bool = False,
     keep_episode_data: bool = False,
 ) -> dict[str, Any]:
-    """``eval_policy`` on the bypass env: successes and each episode's outcome and route (and with
+    """``eval_policy`` on the bypass env: successes and each episode's outcome and route, with closed gates its
+    ``layout`` (drawn again by a reset with the episode's seed; and with
     ``keep_states`` its agent positions, ``states``: one (T, 2) array per episode; with ``keep_episode_data``
     eval_policy's episode data, ``episode_data``: {key: (N, ...) tensor}, every frame's observation as the policy's
     preprocessor takes it and the policy's actions)."""
@@ -530,14 +539,25 @@ def evaluate(
     for i, (s, success) in enumerate(zip(per_episode, successes, strict=True)):
         layout = None
         if profile.closure_prob:
-            env.reset(seed=info["per_episode"][i]["seed"])
+            seed = info["per_episode"][i]["seed"]
+            if seed is None:
+                raise RuntimeError(f"episode {i} has no env seed, so its layout of closed gates is unknown")
+            env.reset(seed=seed)
             layout = env.layout
             if flags is not None and layout_of(flags[index == i][0]) != layout:
                 raise RuntimeError(
                     f"episode {i}: its seed draws the layout {layout!r} but its frames flag "
                     f"{layout_of(flags[index == i][0])!r}; eval_policy's seeds no longer match its episodes"
                 )
-        outcomes.append(classify(s, success, env) | ({} if layout is None else {"layout": layout}))
+        outcome = classify(s, success, env)
+        # LeRobot keeps an episode's observations and its last one: an episode ends early only on success or
+        # a collision, so an early "time-out" means the layout drawn again is not the one it met
+        if outcome["outcome"] == "timeout" and len(s) <= profile.max_episode_steps:
+            raise RuntimeError(
+                f"episode {i} ended after {len(s) - 1} of {profile.max_episode_steps} steps without success, yet "
+                f"collides with nothing in the layout {layout!r} its seed draws: its layout is not that one"
+            )
+        outcomes.append(outcome | ({} if layout is None else {"layout": layout}))
     result = {"successes": successes, "episodes": outcomes, "eval_seconds": time.perf_counter() - start}
     if keep_episode_data:
         result["episode_data"] = episodes
@@ -682,14 +702,9 @@ def run_bypass_benchmark(
         same_data = trained is not None and trained["result"].get("training_data") == json.loads(
             json.dumps(data)
         )
-        if same_data and same_losses(result, trained):
-            return cache.put_retraining(tspec, trained, result, provenance), True
-        if trained is not None:
-            for path in evaluations_of(
-                cache, tspec, [r for r in ROW_IDS if tier_row(r).train_id == row.train_id]
-            ):
-                path.unlink()
-        return cache.put(tspec, result, **provenance), trained is None
+        sharing = [r for r in ROW_IDS if tier_row(r).train_id == row.train_id]
+        stale = partial(evaluations_of, cache, tspec, sharing)
+        return store_training(cache, tspec, trained, result, stale, provenance, same_data)
 
     def base_training(row: SimRow, seed: int, base_id: str, role: str) -> dict:
         """The training record of the row ``row`` builds on, retrained from step 0 if its checkpoint is gone."""

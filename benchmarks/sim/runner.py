@@ -26,7 +26,7 @@ from .train import (
     finetune_command,
     finished_training,
     run_training,
-    same_losses,
+    store_training,
 )
 
 BENCH_VERSION = 1  # bump when a code change changes what a training gives (retrains and re-evaluates all)
@@ -152,14 +152,14 @@ def run_sim_benchmark(
             args.append(finetune_command(*args, base_training(row, seed)["result"]["checkpoint"]))
         log(f"the {row.train_id} checkpoint of seed {seed} is gone or unfinished; retraining it")
         again = train_fn(*args)
-        if not same_losses(again, record):
-            group = [r for r in SIM_ROWS_BY_ID.values() if r.train_id == row.train_id]
-            stale = [eval_spec(r, seed, profile) for r in group]
-            stale += [curve_spec(r, seed, profile, s) for r in group for s in curve_steps(r, profile)]
-            for stale_spec in stale:
-                cache.path(stale_spec).unlink(missing_ok=True)
-            return cache.put(spec, again, **provenance), False
-        return cache.put_retraining(spec, record, again, provenance), True
+        group = [r for r in SIM_ROWS_BY_ID.values() if r.train_id == row.train_id]
+
+        def stale() -> list[Path]:
+            specs = [eval_spec(r, seed, profile) for r in group]
+            specs += [curve_spec(r, seed, profile, s) for r in group for s in curve_steps(r, profile)]
+            return [cache.path(s) for s in specs]
+
+        return store_training(cache, spec, record, again, stale, provenance)
 
     def base_training(row: SimRow, seed: int) -> dict:
         """The training record of ``row``'s base, retrained into its checkpoint folder if that is gone."""

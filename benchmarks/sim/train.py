@@ -8,10 +8,11 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import replace
 from pathlib import Path
 
+from ..common.results import ResultCache, RunSpec
 from .dataset import REPO_ID
 from .profile import SimProfile
 from .rows import SimRow, cli_fields, policy_fields
@@ -123,6 +124,31 @@ def finished_training(record: dict | None, row: SimRow, profile_steps: int) -> b
 def same_losses(training: dict, record: dict) -> bool:
     """Whether a new training logged the cached ``record``'s losses (compared as the cache stores them, JSON)."""
     return json.loads(json.dumps(training["logged_losses"])) == record["result"]["logged_losses"]
+
+
+def store_training(
+    cache: ResultCache,
+    spec: RunSpec,
+    recorded: dict | None,
+    again: dict,
+    stale: Callable[[], Iterable[Path]],
+    provenance: dict,
+    same_data: bool = True,
+) -> tuple[dict, bool]:
+    """Store the training ``again`` under ``spec``; return (its record, whether it is ``recorded``'s training).
+
+    A retraining of ``recorded`` (its checkpoint gone or unfinished) that logged its losses on the same data is the
+    same training: its evaluations stand, and the record keeps its result, commit and time
+    (``ResultCache.put_retraining``). One that did not is another checkpoint: the cached evaluations of the old one
+    (``stale()``, their files) are deleted and the new training replaces the record. A first training
+    (``recorded`` None) is stored as it is.
+    """
+    if recorded is not None and same_data and same_losses(again, recorded):
+        return cache.put_retraining(spec, recorded, again, provenance), True
+    if recorded is not None:
+        for path in stale():
+            path.unlink(missing_ok=True)
+    return cache.put(spec, again, **provenance), recorded is None
 
 
 def fine_tuning_base(

@@ -22,13 +22,15 @@ drifts only toward the observation's own open gates, and did not. Which gates ar
 ``environment_state`` (one flag per gate, 1 open, from left to right; LeRobot maps it to
 ``observation.environment_state``), so a policy can know it.
 
-Hidden closures (``closure_hidden``, ``--env.closure_hidden=true``, with ``closed_pair`` ``inner`` or ``outer``):
-the plugs are neither drawn nor flagged, so no policy can see them, while the expert (who knows the layout) still
-goes through an open gate. Which gate the demos take then carries what the expert knew: with the inner pair shut
-in half the episodes, the demos pass an outer gate 3 times in 4, and a policy that samples the demos' gates picks
-an open one 7 times in 8 (one that takes the inner gates only, 1 in 2). Here a sampler's mode weights are its
-success: one that loses the outer modes collides more with the inner pair hidden-shut, and less with the outer
-pair hidden-shut (``closed_pair="outer"``, the mirror task, to tell the effect from a choice that favours a row).
+Hidden closures (``closure_hidden``, ``--env.closure_hidden=true``; meant with ``closed_pair`` ``inner`` or
+``outer``): the plugs are neither drawn nor flagged, so no policy can see them, while the expert (who knows the
+layout) still goes through an open gate. Which gate the demos take then carries what the expert knew: with the
+inner pair shut in half the episodes, the demos pass an outer gate 3 times in 4 in expectation, and a policy that
+samples the demos' gates picks an open one 7 times in 8 (one that takes the inner gates only, 1 in 2). Here a
+sampler's mode weights are its success: one that loses the outer modes collides more with the inner pair
+hidden-shut, and less with the outer pair hidden-shut (``closed_pair="outer"``, the mirror task, to tell the
+effect from a choice that favours a row). With ``closed_pair`` ``either`` both pairs shut as often, so every gate
+is as risky and the weights no longer matter.
 
 Everything else is the bypass task's: the point agent, its actions, observations (``agent_pos``, ``pixels``) and
 ``info`` (``is_success``, ``collided``, ``route``: -2, -1, 1, 2 for the gates from left to right, 0 before the
@@ -66,16 +68,27 @@ CLOSED_PAIRS: dict[str, tuple[str, ...]] = {
 }
 
 
-def check_closures(closure_prob: float, closed_pair: str, closure_hidden: bool, prefix: str = "") -> None:
-    """Raise ValueError naming the bad closure setting (``prefix``: how the user spells the fields, e.g. --env.)."""
+def check_closures(
+    closure_prob: float, closed_pair: str, closure_hidden: bool, names: dict[str, str] | None = None
+) -> None:
+    """Raise ValueError naming the bad closure setting.
+
+    ``names`` spells the settings as the user gives them (e.g. ``{"closure_prob": "--env.closure_prob", ...}``;
+    the argument names by default).
+    """
+    name = {k: k for k in ("closure_prob", "closed_pair", "closure_hidden")} | (names or {})
     if not 0.0 <= closure_prob <= 1.0:
         raise ValueError(
-            f"{prefix}closure_prob is the share of episodes with closed gates, in [0, 1]; got {closure_prob}"
+            f"{name['closure_prob']} is the share of episodes with closed gates, in [0, 1]; got {closure_prob}"
         )
     if closed_pair not in CLOSED_PAIRS:
-        raise ValueError(f"{prefix}closed_pair must be one of {sorted(CLOSED_PAIRS)}; got {closed_pair!r}")
-    if closure_hidden and closure_prob == 0:
-        raise ValueError(f"{prefix}closure_hidden hides closed gates: set {prefix}closure_prob > 0 too")
+        raise ValueError(f"{name['closed_pair']} must be one of {sorted(CLOSED_PAIRS)}; got {closed_pair!r}")
+    for shaping, given in (("closed_pair", closed_pair != "either"), ("closure_hidden", closure_hidden)):
+        if given and closure_prob == 0:
+            raise ValueError(
+                f"{name[shaping]} shapes closed gates, but {name['closure_prob']} is 0 (no gate closes): "
+                f"set {name['closure_prob']} > 0 too"
+            )
 
 
 def layout_of(open_flags: np.ndarray) -> str:
@@ -233,7 +246,8 @@ class GatesEnvConfig(BypassEnvConfig):
 
     def __post_init__(self) -> None:
         """Validate the closures; declare the gates' flags (``environment_state``) when the layout is shown."""
-        check_closures(self.closure_prob, self.closed_pair, self.closure_hidden, prefix="--env.")
+        names = {k: f"--env.{k}" for k in ("closure_prob", "closed_pair", "closure_hidden")}
+        check_closures(self.closure_prob, self.closed_pair, self.closure_hidden, names)
         super().__post_init__()
         if self.closure_prob > 0 and not self.closure_hidden:
             n_gates = len(self.env_class.routes)

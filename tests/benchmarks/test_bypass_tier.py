@@ -542,6 +542,16 @@ def test_a_profile_with_closed_gates_on_another_task_is_refused():
         replace(PROFILES["full"].for_task("gates"), closure_hidden=True)
     with pytest.raises(ValueError, match="closure_prob > 0"):
         replace(PROFILES["full"].for_task("gates_hidden_inner"), closure_prob=0.0)
+    # another kind of closure under a task's name (gates_closed would share the shown closures' keys)
+    for task, change in (
+        ("gates_closed", {"closure_hidden": True}),
+        ("gates_closed", {"closed_pair": "inner"}),
+    ):
+        with pytest.raises(ValueError, match="for_task"):
+            replace(PROFILES["full"].for_task(task), **change)
+    with pytest.raises(ValueError, match="closes gates with"):
+        replace(PROFILES["full"].for_task("gates_hidden_inner"), closure_hidden=False)
+    assert replace(PROFILES["full"].for_task("gates_hidden_inner"), closure_prob=0.3).closure_prob == 0.3
 
 
 def test_the_hidden_closure_tasks_key_their_own_trainings_and_keep_the_closed_gates_keys():
@@ -562,8 +572,10 @@ def test_the_hidden_closure_tasks_key_their_own_trainings_and_keep_the_closed_ga
     assert train_spec(flow, 0, inner).config["geometry"]["closed_pair"] == "inner"
     # the committed closed-gates results are found under the keys they were stored with (before hidden closures)
     runs = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "gates_closed_probe" / "runs"
+    assert closed.eval_episodes == 100
     for row_id in ("flow10", "shortcut_ft2"):
         assert ResultCache(runs).get(train_spec(tier_row(row_id), 0, closed)) is not None, row_id
+        assert ResultCache(runs).get(eval_spec(tier_row(row_id), 0, closed)) is not None, row_id
 
 
 def test_the_lerobot_eval_line_names_the_closure_flags():
@@ -585,24 +597,32 @@ def seed_of(profile, layout: str) -> int:
     return next(s for s in range(1000, 1100) if env.reset(seed=s) and env.layout == layout)
 
 
-def evaluate_two_paths(monkeypatch, task: str, seeds: list[int], flags: list | None) -> dict:
-    """``evaluate`` on two recorded episodes (into the inner gate at x = 0.25, neither a success) of ``seeds``."""
+INTO_THE_GATE = [[0.0, -0.8], [0.25, -0.3], [0.25, -0.12]]  # toward the inner gate at x = 0.25
+
+
+def evaluate_paths(
+    monkeypatch, task: str, seeds: list, flags: list | None, paths: list | None = None
+) -> dict:
+    """``evaluate`` on recorded failed episodes of ``seeds`` (default: into the gate at x = 0.25 and stopping there,
+    the first ending at once, as on a collision, the second at the step limit, as on a time-out)."""
     import torch
 
     import benchmarks.bypass.runner as runner
 
-    path = [[0.0, -0.8], [0.25, -0.3], [0.25, -0.12]]
+    profile = replace(PROFILES["quick"].for_task(task), eval_episodes=len(seeds))
+    stall = INTO_THE_GATE + [INTO_THE_GATE[-1]] * (profile.max_episode_steps + 1 - len(INTO_THE_GATE))
+    paths = paths or [INTO_THE_GATE, stall]
+    index = [i for i, p in enumerate(paths) for _ in p]
     episodes = {
-        "episode_index": torch.tensor([0, 0, 0, 1, 1, 1]),
-        "observation.state": torch.tensor(path + path),
+        "episode_index": torch.tensor(index),
+        "observation.state": torch.tensor([p for path in paths for p in path]),
     }
     if flags is not None:
-        episodes["observation.environment_state"] = torch.tensor([flags[0]] * 3 + [flags[1]] * 3)
+        episodes["observation.environment_state"] = torch.tensor([flags[i] for i in index])
     info = {"episodes": episodes, "per_episode": [{"success": False, "seed": s} for s in seeds]}
     monkeypatch.setattr(runner, "prepare_evaluation", lambda *a, **k: ({"gates": {0: None}}, *[None] * 5))
     monkeypatch.setattr(runner, "eval_policy", lambda **kwargs: info)
     monkeypatch.setattr(runner, "close_envs", lambda envs: None)
-    profile = replace(PROFILES["quick"].for_task(task), eval_episodes=2)
     return runner.evaluate("unused", {}, profile)
 
 
@@ -610,24 +630,51 @@ def test_evaluate_draws_each_episodes_layout_from_its_seed_and_classifies_with_i
     profile = PROFILES["quick"].for_task("gates_closed")
     seeds = [seed_of(profile, "inner_closed"), seed_of(profile, "open")]
     inner_shut, all_open = [1.0, 0.0, 0.0, 1.0], [1.0] * 4
-    result = evaluate_two_paths(monkeypatch, "gates_closed", seeds, [inner_shut, all_open])
+    result = evaluate_paths(monkeypatch, "gates_closed", seeds, [inner_shut, all_open])
     assert result["episodes"] == [
         {"outcome": "collision", "route": 0, "layout": "inner_closed"},  # its plug
         {"outcome": "timeout", "route": 0, "layout": "open"},  # the same path with every gate open
     ]
 
 
-def test_evaluate_refuses_frames_whose_flags_contradict_their_seeds_layout(monkeypatch):
+def test_evaluate_refuses_layouts_the_episodes_contradict(monkeypatch):
     profile = PROFILES["quick"].for_task("gates_closed")
     seeds = [seed_of(profile, "inner_closed"), seed_of(profile, "open")]
-    with pytest.raises(RuntimeError, match="seeds no longer match"):
-        evaluate_two_paths(monkeypatch, "gates_closed", seeds, [[1.0] * 4, [1.0] * 4])
+    with pytest.raises(RuntimeError, match="seeds no longer match"):  # the frames flag another layout
+        evaluate_paths(monkeypatch, "gates_closed", seeds, [[1.0] * 4, [1.0] * 4])
+    hidden = PROFILES["quick"].for_task("gates_hidden_inner")
+    wrong = [seed_of(hidden, "open"), seed_of(hidden, "open")]  # the first ended at the (shut) inner gate
+    with pytest.raises(RuntimeError, match="its layout is not that one"):
+        evaluate_paths(monkeypatch, "gates_hidden_inner", wrong, None)
+    with pytest.raises(RuntimeError, match="no env seed"):
+        evaluate_paths(monkeypatch, "gates_hidden_inner", [None, None], None)
+
+
+def test_the_committed_closed_gates_episodes_meet_the_layouts_their_seeds_draw():
+    """The probe's episodes (real eval_policy runs; their layouts read from the frames' flags when evaluated) are the
+    layouts a reset with LeRobot's per-episode seeds draws today: the env's random stream and LeRobot's seed
+    bookkeeping, which ``evaluate`` relies on for hidden closures, are unchanged."""
+    profile = PROFILES["full"].for_task("gates_closed")
+    env = profile.env_config().env_class(**profile.env_config().gym_kwargs)
+    runs = (
+        Path(__file__).resolve().parents[2]
+        / "benchmarks"
+        / "results"
+        / "gates_closed_probe"
+        / "runs"
+        / "eval"
+    )
+    records = [json.loads(p.read_text()) for p in sorted(runs.glob("*/*.json"))]
+    assert len(records) >= 10 and {r["seed"] for r in records} == {0, 1}
+    for record in records:
+        layouts = [e["layout"] for e in record["result"]["episodes"]]
+        assert layouts == [(env.reset(seed=1000 + i), env.layout)[1] for i in range(len(layouts))]
 
 
 def test_evaluate_finds_hidden_layouts_the_frames_do_not_show(monkeypatch):
     profile = PROFILES["quick"].for_task("gates_hidden_inner")
     seeds = [seed_of(profile, "inner_closed"), seed_of(profile, "open")]
-    result = evaluate_two_paths(monkeypatch, "gates_hidden_inner", seeds, None)
+    result = evaluate_paths(monkeypatch, "gates_hidden_inner", seeds, None)
     assert [(e["outcome"], e["layout"]) for e in result["episodes"]] == [
         ("collision", "inner_closed"),  # the unseen plug
         ("timeout", "open"),

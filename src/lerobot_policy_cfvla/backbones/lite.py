@@ -39,7 +39,8 @@ def _require(batch: dict, key: str) -> Tensor:
     if key not in batch:
         source = (
             f" '{key}' is one of the policy's input features (config.input_features): evaluate it on an env or "
-            "dataset that provides it (for cfvla_gates trained with closed gates, pass --env.closure_prob)."
+            "dataset that provides it (for cfvla_gates trained with closed gates, pass --env.closure_prob, and not "
+            "--env.closure_hidden)."
             if key == OBS_ENV_STATE
             else ""
         )

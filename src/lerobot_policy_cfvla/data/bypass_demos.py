@@ -194,7 +194,7 @@ def record_bypass_demos(
         raise ValueError(
             f"closed gates (closure_prob={closure_prob}) exist on the gates task only (--task gates)"
         )
-    check_closures(closure_prob, closed_pair, closure_hidden, prefix="--")
+    check_closures(closure_prob, closed_pair, closure_hidden)
     root = Path(root)
     if root.exists() and any(root.iterdir()):
         raise FileExistsError(f"{root} is not empty: record into a new folder (--root).")
@@ -254,8 +254,15 @@ def main(argv: Sequence[str] | None = None) -> BypassSummary:
     args = parser.parse_args(argv)
     if args.closure_prob and args.task != "gates":
         parser.error("--closure-prob needs --task gates (only the gates task has gates to close)")
-    if (args.hide_closures or args.closed_pair != "either") and not args.closure_prob:
-        parser.error("--closed-pair and --hide-closures shape closed gates: give --closure-prob > 0 too")
+    flags = {
+        "closure_prob": "--closure-prob",
+        "closed_pair": "--closed-pair",
+        "closure_hidden": "--hide-closures",
+    }
+    try:
+        check_closures(args.closure_prob, args.closed_pair, args.hide_closures, flags)
+    except ValueError as error:
+        parser.error(str(error))
     summary = record_bypass_demos(
         args.root,
         args.episodes,
