@@ -93,7 +93,8 @@ def test_lerobot_eval_runs_the_bypass_env_type(tmp_path):
 def test_lerobot_eval_runs_the_gates_env_with_closed_gates_and_names_the_flag_when_it_is_missing(tmp_path):
     """A lite policy trained on closed-gates demos reads the gate flags (observation.environment_state) and
     `lerobot-eval --env.type=cfvla_gates --env.closure_prob=1` runs it; the env without closures does not give the
-    flags, and the run fails with a message that says which feature is missing and which option gives it."""
+    flags, nor does it with hidden closures (``--env.closure_hidden=true``), and the run fails with a message that
+    says which feature is missing and which option gives it."""
     import os
     import subprocess
 
@@ -138,3 +139,26 @@ def test_lerobot_eval_runs_the_gates_env_with_closed_gates_and_names_the_flag_wh
     )
     assert proc.returncode != 0
     assert "observation.environment_state" in proc.stderr and "--env.closure_prob" in proc.stderr
+    # hidden closures reach the env through the command line: the flags are gone (and a bad pair is refused)
+    hidden = ["--env.closure_prob=1.0", "--env.closed_pair=inner", "--env.closure_hidden=true"]
+    proc = subprocess.run(
+        [*evaluate, *hidden, f"--output_dir={tmp_path / 'eval_hidden'}"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode != 0 and "observation.environment_state" in proc.stderr
+    proc = subprocess.run(
+        [
+            *evaluate,
+            "--env.closure_prob=1.0",
+            "--env.closed_pair=left",
+            f"--output_dir={tmp_path / 'eval_bad'}",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode != 0 and "--env.closed_pair must be one of" in proc.stderr
