@@ -239,9 +239,8 @@ class GatesEnvConfig(BypassEnvConfig):
     task: str | None = "gates"
     max_episode_steps: int = 80
     closure_prob: float = 0.0  # the share of episodes with a pair of gates closed
-    closed_pair: str = (
-        "either"  # which pair a closure shuts: "either" (inner or outer, evenly), "inner", "outer"
-    )
+    # which pair a closure shuts: "either" (inner or outer, evenly), "inner", "outer"
+    closed_pair: str = "either"
     closure_hidden: bool = False  # closed gates neither drawn nor flagged (the expert still avoids them)
 
     def __post_init__(self) -> None:
