@@ -28,7 +28,7 @@ from lerobot.utils.constants import OBS_ENV_STATE
 
 from lerobot_policy_cfvla.bypass import BypassEnv, BypassEnvConfig, BypassGeometry
 from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
-from lerobot_policy_cfvla.gates import GatesEnvConfig, GatesGeometry, layout_of
+from lerobot_policy_cfvla.gates import CLOSURE_FIELDS, GatesEnvConfig, GatesGeometry, layout_of
 
 from ..common.results import ResultCache, RunSpec, config_key
 from ..sim.dataset import REPO_ID
@@ -343,7 +343,7 @@ class BypassProfile:
 
     def closures(self) -> dict[str, Any]:
         """The closure settings (``GatesEnv``'s keyword arguments)."""
-        return {k: getattr(self, k) for k in ("closure_prob", "closed_pair", "closure_hidden")}
+        return {k: getattr(self, k) for k in CLOSURE_FIELDS}
 
     def for_task(self, task: str) -> BypassProfile:
         """This profile on ``task``. The gates task records twice the demos (four routes, so each route has as
@@ -544,10 +544,11 @@ def evaluate(
                 raise RuntimeError(f"episode {i} has no env seed, so its layout of closed gates is unknown")
             env.reset(seed=seed)
             layout = env.layout
-            if flags is not None and layout_of(flags[index == i][0]) != layout:
+            flagged = None if flags is None else layout_of(flags[index == i][0])
+            if flagged not in (None, layout):
                 raise RuntimeError(
-                    f"episode {i}: its seed draws the layout {layout!r} but its frames flag "
-                    f"{layout_of(flags[index == i][0])!r}; eval_policy's seeds no longer match its episodes"
+                    f"episode {i}: its seed draws the layout {layout!r} but its frames flag {flagged!r}; "
+                    "eval_policy's seeds no longer match its episodes"
                 )
         outcome = classify(s, success, env)
         # LeRobot keeps an episode's observations and its last one: an episode ends early only on success or

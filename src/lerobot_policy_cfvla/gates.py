@@ -60,6 +60,8 @@ LAYOUTS: dict[str, tuple[int, ...]] = {
     "inner_closed": (-2, 2),
     "outer_closed": (-1, 1),
 }
+# the closure settings, named alike in GatesEnv, GatesEnvConfig (--env.*) and the benchmark profiles
+CLOSURE_FIELDS = ("closure_prob", "closed_pair", "closure_hidden")
 # closed_pair: which layouts a closure draws (evenly)
 CLOSED_PAIRS: dict[str, tuple[str, ...]] = {
     "either": ("inner_closed", "outer_closed"),
@@ -76,7 +78,7 @@ def check_closures(
     ``names`` spells the settings as the user gives them (e.g. ``{"closure_prob": "--env.closure_prob", ...}``;
     the argument names by default).
     """
-    name = {k: k for k in ("closure_prob", "closed_pair", "closure_hidden")} | (names or {})
+    name = {k: k for k in CLOSURE_FIELDS} | (names or {})
     if not 0.0 <= closure_prob <= 1.0:
         raise ValueError(
             f"{name['closure_prob']} is the share of episodes with closed gates, in [0, 1]; got {closure_prob}"
@@ -245,7 +247,7 @@ class GatesEnvConfig(BypassEnvConfig):
 
     def __post_init__(self) -> None:
         """Validate the closures; declare the gates' flags (``environment_state``) when the layout is shown."""
-        names = {k: f"--env.{k}" for k in ("closure_prob", "closed_pair", "closure_hidden")}
+        names = {k: f"--env.{k}" for k in CLOSURE_FIELDS}
         check_closures(self.closure_prob, self.closed_pair, self.closure_hidden, names)
         super().__post_init__()
         if self.closure_prob > 0 and not self.closure_hidden:
@@ -255,5 +257,4 @@ class GatesEnvConfig(BypassEnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        names = ("closure_prob", "closed_pair", "closure_hidden")
-        return super().gym_kwargs | {name: getattr(self, name) for name in names}
+        return super().gym_kwargs | {name: getattr(self, name) for name in CLOSURE_FIELDS}
