@@ -32,6 +32,7 @@ if str(ROOT) not in sys.path:
 
 from benchmarks.bypass.runner import (  # noqa: E402
     GATES_ROW_IDS,
+    HIDDEN_ROW_IDS,
     PROFILE_ROWS,
     PROFILES,
     ROLLOUT_START_SEED,
@@ -39,6 +40,7 @@ from benchmarks.bypass.runner import (  # noqa: E402
     BypassProfile,
     rollout_source,
     run_bypass_benchmark,
+    task_row_ids,
     tier_row,
 )
 from benchmarks.common.pairs import MAIN_PAIRS, pair_verdicts, pairs_table  # noqa: E402
@@ -336,7 +338,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--rows",
         default=None,
         help=f"comma-separated row ids of {list(ROW_IDS)} (default: the quick profile {PROFILE_ROWS['quick']}; "
-        f"every row otherwise, or on --task gates {list(GATES_ROW_IDS)})",
+        f"every row otherwise; on --task gates and gates_closed {list(GATES_ROW_IDS)}; on the hidden-closure "
+        f"tasks {list(HIDDEN_ROW_IDS)})",
     )
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument(
@@ -380,7 +383,7 @@ def select(args: argparse.Namespace) -> tuple[BypassProfile, list[SimRow]]:
             f"the learning curve's {profile.curve_points} checkpoints do not divide {profile.steps} steps: "
             "pass --curve-points with a divisor of --steps (1 for no curve)"
         )
-    default = GATES_ROW_IDS if args.task.startswith("gates") else ROW_IDS
+    default = task_row_ids(args.task)
     ids = [r.strip() for r in args.rows.split(",")] if args.rows else PROFILE_ROWS.get(args.profile, default)
     try:
         return profile, [tier_row(r) for r in ids]

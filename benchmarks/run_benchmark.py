@@ -3,9 +3,11 @@
     python benchmarks/run_benchmark.py --profile quick   # every tier's quick profile
     python benchmarks/run_benchmark.py --profile full    # every tier's full profile (not timed from scratch)
 
-The MetaWorld state tier runs ``sim_tier.py --profile state`` (``state_quick`` for the quick profile); the gates
-tier (``bypass_tier.py --task gates``, into ``benchmarks/results/gates_full``) runs in the full profile only, so
-that the quick profile stays a 15-minute smoke run (the bypass tier's quick profile smoke-runs the same code).
+The MetaWorld state tier runs ``sim_tier.py --profile state`` (``state_quick`` for the quick profile). The gates
+tiers run in the full profile only, so that the quick profile stays a 15-minute smoke run (the bypass tier's quick
+profile smoke-runs the same code): ``bypass_tier.py --task gates`` (into ``benchmarks/results/gates_full``), the
+closed-gates probe (``--task gates_closed``, its two seeds and five rows, into ``gates_closed_probe``), and the two
+hidden-closure tiers (``--task gates_hidden_inner`` and ``gates_hidden_outer``, into ``<task>_full``).
 Each tier caches every finished run under its results folder (``benchmarks/results/synthetic_<profile>``,
 ``benchmarks/results/sim_<profile>``, ``benchmarks/results/bypass_<profile>``), so rerunning the command after
 an interruption continues where it stopped. ``--out-root`` and ``--work-dir`` put the results, and the datasets
@@ -24,6 +26,15 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+# The full profile's gates tiers: (task, results folder, extra bypass_tier.py arguments). The closed-gates probe
+# reproduces its committed report (two seeds, the samplers of one flow training); the others run their task's rows.
+PROBE_ROWS = ("flow10", "flow2", "flow1", "shortcut_ftnfeall2", "shortcut_ft2")
+GATES_TIERS = (
+    ("gates", "gates_full", ()),
+    ("gates_closed", "gates_closed_probe", ("--seeds", "0,1", "--rows", ",".join(PROBE_ROWS))),
+    ("gates_hidden_inner", "gates_hidden_inner_full", ()),
+    ("gates_hidden_outer", "gates_hidden_outer_full", ()),
+)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,6 +46,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-bypass", action="store_true", help="do not run the bypass tier")
     parser.add_argument("--skip-state", action="store_true", help="do not run the MetaWorld state tier")
     parser.add_argument("--skip-gates", action="store_true", help="do not run the gates tier (full profile)")
+    parser.add_argument(
+        "--skip-closed", action="store_true", help="do not run the closed-gates probe (full profile)"
+    )
+    parser.add_argument(
+        "--skip-hidden", action="store_true", help="do not run the two hidden-closure tiers (full profile)"
+    )
     parser.add_argument(
         "--out-root",
         type=Path,
@@ -68,8 +85,11 @@ def main(argv: list[str] | None = None) -> int:
         steps.append(tier("sim_tier.py", state, f"sim_{state}", "--no-progress"))
     if not args.skip_bypass:
         steps.append(tier("bypass_tier.py", args.profile, f"bypass_{args.profile}"))
-    if args.profile == "full" and not args.skip_gates:
-        steps.append(tier("bypass_tier.py", "full", "gates_full", "--task", "gates"))
+    skipped = {"gates": args.skip_gates, "gates_closed": args.skip_closed}
+    skipped |= {"gates_hidden_inner": args.skip_hidden, "gates_hidden_outer": args.skip_hidden}
+    for task, folder, extra in GATES_TIERS if args.profile == "full" else ():
+        if not skipped[task]:
+            steps.append(tier("bypass_tier.py", "full", folder, "--task", task, *extra))
     total = time.perf_counter()
     for command in steps:
         start = time.perf_counter()

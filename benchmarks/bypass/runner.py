@@ -294,6 +294,27 @@ CLOSED_TASKS: dict[str, dict[str, Any]] = {
     "gates_hidden_outer": {"closure_prob": 0.5, "closed_pair": "outer", "closure_hidden": True},
 }
 TASK_NAMES = ("bypass", "gates", *CLOSED_TASKS)
+# The hidden-closure tasks' rows: the issue's closed-loop rows (cf, flow NFE 10 and 2, mip, the shortcut at NFE 2,
+# ACT, diffusion), flow NFE 1 (the conditional mean), and the shortcut both as the flow -> shortcut recipe and as
+# its NFE-2 map; in the order of the committed tables (the samplers of one flow training first).
+HIDDEN_ROW_IDS = (
+    "flow10",
+    "flow2",
+    "flow1",
+    "shortcut_ft2",
+    "shortcut_ftnfeall2",
+    "cf",
+    "mip",
+    "act",
+    "diffusion",
+)
+
+
+def task_row_ids(task: str) -> tuple[str, ...]:
+    """The rows a full-profile run of ``task`` runs when ``--rows`` is not given."""
+    if CLOSED_TASKS.get(task, {}).get("closure_hidden"):
+        return HIDDEN_ROW_IDS
+    return GATES_ROW_IDS if task.startswith("gates") else ROW_IDS
 
 
 @dataclass(frozen=True)

@@ -1,12 +1,13 @@
 """benchmarks/run_benchmark.py: which tier commands it runs, and where their results and caches go."""
 
+import json
 import subprocess
 from pathlib import Path
 
 import pytest
 
 from benchmarks import bypass_tier, run_benchmark, sim_tier, synthetic_tier
-from benchmarks.bypass.runner import GATES_ROW_IDS, ROW_IDS
+from benchmarks.bypass.runner import GATES_ROW_IDS, HIDDEN_ROW_IDS, ROW_IDS
 from benchmarks.bypass.runner import PROFILE_ROWS as BYPASS_ROWS
 from benchmarks.sim.rows import PROFILE_ROWS as SIM_ROWS
 
@@ -53,16 +54,36 @@ def test_full_profile_defaults_to_the_committed_results_and_stops_at_a_failing_t
     assert "--work-dir" not in ran[0]
 
 
-def test_the_gates_tier_runs_in_the_full_profile_only(monkeypatch, tmp_path):
+def test_the_gates_tiers_run_in_the_full_profile_only(monkeypatch, tmp_path):
     ran = commands(
         monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", "--out-root", str(tmp_path)]
     )
-    assert [Path(c[0]).name for c in ran] == ["sim_tier.py", "bypass_tier.py", "bypass_tier.py"]
-    gates = bypass_tier.parse_args(ran[2][1:])
-    assert gates.task == "gates" and Path(gates.out) == tmp_path / "gates_full" and gates.profile == "full"
-    assert bypass_tier.parse_args(ran[1][1:]).task == "bypass"
-    skipped = commands(monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", "--skip-gates"])
-    assert len(skipped) == 2
+    assert [Path(c[0]).name for c in ran] == ["sim_tier.py", *["bypass_tier.py"] * 5]
+    tiers = [bypass_tier.parse_args(c[1:]) for c in ran[1:]]
+    tasks = ["bypass", "gates", "gates_closed", "gates_hidden_inner", "gates_hidden_outer"]
+    assert [t.task for t in tiers] == tasks and all(t.profile == "full" for t in tiers[1:])
+    folders = ["gates_full", "gates_closed_probe", "gates_hidden_inner_full", "gates_hidden_outer_full"]
+    assert [Path(t.out) for t in tiers[1:]] == [tmp_path / f for f in folders]
+    assert [t.runs for t in tiers] == [None] * 5  # each caches under its own results folder
+    quick = commands(monkeypatch, ["--profile", "quick", "--skip-synthetic", "--skip-state"])
+    assert [bypass_tier.parse_args(c[1:]).task for c in quick[1:]] == ["bypass"]
+    for flag, gone in (("--skip-gates", "gates"), ("--skip-closed", "gates_closed")):
+        left = commands(monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", flag])
+        assert [bypass_tier.parse_args(c[1:]).task for c in left[1:]] == [t for t in tasks if t != gone]
+    left = commands(monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", "--skip-hidden"])
+    assert [bypass_tier.parse_args(c[1:]).task for c in left[1:]] == tasks[:3]
+
+
+@pytest.mark.parametrize("task, folder", [(t, f) for t, f, _ in run_benchmark.GATES_TIERS])
+def test_each_gates_tier_runs_at_least_the_rows_and_seeds_of_its_committed_report(monkeypatch, task, folder):
+    command = next(
+        c for c in commands(monkeypatch, ["--profile", "full"]) if value(c, "--out").endswith(folder)
+    )
+    profile, rows = bypass_tier.select(bypass_tier.parse_args(command[1:]))
+    report = json.loads((run_benchmark.HERE / "results" / folder / "bypass_results.json").read_text())
+    assert set(report["rows"]) <= {r.id for r in rows}  # rerunning the command reproduces every committed row
+    seeds = {e["seed"] for e in report["evaluations"]}
+    assert seeds <= set(profile.seeds) and profile.task == task
 
 
 def test_pixel_arguments_go_to_the_pixel_tier_only(monkeypatch):
@@ -79,6 +100,13 @@ def test_quick_profiles_select_their_rows_and_every_row_otherwise():
     assert [r.id for r in rows] == list(ROW_IDS)
     profile, rows = bypass_tier.select(bypass_tier.parse_args(["--profile", "full", "--task", "gates"]))
     assert [r.id for r in rows] == list(GATES_ROW_IDS) and profile.task == "gates"
+    for task in (
+        "gates_hidden_inner",
+        "gates_hidden_outer",
+    ):  # the issue's closed-loop rows, ACT and diffusion too
+        profile, rows = bypass_tier.select(bypass_tier.parse_args(["--profile", "full", "--task", task]))
+        assert [r.id for r in rows] == list(HIDDEN_ROW_IDS) and profile.closure_hidden
+        assert {"cf", "flow10", "flow2", "mip", "shortcut_ft2", "act", "diffusion"} <= set(HIDDEN_ROW_IDS)
     quick = synthetic_tier.PROFILES["quick"]
     assert synthetic_tier.select_rows(quick, None) == list(synthetic_tier.CORE_ROWS)
     every = [row.id for row in synthetic_tier.TIER_ROWS]
