@@ -30,6 +30,7 @@ from lerobot_policy_cfvla.bypass import BypassEnv, BypassEnvConfig, BypassGeomet
 from lerobot_policy_cfvla.data.bypass_demos import record_bypass_demos
 from lerobot_policy_cfvla.gates import CLOSURE_FIELDS, GatesEnvConfig, GatesGeometry, layout_of
 
+from ..common.locks import exclusive
 from ..common.results import ResultCache, RunSpec, config_key
 from ..sim.dataset import REPO_ID
 from ..sim.evaluate import prepare_evaluation
@@ -476,12 +477,21 @@ def tier_row(row_id: str) -> SimRow:
     return row
 
 
-def ensure_dataset(profile: BypassProfile, work_dir: Path) -> tuple[Path, dict]:
-    """Record the demos under ``work_dir`` unless a finished recording with these settings is there."""
+def ensure_dataset(
+    profile: BypassProfile, work_dir: Path, log: Callable[[str], None] = print
+) -> tuple[Path, dict]:
+    """Record the demos under ``work_dir`` unless a finished recording with these settings is there (under a file
+    lock: a run started beside another on the same cache waits for its recording instead of deleting it)."""
     settings = {k: getattr(profile, k) for k in ("demos", "demo_seed", "demo_noise_std", "image_size")}
     settings["max_episode_steps"] = profile.max_episode_steps
     settings["geometry"] = profile.geometry()  # the expert's routes (branch line, waypoints) are in the key
     root = Path(work_dir) / "datasets" / f"{profile.task}-{config_key(settings)}"
+    with exclusive(root, on_wait=log):
+        return record_once(profile, root, settings)
+
+
+def record_once(profile: BypassProfile, root: Path, settings: dict) -> tuple[Path, dict]:
+    """``ensure_dataset``'s work, with its lock held: the finished recording at ``root``, or a new one."""
     marker = root / "cfvla_bench_dataset.json"
     if marker.is_file():
         return root, json.loads(marker.read_text())["summary"]
@@ -687,7 +697,7 @@ def run_bypass_benchmark(
     """
     rollout_fn = rollout_fn or closed_loop_episodes
     provenance = provenance or {}
-    dataset_root, summary = ensure_dataset(profile, work_dir)
+    dataset_root, summary = ensure_dataset(profile, work_dir, log)
     log(
         f"dataset {dataset_root}: {summary['episodes']} episodes ({summary['left']} left, {summary['right']} right; "
         f"per route {summary.get('routes')})"
@@ -745,6 +755,11 @@ def run_bypass_benchmark(
             return dataset_root, None
         settings = rollout_settings(row, seed, profile)
         root = Path(work_dir) / "datasets" / f"{dataset_root.name}+rollouts-{config_key(settings)}-seed{seed}"
+        with exclusive(root, on_wait=log):
+            return rollout_data(row, seed, source_id, root, settings)
+
+    def rollout_data(row: SimRow, seed: int, source_id: str, root: Path, settings: dict) -> tuple[Path, dict]:
+        """``training_data``'s on-policy case, with its lock held."""
         marker = root / "cfvla_bench_dataset.json"
         saved = json.loads(marker.read_text()) if marker.is_file() else None
         if saved is not None and saved["summary"]["source_losses"] == source_losses(row, seed):

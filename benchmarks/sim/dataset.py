@@ -9,6 +9,7 @@ from pathlib import Path
 from lerobot_policy_cfvla.data.metaworld_demos import record_metaworld_demos
 from lerobot_policy_cfvla.envs import PIXELS_OBS
 
+from ..common.locks import exclusive
 from ..common.results import config_key
 from .profile import SimProfile
 
@@ -31,10 +32,17 @@ def ensure_dataset(profile: SimProfile, work_dir: Path, progress: bool = True) -
     """Record the profile's demos under ``work_dir`` unless a finished recording with its settings is there.
 
     Returns the dataset root and the recording summary (episodes, frames, expert success per task). A
-    recording interrupted before its marker file was written is removed and redone.
+    recording interrupted before its marker file was written is removed and redone. The check and the recording
+    hold a file lock, so a run started beside another on the same cache waits for its recording.
     """
     settings = dataset_settings(profile)
     root = Path(work_dir) / "datasets" / config_key(settings)
+    with exclusive(root, on_wait=print if progress else None):
+        return record_once(profile, root, settings, progress)
+
+
+def record_once(profile: SimProfile, root: Path, settings: dict, progress: bool) -> tuple[Path, dict]:
+    """``ensure_dataset``'s work, with its lock held: the finished recording at ``root``, or a new one."""
     marker = root / MARKER
     if marker.is_file():
         return root, json.loads(marker.read_text())["summary"]
