@@ -276,6 +276,47 @@ def tier_curves(outcome: dict, rows: list, profile: BypassProfile) -> dict[str, 
     return learning_curves(evaluations, curve, rows, (profile.task,), final) if curve else {}
 
 
+def seed_curves(outcome: dict, rows: list, profile: BypassProfile) -> dict[str, dict[str, list[dict]]]:
+    """``{row: {seed: [{"step", "successes", "episodes"}, ...]}}``: each training seed's own learning curve (its
+    checkpoints' successes, then its final evaluation), for the rows ``tier_curves`` reports. Pooled over seeds,
+    a row that sends every episode of a checkpoint down one route (a deterministic sampler) averages a few
+    all-or-nothing draws; per seed, the draws show."""
+    pooled = tier_curves(outcome, rows, profile)
+    final = {r.id: profile.steps + (r.train_steps(profile.steps) if r.init_from else 0) for r in rows}
+    out: dict[str, dict[str, list[dict]]] = {}
+    for record in [*outcome.get("curve", []), *outcome["evaluations"]]:
+        if record["row"] not in pooled:
+            continue
+        step = int(record["config"].get("curve_step", final[record["row"]]))
+        wins = record["result"]["successes"]
+        point = {"step": step, "successes": int(sum(wins)), "episodes": len(wins)}
+        out.setdefault(record["row"], {}).setdefault(str(record["seed"]), []).append(point)
+    return {
+        row: {
+            seed: sorted(points, key=lambda p: p["step"])
+            for seed, points in sorted(out[row].items(), key=lambda item: int(item[0]))
+        }
+        for row in pooled
+        if row in out
+    }
+
+
+def seed_curve_table(curves: dict[str, dict[str, list[dict]]], labels: dict[str, str]) -> str:
+    """Markdown: one line per (row, seed), successes/episodes per checkpoint step, and the range of its success %
+    over those checkpoints."""
+    steps = sorted({p["step"] for by_seed in curves.values() for pts in by_seed.values() for p in pts})
+    header = ["row", "seed", *[f"step {s}" for s in steps], "range %"]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for row, by_seed in curves.items():
+        for seed, points in by_seed.items():
+            at = {p["step"]: p for p in points}
+            cells = [f"{at[s]['successes']}/{at[s]['episodes']}" if s in at else "-" for s in steps]
+            shares = [100 * p["successes"] / p["episodes"] for p in points if p["episodes"]]
+            spread = f"{min(shares):.0f}-{max(shares):.0f}" if shares else "-"
+            lines.append("| " + " | ".join([labels.get(row, row), seed, *cells, spread]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def route_counts(summary: dict, routes: tuple[int, ...]) -> str:
     """The demos' episodes per route: "50 left, 50 right" (bypass, or a summary recorded before it counted each
     route), "per gate 50 / 50 / 50 / 50" (gates)."""
@@ -430,6 +471,7 @@ def main(argv: list[str] | None = None) -> None:
     by_layout = layout_cells(outcome["evaluations"], rows, layouts)
     layout_pairs = {k: pair_verdicts(list(c.values()), "success", LAYOUT_PAIRS) for k, c in by_layout.items()}
     curves = tier_curves(outcome, rows, profile)
+    per_seed = seed_curves(outcome, rows, profile)
     sim = profile.sim_profile()
     results = {
         "tier": args.task,
@@ -460,6 +502,7 @@ def main(argv: list[str] | None = None) -> None:
         "trainings": outcome["trainings"],
         "evaluations": outcome["evaluations"],
         "learning_curves": curves,
+        "learning_curves_per_seed": per_seed,
         "curve_evaluations": outcome.get("curve", []),
     }
     (out / "bypass_results.json").write_text(json.dumps(results, indent=1))
@@ -498,6 +541,12 @@ def main(argv: list[str] | None = None) -> None:
                     {r.id: r.label for r in rows},
                     sorted({p["step"] for c in curves.values() for p in c}),
                 ),
+                "The same checkpoints seed by seed (successes / episodes; range = lowest to highest success % "
+                "over one seed's checkpoints). A row whose checkpoints jump between 0 and all episodes sends "
+                "every episode down one route: its pooled score is a sum of a few all-or-nothing draws, not a "
+                "rate:",
+                "",
+                seed_curve_table(per_seed, {r.id: r.label for r in rows}),
             ]
             if curves
             else []

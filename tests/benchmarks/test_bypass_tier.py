@@ -679,3 +679,39 @@ def test_evaluate_finds_hidden_layouts_the_frames_do_not_show(monkeypatch):
         ("collision", "inner_closed"),  # the unseen plug
         ("timeout", "open"),
     ]
+
+
+def test_the_per_seed_curves_keep_each_seeds_checkpoints_apart():
+    from benchmarks.bypass_tier import seed_curve_table, seed_curves
+
+    profile = replace(PROFILES["full"].for_task("gates"), seeds=(0, 1))
+    flow10, mip = tier_row("flow10"), tier_row("mip")
+
+    def record(row, seed, wins, step=None):
+        config = {} if step is None else {"curve_step": step}
+        return {
+            "row": row,
+            "seed": seed,
+            "config": config,
+            "result": {"successes": [True] * wins + [False] * (4 - wins)},
+        }
+
+    outcome = {
+        "evaluations": [record("mip", 0, 4), record("mip", 1, 0), record("flow10", 0, 2)],
+        "curve": [
+            record("mip", 1, 4, step=500),
+            record("mip", 0, 0, step=500),
+            record("flow10", 0, 1, step=500),
+        ],
+    }
+    curves = seed_curves(outcome, [flow10, mip], profile)
+    assert list(curves) == ["flow10", "mip"] and list(curves["mip"]) == ["0", "1"]
+    assert curves["mip"]["0"] == [
+        {"step": 500, "successes": 0, "episodes": 4},
+        {"step": 3000, "successes": 4, "episodes": 4},
+    ]
+    assert [p["successes"] for p in curves["mip"]["1"]] == [4, 0]  # pooled, both steps would read 50%
+    table = seed_curve_table(curves, {"mip": "mip (NFE 2)"})
+    assert "| mip (NFE 2) | 0 | 0/4 | 4/4 | 0-100 |" in table
+    assert "| flow10 | 0 | 1/4 | 2/4 | 25-50 |" in table
+    assert seed_curves({"evaluations": outcome["evaluations"], "curve": []}, [mip], profile) == {}
