@@ -312,7 +312,7 @@ def seed_curve_table(curves: dict[str, dict[str, list[dict]]], labels: dict[str,
             at = {p["step"]: p for p in points}
             cells = [f"{at[s]['successes']}/{at[s]['episodes']}" if s in at else "-" for s in steps]
             shares = [100 * p["successes"] / p["episodes"] for p in points if p["episodes"]]
-            spread = f"{min(shares):.0f}-{max(shares):.0f}" if shares else "-"
+            spread = f"{min(shares):.0f}-{max(shares):.0f}" if len(shares) > 1 else "-"  # one point: no range
             lines.append("| " + " | ".join([labels.get(row, row), seed, *cells, spread]) + " |")
     return "\n".join(lines) + "\n"
 

@@ -714,4 +714,6 @@ def test_the_per_seed_curves_keep_each_seeds_checkpoints_apart():
     table = seed_curve_table(curves, {"mip": "mip (NFE 2)"})
     assert "| mip (NFE 2) | 0 | 0/4 | 4/4 | 0-100 |" in table
     assert "| flow10 | 0 | 1/4 | 2/4 | 25-50 |" in table
+    one_point = {"ft": {"0": [{"step": 3500, "successes": 1, "episodes": 4}]}}
+    assert "| ft | 0 | 1/4 | - |" in seed_curve_table(one_point, {})
     assert seed_curves({"evaluations": outcome["evaluations"], "curve": []}, [mip], profile) == {}
