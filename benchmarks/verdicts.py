@@ -1,0 +1,155 @@
+"""The main pairs on every closed-loop tier at a glance: which pairs each tier's committed results separate.
+
+    python benchmarks/verdicts.py                 # print the table, write results/verdicts.{md,json}
+    python benchmarks/verdicts.py --write-readme  # also put the table into README.md between its markers
+
+Reads only the committed results JSON of each tier (``TIERS``) and applies the tiers' own rule
+(``benchmarks/common/pairs.py``: each rate outside the other's Wilson 95% interval and the seed-adjusted z-test
+p < 0.05) to one list of pairs (``GLANCE_PAIRS``), so that every column asks the same questions. A cell is empty
+where a tier did not run both rows. Nothing is trained or evaluated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from benchmarks.common.pairs import format_p, pair_verdicts  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+README = ROOT / "README.md"
+START, END = "<!-- verdicts:start -->", "<!-- verdicts:end -->"
+
+
+@dataclass(frozen=True)
+class Tier:
+    """One column: a results JSON (relative to ``benchmarks/results``) and the aggregate cell its rows compare."""
+
+    name: str
+    results: str
+    key: str
+    fallback: str | None = None  # where the results lack a pair's rows, the pair is read from this JSON
+    fallback_mark: str = ""  # what a cell read from the fallback is marked with
+
+
+TIERS = (
+    Tier("MetaWorld state", "sim_state/sim_results.json", "overall"),
+    Tier(
+        "bypass",
+        "bypass_full_episodes100/bypass_results.json",
+        "success",
+        fallback="bypass_full/bypass_results.json",
+        fallback_mark="20 episodes per seed",
+    ),
+    Tier("gates", "gates_full/bypass_results.json", "success"),
+    Tier("closed gates (probe)", "gates_closed_probe/bypass_results.json", "success"),
+    Tier("hidden inner", "gates_hidden_inner_full/bypass_results.json", "success"),
+    Tier("hidden outer (mirror)", "gates_hidden_outer_full/bypass_results.json", "success"),
+)
+
+# The benchmark issue's main pairs (cf against flow NFE 10 / NFE 2, mip, ACT; the shortcut against each), with
+# LeRobot's diffusion beside ACT, for the three NFE-2 shortcuts the tiers run.
+_PEERS = ("flow10", "flow2", "mip", "act", "diffusion")
+SHORTCUTS = {
+    "shortcut_ft2": "shortcut, flow -> shortcut recipe",
+    "shortcut_ftnfeall2": "shortcut, NFE-2 map",
+    "shortcut_ftcoarse2": "shortcut, recipe with one teacher step per target",
+    "shortcut2": "shortcut, from scratch",
+}
+GLANCE_PAIRS = (
+    *(("cf", peer) for peer in _PEERS),
+    *((s, peer) for s in SHORTCUTS for peer in ("cf", *_PEERS)),
+)
+NAMES = {
+    "cf": "cf",
+    "flow10": "flow NFE 10",
+    "flow2": "flow NFE 2",
+    "mip": "mip",
+    "act": "ACT",
+    "diffusion": "diffusion",
+    **SHORTCUTS,
+}
+
+
+def tier_verdicts(tier: Tier, root: Path = RESULTS) -> dict[tuple[str, str], dict]:
+    """``{(a, b): verdict}`` for the ``GLANCE_PAIRS`` whose rows the tier's results hold (``pair_verdicts``)."""
+    out: dict[tuple[str, str], dict] = {}
+    sources = [tier.results] if tier.fallback is None else [tier.fallback, tier.results]
+    for source in sources:  # the results' verdicts replace the fallback's
+        data = json.loads((root / source).read_text())
+        for verdict in pair_verdicts(data["aggregate"], tier.key, GLANCE_PAIRS):
+            extra = {"source": source, "from_fallback": source == tier.fallback}
+            out[(verdict["a"], verdict["b"])] = verdict | extra
+    return out
+
+
+def cell(verdict: dict | None, fallback_mark: str = "") -> str:
+    """``**below** (6 vs 53, p <0.001)``, ``cannot say (...)``, or ``-`` when the tier lacks a row; the seeds
+    compared when the rows ran different ones, and ``fallback_mark`` when read from the tier's fallback."""
+    if verdict is None:
+        return "-"
+    notes = [fallback_mark] if fallback_mark and verdict.get("from_fallback") else []
+    if verdict["verdict"] == "different seeds":
+        return f"cannot say (no training seed in common{''.join('; ' + n for n in notes)})"
+    seeds = verdict["compared_seeds"]
+    if set(verdict["seeds"][0]) != set(verdict["seeds"][1]):
+        notes.insert(0, ("seed " if len(seeds) == 1 else "seeds ") + ",".join(map(str, seeds)))
+    word = f"**{verdict['verdict']}**" if verdict["verdict"] in ("above", "below") else verdict["verdict"]
+    rates = f"{100 * verdict['a_rate']:.0f} vs {100 * verdict['b_rate']:.0f}"
+    return f"{word} ({rates}, p {format_p(verdict['p_value'])}{''.join('; ' + n for n in notes)})"
+
+
+def glance(root: Path = RESULTS, tiers: tuple[Tier, ...] = TIERS) -> tuple[str, dict]:
+    """The markdown table (one line per pair some tier ran, one column per tier) and its JSON form."""
+    verdicts = {t.name: tier_verdicts(t, root) for t in tiers}
+    pairs = [p for p in GLANCE_PAIRS if any(p in v for v in verdicts.values())]
+    header = ["A vs B", *[t.name for t in tiers]]
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for a, b in pairs:
+        cells = [cell(verdicts[t.name].get((a, b)), t.fallback_mark) for t in tiers]
+        lines.append("| " + " | ".join([f"{NAMES[a]} vs {NAMES[b]}", *cells]) + " |")
+    table = "\n".join(lines) + "\n"
+    data = {
+        "rule": "separated (above / below): each row's success outside the other's Wilson 95% interval and the "
+        "seed-adjusted two-proportion z-test p < 0.05 (benchmarks/common/pairs.py); else cannot say",
+        "tiers": {t.name: {"results": t.results, "fallback": t.fallback} for t in tiers},
+        "pairs": {
+            f"{a} vs {b}": {name: v.get((a, b)) for name, v in verdicts.items() if (a, b) in v}
+            for a, b in pairs
+        },
+    }
+    return table, data
+
+
+def with_table(readme: str, table: str) -> str:
+    """``readme`` with the text between its verdict markers replaced by ``table``."""
+    pattern = re.compile(re.escape(START) + r"\n.*?" + re.escape(END), re.S)
+    if not pattern.search(readme):
+        raise ValueError(f"README.md has no {START} ... {END} block to write the table into")
+    return pattern.sub(lambda _: f"{START}\n{table}{END}", readme, count=1)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--write-readme", action="store_true", help="put the table into README.md too")
+    args = parser.parse_args(argv)
+    table, data = glance()
+    (RESULTS / "verdicts.md").write_text(table)
+    (RESULTS / "verdicts.json").write_text(json.dumps(data, indent=1))
+    if args.write_readme:
+        README.write_text(with_table(README.read_text(), table))
+    print(table)
+
+
+if __name__ == "__main__":
+    main()
