@@ -101,7 +101,10 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"every tier of the {args.profile} profile: {(time.perf_counter() - total) / 60:.1f} min", flush=True
     )
-    return 0
+    # the main pairs of every tier that ran, in one table (results/verdicts.md under --out-root)
+    glance = [sys.executable, str(HERE / "verdicts.py"), "--results-root", str(args.out_root)]
+    print("+ python " + " ".join(glance[1:]), flush=True)
+    return subprocess.run(glance, check=False).returncode
 
 
 if __name__ == "__main__":

@@ -2,11 +2,13 @@
 
     python benchmarks/verdicts.py                 # print the table, write results/verdicts.{md,json}
     python benchmarks/verdicts.py --write-readme  # also put the table into README.md between its markers
+    python benchmarks/verdicts.py --results-root DIR  # the tiers of a run_benchmark.py --out-root DIR
 
 Reads only the committed results JSON of each tier (``TIERS``) and applies the tiers' own rule
 (``benchmarks/common/pairs.py``: each rate outside the other's Wilson 95% interval and the seed-adjusted z-test
-p < 0.05) to one list of pairs (``GLANCE_PAIRS``), so that every column asks the same questions. A cell is empty
-where a tier did not run both rows. Nothing is trained or evaluated.
+p < 0.05) to one list of pairs (``GLANCE_PAIRS``), so that every column asks the same questions. A cell is ``-``
+where a tier did not run both rows (or did not run: a results file that is not there is skipped). Nothing is
+trained or evaluated.
 """
 
 from __future__ import annotations
@@ -83,7 +85,9 @@ def tier_verdicts(tier: Tier, root: Path = RESULTS) -> dict[tuple[str, str], dic
     """``{(a, b): verdict}`` for the ``GLANCE_PAIRS`` whose rows the tier's results hold (``pair_verdicts``)."""
     out: dict[tuple[str, str], dict] = {}
     sources = [tier.results] if tier.fallback is None else [tier.fallback, tier.results]
-    for source in sources:  # the results' verdicts replace the fallback's
+    for source in sources:  # the results' verdicts replace the fallback's; a tier not run has no file
+        if not (root / source).is_file():
+            continue
         data = json.loads((root / source).read_text())
         for verdict in pair_verdicts(data["aggregate"], tier.key, GLANCE_PAIRS):
             extra = {"source": source, "from_fallback": source == tier.fallback}
@@ -142,10 +146,16 @@ def main(argv: list[str] | None = None) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--write-readme", action="store_true", help="put the table into README.md too")
+    parser.add_argument(
+        "--results-root",
+        type=Path,
+        default=RESULTS,
+        help="the folder holding the tiers' results folders (default benchmarks/results, the committed results)",
+    )
     args = parser.parse_args(argv)
-    table, data = glance()
-    (RESULTS / "verdicts.md").write_text(table)
-    (RESULTS / "verdicts.json").write_text(json.dumps(data, indent=1))
+    table, data = glance(args.results_root)
+    (args.results_root / "verdicts.md").write_text(table)
+    (args.results_root / "verdicts.json").write_text(json.dumps(data, indent=1))
     if args.write_readme:
         README.write_text(with_table(README.read_text(), table))
     print(table)

@@ -18,7 +18,9 @@ PARSERS = {
 }
 
 
-def commands(monkeypatch, argv, code=0):
+def commands(monkeypatch, argv, code=0, with_glance=False):
+    """The commands ``run_benchmark.main(argv)`` runs, each tier's exiting with ``code`` (without the closing
+    ``verdicts.py`` unless ``with_glance``)."""
     ran = []
 
     def fake_run(command, check):
@@ -27,7 +29,22 @@ def commands(monkeypatch, argv, code=0):
 
     monkeypatch.setattr(run_benchmark.subprocess, "run", fake_run)
     assert run_benchmark.main(argv) == code
-    return ran
+    return ran if with_glance else [c for c in ran if Path(c[0]).name != "verdicts.py"]
+
+
+def test_a_finished_run_ends_with_the_pairs_at_a_glance_of_its_results(monkeypatch, tmp_path):
+    from benchmarks import verdicts
+
+    ran = commands(monkeypatch, ["--profile", "full", "--out-root", str(tmp_path)], with_glance=True)
+    assert Path(ran[-1][0]).name == "verdicts.py"
+    assert ran[-1][1:] == ["--results-root", str(tmp_path)]
+    written = {Path(value(c, "--out")).name for c in ran[:-1]}
+    for (
+        tier
+    ) in verdicts.TIERS:  # every column reads a folder the full profile writes (or a wider rerun of one)
+        assert {Path(tier.results).parent.name, Path(tier.fallback or tier.results).parent.name} & written
+    failed = commands(monkeypatch, ["--profile", "full", "--skip-synthetic"], code=3, with_glance=True)
+    assert not any(Path(c[0]).name == "verdicts.py" for c in failed)  # a failed tier stops the run first
 
 
 def value(command, flag):
