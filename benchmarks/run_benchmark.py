@@ -101,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"every tier of the {args.profile} profile: {(time.perf_counter() - total) / 60:.1f} min", flush=True
     )
+    if args.profile != "full":  # the quick profile's smoke runs rank nothing
+        return 0
     # the main pairs of every tier that ran, in one table (results/verdicts.md under --out-root)
     glance = [sys.executable, str(HERE / "verdicts.py"), "--results-root", str(args.out_root)]
     print("+ python " + " ".join(glance[1:]), flush=True)

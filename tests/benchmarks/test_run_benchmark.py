@@ -43,6 +43,8 @@ def test_a_finished_run_ends_with_the_pairs_at_a_glance_of_its_results(monkeypat
         tier
     ) in verdicts.TIERS:  # every column reads a folder the full profile writes (or a wider rerun of one)
         assert {Path(tier.results).parent.name, Path(tier.fallback or tier.results).parent.name} & written
+    quick = commands(monkeypatch, ["--profile", "quick", "--out-root", str(tmp_path)], with_glance=True)
+    assert Path(quick[-1][0]).name == "bypass_tier.py"  # smoke runs: no verdicts
     failed = commands(monkeypatch, ["--profile", "full", "--skip-synthetic"], code=3, with_glance=True)
     assert not any(Path(c[0]).name == "verdicts.py" for c in failed)  # a failed tier stops the run first
 
