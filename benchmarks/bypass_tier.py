@@ -288,6 +288,8 @@ def seed_curves(outcome: dict, rows: list, profile: BypassProfile) -> dict[str, 
         if record["row"] not in pooled:
             continue
         step = int(record["config"].get("curve_step", final[record["row"]]))
+        if "curve_step" in record["config"] and step == final[record["row"]]:
+            continue  # the final evaluation stands for its step (as in tier_curves)
         wins = record["result"]["successes"]
         point = {"step": step, "successes": int(sum(wins)), "episodes": len(wins)}
         out.setdefault(record["row"], {}).setdefault(str(record["seed"]), []).append(point)

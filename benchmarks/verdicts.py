@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.common.pairs import format_p, pair_verdicts  # noqa: E402
+from benchmarks.common.pairs import PEERS, format_p, pair_verdicts  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
@@ -39,7 +39,6 @@ class Tier:
     results: str
     key: str
     fallback: str | None = None  # where the results lack a pair's rows, the pair is read from this JSON
-    fallback_mark: str = ""  # what a cell read from the fallback is marked with
 
 
 TIERS = (
@@ -49,7 +48,6 @@ TIERS = (
         "bypass_full_episodes100/bypass_results.json",
         "success",
         fallback="bypass_full/bypass_results.json",
-        fallback_mark="20 episodes per seed",
     ),
     Tier("gates", "gates_full/bypass_results.json", "success"),
     Tier("closed gates (probe)", "gates_closed_probe/bypass_results.json", "success"),
@@ -59,16 +57,15 @@ TIERS = (
 
 # The benchmark issue's main pairs (cf against flow NFE 10 / NFE 2, mip, ACT; the shortcut against each), with
 # LeRobot's diffusion beside ACT, for the three NFE-2 shortcuts the tiers run.
-_PEERS = ("flow10", "flow2", "mip", "act", "diffusion")
 SHORTCUTS = {
     "shortcut_ft2": "shortcut, flow -> shortcut recipe",
-    "shortcut_ftnfeall2": "shortcut, NFE-2 map",
+    "shortcut_ftnfeall2": "shortcut, NFE-2 map (`shortcut_map_nfe=2`)",
     "shortcut_ftcoarse2": "shortcut, recipe with one teacher step per target",
     "shortcut2": "shortcut, from scratch",
 }
 GLANCE_PAIRS = (
-    *(("cf", peer) for peer in _PEERS),
-    *((s, peer) for s in SHORTCUTS for peer in ("cf", *_PEERS)),
+    *(("cf", peer) for peer in PEERS),
+    *((s, peer) for s in SHORTCUTS for peer in ("cf", *PEERS)),
 )
 NAMES = {
     "cf": "cf",
@@ -82,27 +79,34 @@ NAMES = {
 
 
 def tier_verdicts(tier: Tier, root: Path = RESULTS) -> dict[tuple[str, str], dict]:
-    """``{(a, b): verdict}`` for the ``GLANCE_PAIRS`` whose rows the tier's results hold (``pair_verdicts``)."""
+    """``{(a, b): verdict}`` for the ``GLANCE_PAIRS`` whose rows the tier's results hold (``pair_verdicts``), each
+    with its ``source`` file, ``from_fallback`` and ``episodes_per_seed`` (of row a, over the seeds compared)."""
     out: dict[tuple[str, str], dict] = {}
     sources = [tier.results] if tier.fallback is None else [tier.fallback, tier.results]
     for source in sources:  # the results' verdicts replace the fallback's; a tier not run has no file
         if not (root / source).is_file():
             continue
-        data = json.loads((root / source).read_text())
-        for verdict in pair_verdicts(data["aggregate"], tier.key, GLANCE_PAIRS):
-            extra = {"source": source, "from_fallback": source == tier.fallback}
+        entries = json.loads((root / source).read_text())["aggregate"]
+        by_row = {e["row"]: e for e in entries}
+        for verdict in pair_verdicts(entries, tier.key, GLANCE_PAIRS):
+            row = by_row[verdict["a"]]
+            extra = {
+                "source": source,
+                "from_fallback": source == tier.fallback,
+                "episodes_per_seed": row[tier.key]["episodes"] // max(1, len(row["seeds"])),
+            }
             out[(verdict["a"], verdict["b"])] = verdict | extra
     return out
 
 
-def cell(verdict: dict | None, fallback_mark: str = "") -> str:
+def cell(verdict: dict | None) -> str:
     """``**below** (6 vs 53, p <0.001)``, ``cannot say (...)``, or ``-`` when the tier lacks a row; the seeds
-    compared when the rows ran different ones, and ``fallback_mark`` when read from the tier's fallback."""
+    compared when the rows ran different ones, and the episodes per seed when read from the tier's fallback."""
     if verdict is None:
         return "-"
-    notes = [fallback_mark] if fallback_mark and verdict.get("from_fallback") else []
+    notes = [f"{verdict['episodes_per_seed']} episodes per seed"] if verdict.get("from_fallback") else []
     if verdict["verdict"] == "different seeds":
-        return f"cannot say (no training seed in common{''.join('; ' + n for n in notes)})"
+        return f"cannot say (not the same training seeds{''.join('; ' + n for n in notes)})"
     seeds = verdict["compared_seeds"]
     if set(verdict["seeds"][0]) != set(verdict["seeds"][1]):
         notes.insert(0, ("seed " if len(seeds) == 1 else "seeds ") + ",".join(map(str, seeds)))
@@ -118,7 +122,7 @@ def glance(root: Path = RESULTS, tiers: tuple[Tier, ...] = TIERS) -> tuple[str, 
     header = ["A vs B", *[t.name for t in tiers]]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for a, b in pairs:
-        cells = [cell(verdicts[t.name].get((a, b)), t.fallback_mark) for t in tiers]
+        cells = [cell(verdicts[t.name].get((a, b))) for t in tiers]
         lines.append("| " + " | ".join([f"{NAMES[a]} vs {NAMES[b]}", *cells]) + " |")
     table = "\n".join(lines) + "\n"
     data = {

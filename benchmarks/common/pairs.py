@@ -29,10 +29,10 @@ from benchmarks.common.stats import success_cell
 # (a, b): cf against the baselines, and each NFE-2 shortcut against those and against cf (the fine-tuning with one
 # teacher step per target is the state tier's best shortcut so far).
 _SHORTCUTS = ("shortcut2", "shortcut_ft2", "shortcut_ftcoarse2")
-_PEERS = ("flow10", "flow2", "mip", "act", "diffusion")
+PEERS = ("flow10", "flow2", "mip", "act", "diffusion")  # the baselines cf and each shortcut are compared with
 MAIN_PAIRS: tuple[tuple[str, str], ...] = (
-    *(("cf", peer) for peer in _PEERS),
-    *((shortcut, peer) for shortcut in _SHORTCUTS for peer in ("cf", *_PEERS)),
+    *(("cf", peer) for peer in PEERS),
+    *((shortcut, peer) for shortcut in _SHORTCUTS for peer in ("cf", *PEERS)),
     # the EMA of the weights (bypass tier): against the same checkpoint's trained weights, and against flow
     ("flow10_ema", "flow10_ema_raw"),
     ("shortcut2_ema", "shortcut2_ema_raw"),

@@ -717,3 +717,10 @@ def test_the_per_seed_curves_keep_each_seeds_checkpoints_apart():
     one_point = {"ft": {"0": [{"step": 3500, "successes": 1, "episodes": 4}]}}
     assert "| ft | 0 | 1/4 | - |" in seed_curve_table(one_point, {})
     assert seed_curves({"evaluations": outcome["evaluations"], "curve": []}, [mip], profile) == {}
+    at_final = outcome | {"curve": [*outcome["curve"], record("mip", 0, 1, step=3000)]}
+    assert seed_curves(at_final, [flow10, mip], profile)["mip"]["0"][-1] == {
+        "step": 3000,
+        "successes": 4,
+        "episodes": 4,
+    }  # a curve point at the final step gives way to the final evaluation, once
+    assert len(seed_curves(at_final, [flow10, mip], profile)["mip"]["0"]) == 2

@@ -30,6 +30,24 @@ def test_a_second_holder_waits_until_the_first_releases(tmp_path):
     assert len(waits) == 1
 
 
+def test_the_lock_is_released_when_its_block_raises(tmp_path):
+    target, waits = tmp_path / "dataset", []
+    try:
+        with exclusive(target):
+            raise RuntimeError("recording failed")
+    except RuntimeError:
+        pass
+    done = threading.Event()
+
+    def other():  # another open of the lock file: it would wait forever on a lock still held
+        with exclusive(target, on_wait=waits.append):
+            done.set()
+
+    thread = threading.Thread(target=other, daemon=True)
+    thread.start()
+    assert done.wait(5) and waits == []
+
+
 def test_two_runs_started_together_record_the_dataset_once_and_both_get_it(tmp_path, monkeypatch):
     profile = BypassProfile(seeds=(0,), demos=2, steps=1, eval_episodes=1, image_size=16)
     recordings = []

@@ -29,13 +29,14 @@ def cell_of(per_seed):
 def test_the_results_verdicts_replace_the_fallbacks_and_the_fallbacks_fill_the_rest(tmp_path):
     write_results(tmp_path / "wide.json", {"cf": [1, 1, 2], "flow10": [9, 8, 9]})
     write_results(tmp_path / "narrow.json", {"cf": [5, 5, 5], "flow10": [5, 5, 6], "mip": [9, 9, 9]})
-    tier = Tier("t", "wide.json", "success", fallback="narrow.json", fallback_mark="fewer episodes")
+    tier = Tier("t", "wide.json", "success", fallback="narrow.json")
     verdicts = tier_verdicts(tier, tmp_path)
     assert (
         verdicts[("cf", "flow10")]["verdict"] == "below" and not verdicts[("cf", "flow10")]["from_fallback"]
     )
     assert verdicts[("cf", "mip")]["from_fallback"] and verdicts[("cf", "mip")]["verdict"] == "below"
-    assert cell(verdicts[("cf", "mip")], tier.fallback_mark).endswith("; fewer episodes)")
+    assert cell(verdicts[("cf", "mip")]).endswith("; 10 episodes per seed)")
+    assert "episodes per seed" not in cell(verdicts[("cf", "flow10")])
     assert ("cf", "act") not in verdicts
 
 
