@@ -17,6 +17,7 @@ import argparse
 import json
 import re
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +30,7 @@ from benchmarks.common.pairs import PEERS, format_p, pair_verdicts  # noqa: E402
 RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
 START, END = "<!-- verdicts:start -->", "<!-- verdicts:end -->"
+COVERAGE_START, COVERAGE_END = "<!-- coverage:start -->", "<!-- coverage:end -->"
 
 
 @dataclass(frozen=True)
@@ -54,6 +56,9 @@ TIERS = (
     Tier("hidden inner", "gates_hidden_inner_full/bypass_results.json", "success"),
     Tier("hidden outer (mirror)", "gates_hidden_outer_full/bypass_results.json", "success"),
 )
+# The gates tasks' mode coverage: outer-gate passes as a share of each row's committed episodes (with closing
+# gates, of the all-open episodes only), as each report compares it (its ``coverage_pairs``).
+COVERAGE_TIERS = tuple(t for t in TIERS if t.results.startswith("gates"))
 
 # The benchmark issue's main pairs (cf against flow NFE 10 / NFE 2, mip, ACT; the shortcut against each), with
 # LeRobot's diffusion beside ACT, for the three NFE-2 shortcuts the tiers run.
@@ -75,7 +80,15 @@ NAMES = {
     "act": "ACT",
     "diffusion": "diffusion",
     **SHORTCUTS,
+    "flow1": "flow NFE 1",
+    "shortcut_ft1": "shortcut recipe, NFE 1",
+    "shortcut_ft4": "shortcut recipe, NFE 4",
+    "shortcut_ftnfeall1": "shortcut, NFE-1 map",
 }
+RULE = (
+    "separated (above / below): each row's rate outside the other's Wilson 95% interval and the seed-adjusted "
+    "two-proportion z-test p < 0.05 (benchmarks/common/pairs.py); else cannot say"
+)
 
 
 def tier_verdicts(tier: Tier, root: Path = RESULTS) -> dict[tuple[str, str], dict]:
@@ -115,19 +128,33 @@ def cell(verdict: dict | None) -> str:
     return f"{word} ({rates}, p {format_p(verdict['p_value'])}{''.join('; ' + n for n in notes)})"
 
 
-def glance(root: Path = RESULTS, tiers: tuple[Tier, ...] = TIERS) -> tuple[str, dict]:
-    """The markdown table (one line per pair some tier ran, one column per tier) and its JSON form."""
-    verdicts = {t.name: tier_verdicts(t, root) for t in tiers}
-    pairs = [p for p in GLANCE_PAIRS if any(p in v for v in verdicts.values())]
+def coverage_verdicts(tier: Tier, root: Path = RESULTS) -> dict[tuple[str, str], dict]:
+    """``{(a, b): verdict}``: the mode-coverage pairs the tier's report compared (``coverage_pairs``)."""
+    path = root / tier.results
+    if not path.is_file():
+        return {}
+    return {(v["a"], v["b"]): v for v in json.loads(path.read_text()).get("coverage_pairs", [])}
+
+
+def glance(
+    root: Path = RESULTS,
+    tiers: tuple[Tier, ...] = TIERS,
+    read: Callable[[Tier, Path], dict[tuple[str, str], dict]] = tier_verdicts,
+    order: tuple[tuple[str, str], ...] | None = GLANCE_PAIRS,
+) -> tuple[str, dict]:
+    """The markdown table (one line per pair some tier has, one column per tier) and its JSON form: ``read``
+    gives each tier's verdicts; the pairs come in ``order`` (``None``: as the tiers list them)."""
+    verdicts = {t.name: read(t, root) for t in tiers}
+    listed = list(dict.fromkeys(p for v in verdicts.values() for p in v)) if order is None else order
+    pairs = [p for p in listed if any(p in v for v in verdicts.values())]
     header = ["A vs B", *[t.name for t in tiers]]
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for a, b in pairs:
         cells = [cell(verdicts[t.name].get((a, b))) for t in tiers]
-        lines.append("| " + " | ".join([f"{NAMES[a]} vs {NAMES[b]}", *cells]) + " |")
+        lines.append("| " + " | ".join([f"{NAMES.get(a, a)} vs {NAMES.get(b, b)}", *cells]) + " |")
     table = "\n".join(lines) + "\n"
     data = {
-        "rule": "separated (above / below): each row's success outside the other's Wilson 95% interval and the "
-        "seed-adjusted two-proportion z-test p < 0.05 (benchmarks/common/pairs.py); else cannot say",
+        "rule": RULE,
         "tiers": {t.name: {"results": t.results, "fallback": t.fallback} for t in tiers},
         "pairs": {
             f"{a} vs {b}": {name: v.get((a, b)) for name, v in verdicts.items() if (a, b) in v}
@@ -137,12 +164,17 @@ def glance(root: Path = RESULTS, tiers: tuple[Tier, ...] = TIERS) -> tuple[str, 
     return table, data
 
 
-def with_table(readme: str, table: str) -> str:
-    """``readme`` with the text between its verdict markers replaced by ``table``."""
-    pattern = re.compile(re.escape(START) + r"\n.*?" + re.escape(END), re.S)
+def coverage_glance(root: Path = RESULTS) -> tuple[str, dict]:
+    """``glance`` of the gates tasks' mode-coverage pairs."""
+    return glance(root, COVERAGE_TIERS, coverage_verdicts, order=None)
+
+
+def with_table(readme: str, table: str, start: str = START, end: str = END) -> str:
+    """``readme`` with the text between its ``start`` and ``end`` markers replaced by ``table``."""
+    pattern = re.compile(re.escape(start) + r"\n.*?" + re.escape(end), re.S)
     if not pattern.search(readme):
-        raise ValueError(f"README.md has no {START} ... {END} block to write the table into")
-    return pattern.sub(lambda _: f"{START}\n{table}{END}", readme, count=1)
+        raise ValueError(f"README.md has no {start} ... {end} block to write the table into")
+    return pattern.sub(lambda _: f"{start}\n{table}{end}", readme, count=1)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -158,11 +190,15 @@ def main(argv: list[str] | None = None) -> None:
     )
     args = parser.parse_args(argv)
     table, data = glance(args.results_root)
-    (args.results_root / "verdicts.md").write_text(table)
-    (args.results_root / "verdicts.json").write_text(json.dumps(data, indent=1))
+    coverage, coverage_data = coverage_glance(args.results_root)
+    text = f"## Success\n\n{table}\n## Mode coverage (gates tasks: outer-gate share of passes)\n\n{coverage}"
+    (args.results_root / "verdicts.md").write_text(text)
+    both = {"success": data, "mode_coverage": coverage_data}
+    (args.results_root / "verdicts.json").write_text(json.dumps(both, indent=1))
     if args.write_readme:
-        README.write_text(with_table(README.read_text(), table))
-    print(table)
+        readme = with_table(README.read_text(), table)
+        README.write_text(with_table(readme, coverage, COVERAGE_START, COVERAGE_END))
+    print(text)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,20 @@ import json
 import pytest
 
 from benchmarks.bypass_tier import aggregate
-from benchmarks.verdicts import END, README, START, Tier, cell, glance, tier_verdicts, with_table
+from benchmarks.verdicts import (
+    COVERAGE_END,
+    COVERAGE_START,
+    END,
+    README,
+    START,
+    Tier,
+    cell,
+    coverage_glance,
+    coverage_verdicts,
+    glance,
+    tier_verdicts,
+    with_table,
+)
 
 
 def write_results(path, rows):
@@ -61,11 +74,42 @@ def test_glance_lists_only_pairs_some_tier_ran(tmp_path):
     assert data["pairs"]["cf vs act"]["A"]["verdict"] == "cannot say"  # 0, 0 and all: the seeds disagree
 
 
-def test_the_readme_table_is_the_one_the_committed_results_give():
-    table, _ = glance()
+def test_the_readme_tables_are_the_ones_the_committed_results_give():
     readme = README.read_text()
-    assert START in readme and END in readme, "README.md lost its verdict markers"
-    assert with_table(readme, table) == readme, "run: python benchmarks/verdicts.py --write-readme"
+    for (table, _), start, end in ((glance(), START, END), (coverage_glance(), COVERAGE_START, COVERAGE_END)):
+        assert start in readme and end in readme, f"README.md lost its {start} marker"
+        assert with_table(readme, table, start, end) == readme, (
+            "run: python benchmarks/verdicts.py --write-readme"
+        )
+
+
+def test_the_coverage_table_lists_the_reports_own_coverage_pairs_in_their_order(tmp_path):
+    def report(name, pairs):
+        verdicts = [
+            {"a": a, "b": b, "a_rate": 0.2, "b_rate": 0.5, "p_value": 0.01, "verdict": "below"}
+            | {"seeds": [[0], [0]], "compared_seeds": [0]}
+            for a, b in pairs
+        ]
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "bypass_results.json").write_text(json.dumps({"coverage_pairs": verdicts}))
+
+    report("gates_full", [("flow2", "flow10"), ("shortcut_ft2", "flow2")])
+    report("gates_hidden_inner_full", [("flow1", "flow10"), ("flow2", "flow10")])
+    assert set(coverage_verdicts(Tier("g", "gates_full/bypass_results.json", "success"), tmp_path)) == {
+        ("flow2", "flow10"),
+        ("shortcut_ft2", "flow2"),
+    }
+    table, data = coverage_glance(tmp_path)
+    firsts = [line.split(" | ")[0] for line in table.splitlines()[2:]]
+    assert firsts == [
+        "| flow NFE 2 vs flow NFE 10",
+        "| shortcut, flow -> shortcut recipe vs flow NFE 2",
+        "| flow NFE 1 vs flow NFE 10",
+    ]
+    assert (
+        "| flow NFE 1 vs flow NFE 10 | - | - | **below** (20 vs 50, p 0.01) | - |" in table
+    )  # tiers not run: -
+    assert list(data["pairs"]["flow2 vs flow10"]) == ["gates", "hidden inner"]
 
 
 def test_a_readme_without_markers_is_refused():
