@@ -61,7 +61,7 @@ TIERS = (
 COVERAGE_TIERS = tuple(t for t in TIERS if t.results.startswith("gates"))
 
 # The benchmark issue's main pairs (cf against flow NFE 10 / NFE 2, mip, ACT; the shortcut against each), with
-# LeRobot's diffusion beside ACT, for the three NFE-2 shortcuts the tiers run.
+# LeRobot's diffusion beside ACT, for the four NFE-2 shortcuts the tiers run.
 SHORTCUTS = {
     "shortcut_ft2": "shortcut, flow -> shortcut recipe",
     "shortcut_ftnfeall2": "shortcut, NFE-2 map (`shortcut_map_nfe=2`)",
