@@ -71,31 +71,22 @@ def test_the_average_of_neighbouring_expert_routes_from_one_observation_fails(ro
     assert info["collided"] and not info["is_success"] and info["route"] == 0
 
 
-def test_a_mean_policy_collides_and_a_blend_of_two_routes_fails_more_often_than_on_the_bypass_task():
+def test_a_mean_policy_collides_and_one_neighbours_chunk_passes():
     """Nearest-neighbour regressions on the demos: the conditional mean (the average chunk of the 100 nearest
-    demo states) hits a post; one of those neighbours' chunks (a sampler that keeps the modes) passes; a 3:1 blend
-    of two neighbours' chunks (a sampler that blurs them) collides more often here than on the bypass task (a 1:1
-    blend does not: it collided in 13 of 40 episodes here, 14 there, when the test was written)."""
-    from lerobot_policy_cfvla.bypass import BypassEnv
+    demo states) hits a post; one of those neighbours' chunks (a sampler that keeps the modes) passes.
 
-    blends = {}
-    for env_class, episodes in ((GatesEnv, 200), (BypassEnv, 100)):
-        states, chunks = demo_chunks(env_class, episodes)
+    A partial blend of two neighbours' chunks is not compared with the bypass task here: a 3:1 blend collided in
+    10 against 5 of 40 episodes when this test was first written, but over 200 episodes (2026-12-24, on a machine
+    whose float rounding gave 5 against 6 of the first 40) it collided in 33 here and 35 there: no difference."""
+    states, chunks = demo_chunks(GatesEnv, 200)
 
-        def neighbours(position, states=states):
-            return np.argsort(np.linalg.norm(states - position, axis=1))[:100]
+    def neighbours(position):
+        return np.argsort(np.linalg.norm(states - position, axis=1))[:100]
 
-        def blend(position, rng, chunks=chunks, neighbours=neighbours):
-            i, j = rng.choice(neighbours(position), 2, replace=False)
-            return 0.75 * chunks[i] + 0.25 * chunks[j]
-
-        blends[env_class] = closed_loop(env_class, blend).count("collision")
-        if env_class is GatesEnv:
-            mean = closed_loop(env_class, lambda p, rng, chunks=chunks: chunks[neighbours(p)].mean(0))
-            one = closed_loop(env_class, lambda p, rng, chunks=chunks: chunks[rng.choice(neighbours(p))])
-            assert mean.count("collision") >= 0.75 * len(mean)
-            assert one.count("success") >= 0.9 * len(one)
-    assert blends[GatesEnv] > blends[BypassEnv]  # 10 against 5 of 40 when written
+    mean = closed_loop(GatesEnv, lambda p, rng: chunks[neighbours(p)].mean(0))
+    one = closed_loop(GatesEnv, lambda p, rng: chunks[rng.choice(neighbours(p))])
+    assert mean.count("collision") >= 0.75 * len(mean)
+    assert one.count("success") >= 0.9 * len(one)
 
 
 def test_registered_as_a_lerobot_env_type_and_runs_in_lerobots_vector_envs():
