@@ -44,7 +44,7 @@ from benchmarks.bypass.runner import (  # noqa: E402
     tier_row,
 )
 from benchmarks.common.pairs import MAIN_PAIRS, pair_verdicts, pairs_table  # noqa: E402
-from benchmarks.common.results import ResultCache, run_metadata  # noqa: E402
+from benchmarks.common.results import ResultCache, markdown_grid, run_metadata  # noqa: E402
 from benchmarks.common.rows import FLOW_TEACHER  # noqa: E402
 from benchmarks.common.stats import success_cell  # noqa: E402
 from benchmarks.sim.report import curve_table, learning_curves, plot_learning_curves  # noqa: E402
@@ -270,22 +270,27 @@ def tier_curves(outcome: dict, rows: list, profile: BypassProfile) -> dict[str, 
     def as_task(record: dict) -> dict:
         return record | {"result": {"tasks": {profile.task: record["result"]["successes"]}}}
 
-    final = {r.id: profile.steps + (r.train_steps(profile.steps) if r.init_from else 0) for r in rows}
+    final = final_steps(rows, profile)
     evaluations = [as_task(r) for r in outcome["evaluations"]]
     curve = [as_task(r) for r in outcome.get("curve", [])]
     return learning_curves(evaluations, curve, rows, (profile.task,), final) if curve else {}
 
 
-def seed_curves(outcome: dict, rows: list, profile: BypassProfile) -> dict[str, dict[str, list[dict]]]:
+def final_steps(rows: list, profile: BypassProfile) -> dict[str, int]:
+    """Each row's final step: the profile's steps, or for a fine-tuning its base's steps plus its own."""
+    return {r.id: profile.steps + (r.train_steps(profile.steps) if r.init_from else 0) for r in rows}
+
+
+def seed_curves(
+    outcome: dict, curves: dict[str, list[dict]], final: dict[str, int]
+) -> dict[str, dict[str, list[dict]]]:
     """``{row: {seed: [{"step", "successes", "episodes"}, ...]}}``: each training seed's own learning curve (its
-    checkpoints' successes, then its final evaluation), for the rows ``tier_curves`` reports. Pooled over seeds,
-    a row that sends every episode of a checkpoint down one route (a deterministic sampler) averages a few
-    all-or-nothing draws; per seed, the draws show."""
-    pooled = tier_curves(outcome, rows, profile)
-    final = {r.id: profile.steps + (r.train_steps(profile.steps) if r.init_from else 0) for r in rows}
+    checkpoints' successes, then its final evaluation at ``final[row]``), for the rows of the pooled ``curves``
+    (``tier_curves``). Pooled over seeds, a row that sends every episode of a checkpoint down one route (a
+    deterministic sampler) averages a few all-or-nothing draws; per seed, the draws show."""
     out: dict[str, dict[str, list[dict]]] = {}
     for record in [*outcome.get("curve", []), *outcome["evaluations"]]:
-        if record["row"] not in pooled:
+        if record["row"] not in curves:
             continue
         step = int(record["config"].get("curve_step", final[record["row"]]))
         if "curve_step" in record["config"] and step == final[record["row"]]:
@@ -298,7 +303,7 @@ def seed_curves(outcome: dict, rows: list, profile: BypassProfile) -> dict[str, 
             seed: sorted(points, key=lambda p: p["step"])
             for seed, points in sorted(out[row].items(), key=lambda item: int(item[0]))
         }
-        for row in pooled
+        for row in curves
         if row in out
     }
 
@@ -307,16 +312,15 @@ def seed_curve_table(curves: dict[str, dict[str, list[dict]]], labels: dict[str,
     """Markdown: one line per (row, seed), successes/episodes per checkpoint step, and the range of its success %
     over those checkpoints."""
     steps = sorted({p["step"] for by_seed in curves.values() for pts in by_seed.values() for p in pts})
-    header = ["row", "seed", *[f"step {s}" for s in steps], "range %"]
-    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    rows = []
     for row, by_seed in curves.items():
         for seed, points in by_seed.items():
             at = {p["step"]: p for p in points}
             cells = [f"{at[s]['successes']}/{at[s]['episodes']}" if s in at else "-" for s in steps]
             shares = [100 * p["successes"] / p["episodes"] for p in points if p["episodes"]]
             spread = f"{min(shares):.0f}-{max(shares):.0f}" if len(shares) > 1 else "-"  # one point: no range
-            lines.append("| " + " | ".join([labels.get(row, row), seed, *cells, spread]) + " |")
-    return "\n".join(lines) + "\n"
+            rows.append([labels.get(row, row), seed, *cells, spread])
+    return markdown_grid(["row", "seed", *[f"step {s}" for s in steps], "range %"], rows)
 
 
 def route_counts(summary: dict, routes: tuple[int, ...]) -> str:
@@ -473,7 +477,7 @@ def main(argv: list[str] | None = None) -> None:
     by_layout = layout_cells(outcome["evaluations"], rows, layouts)
     layout_pairs = {k: pair_verdicts(list(c.values()), "success", LAYOUT_PAIRS) for k, c in by_layout.items()}
     curves = tier_curves(outcome, rows, profile)
-    per_seed = seed_curves(outcome, rows, profile)
+    per_seed = seed_curves(outcome, curves, final_steps(rows, profile))
     sim = profile.sim_profile()
     results = {
         "tier": args.task,

@@ -26,6 +26,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from benchmarks.common.pairs import PEERS, format_p, pair_verdicts  # noqa: E402
+from benchmarks.common.results import markdown_grid  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
@@ -147,12 +148,13 @@ def glance(
     verdicts = {t.name: read(t, root) for t in tiers}
     listed = list(dict.fromkeys(p for v in verdicts.values() for p in v)) if order is None else order
     pairs = [p for p in listed if any(p in v for v in verdicts.values())]
-    header = ["A vs B", *[t.name for t in tiers]]
-    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-    for a, b in pairs:
-        cells = [cell(verdicts[t.name].get((a, b))) for t in tiers]
-        lines.append("| " + " | ".join([f"{NAMES.get(a, a)} vs {NAMES.get(b, b)}", *cells]) + " |")
-    table = "\n".join(lines) + "\n"
+    table = markdown_grid(
+        ["A vs B", *[t.name for t in tiers]],
+        (
+            [f"{NAMES.get(a, a)} vs {NAMES.get(b, b)}", *(cell(verdicts[t.name].get((a, b))) for t in tiers)]
+            for a, b in pairs
+        ),
+    )
     data = {
         "rule": RULE,
         "tiers": {t.name: {"results": t.results, "fallback": t.fallback} for t in tiers},

@@ -157,6 +157,13 @@ def format_interval(value: dict | Interval | None, digits: int = 3) -> str:
     return f"{mean:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
+def markdown_grid(header: Sequence[str], rows: Iterable[Sequence[str]]) -> str:
+    """A markdown table: the header line, its separator, one line per row of cells."""
+    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    lines += ["| " + " | ".join(cells) + " |" for cells in rows]
+    return "\n".join(lines) + "\n"
+
+
 def markdown_table(
     entries: Sequence[dict[str, Any]],
     columns: Sequence[tuple[str, str, int]],
@@ -166,13 +173,16 @@ def markdown_table(
     """Markdown table of aggregated entries; ``columns`` = (metric, header, digits), ``labels`` row id -> text."""
     labels = labels or {}
     header = [*(["group"] if group_column else []), "row", "seeds", *(c[1] for c in columns)]
-    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-    for entry in entries:
-        cells = [*([entry["group"]] if group_column else []), labels.get(entry["row"], entry["row"])]
-        cells.append(str(len(entry["seeds"])))
-        cells += [format_interval(entry.get(metric), digits) for metric, _, digits in columns]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    rows = [
+        [
+            *([entry["group"]] if group_column else []),
+            labels.get(entry["row"], entry["row"]),
+            str(len(entry["seeds"])),
+            *(format_interval(entry.get(metric), digits) for metric, _, digits in columns),
+        ]
+        for entry in entries
+    ]
+    return markdown_grid(header, rows)
 
 
 def _git(*args: str) -> str:

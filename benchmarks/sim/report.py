@@ -12,6 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ..common.results import markdown_grid
 from ..common.stats import mean_interval, success_cell
 from .rows import REFERENCE_ROW, SimRow
 
@@ -268,10 +269,9 @@ def plot_learning_curves(
 
 def curve_table(curves: dict[str, list[dict[str, Any]]], labels: dict[str, str], steps: Sequence[int]) -> str:
     """Markdown: one row per policy row, one column per checkpoint step (success % [Wilson 95%])."""
-    header = ["row", *[f"step {s}" for s in steps]]
-    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    rows = []
     for row, points in curves.items():
         at = {p["step"]: p for p in points}
         cells = [_pct(at[s]["overall"]) if s in at else "-" for s in steps]
-        lines.append("| " + " | ".join([f"{labels.get(row, row)} ({curve_seeds(points)})", *cells]) + " |")
-    return "\n".join(lines) + "\n"
+        rows.append([f"{labels.get(row, row)} ({curve_seeds(points)})", *cells])
+    return markdown_grid(["row", *[f"step {s}" for s in steps]], rows)

@@ -682,7 +682,7 @@ def test_evaluate_finds_hidden_layouts_the_frames_do_not_show(monkeypatch):
 
 
 def test_the_per_seed_curves_keep_each_seeds_checkpoints_apart():
-    from benchmarks.bypass_tier import seed_curve_table, seed_curves
+    from benchmarks.bypass_tier import final_steps, seed_curve_table, seed_curves, tier_curves
 
     profile = replace(PROFILES["full"].for_task("gates"), seeds=(0, 1))
     flow10, mip = tier_row("flow10"), tier_row("mip")
@@ -704,7 +704,13 @@ def test_the_per_seed_curves_keep_each_seeds_checkpoints_apart():
             record("flow10", 0, 1, step=500),
         ],
     }
-    curves = seed_curves(outcome, [flow10, mip], profile)
+
+    def per_seed(outcome):
+        return seed_curves(
+            outcome, tier_curves(outcome, [flow10, mip], profile), final_steps([flow10, mip], profile)
+        )
+
+    curves = per_seed(outcome)
     assert list(curves) == ["flow10", "mip"] and list(curves["mip"]) == ["0", "1"]
     assert curves["mip"]["0"] == [
         {"step": 500, "successes": 0, "episodes": 4},
@@ -716,11 +722,11 @@ def test_the_per_seed_curves_keep_each_seeds_checkpoints_apart():
     assert "| flow10 | 0 | 1/4 | 2/4 | 25-50 |" in table
     one_point = {"ft": {"0": [{"step": 3500, "successes": 1, "episodes": 4}]}}
     assert "| ft | 0 | 1/4 | - |" in seed_curve_table(one_point, {})
-    assert seed_curves({"evaluations": outcome["evaluations"], "curve": []}, [mip], profile) == {}
+    assert per_seed({"evaluations": outcome["evaluations"], "curve": []}) == {}
     at_final = outcome | {"curve": [*outcome["curve"], record("mip", 0, 1, step=3000)]}
-    assert seed_curves(at_final, [flow10, mip], profile)["mip"]["0"][-1] == {
+    assert per_seed(at_final)["mip"]["0"][-1] == {
         "step": 3000,
         "successes": 4,
         "episodes": 4,
     }  # a curve point at the final step gives way to the final evaluation, once
-    assert len(seed_curves(at_final, [flow10, mip], profile)["mip"]["0"]) == 2
+    assert len(per_seed(at_final)["mip"]["0"]) == 2
