@@ -9,9 +9,11 @@ PNG. Rows marked "LeRobot's pass" run the plugin's sampler with the exact shortc
 before/after of those switches. The prompt is ``--prompt-tokens`` real tokens right-padded to the tokenizer's 200,
 as pi0.5's tokenizer pads every prompt; rows with the shortcuts on drop the padding from their prefix pass, while
 ``PI05Policy`` and the "LeRobot's pass" rows run all 200 positions (at 200 real tokens there is nothing to drop). Rows
-marked "int8 prefix" (``pi05_int8_prefix``, approximate, CPU) run last: converting the prefix drops its float
-weights, so every float row is timed first, then the prefix is converted in place and those rows are timed on the
-same process and inputs; their actions are compared with the float cf chunk from the same noise and seed.
+marked "int8 prefix" (``pi05_int8_prefix``, approximate, CPU) or "vision bf16" (``pi05_vision_dtype=bfloat16``,
+approximate) run last: converting the prefix in place cannot be undone, so every float row is timed first, then
+the prefix is converted and those rows are timed on the same process and inputs; their actions are compared with
+the float cf chunk from the same noise and seed. One run converts one way: the int8 rows by default on a CPU, the
+vision-bf16 rows by default on a GPU (``--rows`` picks others).
 
     python benchmarks/latency_pi05.py --size tiny --device cpu                 # what CI-size machines can run
     python benchmarks/latency_pi05.py --size full --dtype bfloat16 --repeats 3 --threads 2 --prompt-tokens 200
@@ -49,6 +51,9 @@ PAPER = {"cf_sampling_ms": 7.81, "flow10_sampling_ms": 29.17, "cf_chunk_ms": 49.
 LEROBOT_LABEL = "lerobot PI05Policy"
 PLAIN = ", LeRobot's pass"  # label suffix of the rows with the pi05_fast_paths shortcuts off
 INT8 = ", int8 prefix"  # label suffix of the rows with pi05_int8_prefix on
+VISION_BF16 = ", vision bf16"  # label suffix of the rows with pi05_vision_dtype=bfloat16
+# How a row's prefix is computed: as built, or converted in place after every "float" row ran (one conversion per run)
+PHASES = ("float", "vision_bf16", "int8")
 
 
 class Row(NamedTuple):
@@ -56,7 +61,11 @@ class Row(NamedTuple):
     method: str | None  # None: LeRobot's own PI05Policy
     nfe: int
     fast: bool  # the pi05_fast_paths shortcuts on
-    int8: bool = False  # the prefix converted to int8 (timed after every float row)
+    phase: str = "float"  # one of PHASES
+
+    @property
+    def int8(self) -> bool:
+        return self.phase == "int8"
 
 
 ROWS = {
@@ -67,12 +76,24 @@ ROWS = {
     "cf2_plain": Row("cf" + PLAIN, "cf", 2, False),
     "flow10_plain": Row("flow" + PLAIN, "flow", 10, False),
     "lerobot10": Row(LEROBOT_LABEL, None, 10, False),
-    "cf2_int8": Row("cf" + INT8, "cf", 2, True, int8=True),
-    "shortcut2_int8": Row("shortcut" + INT8, "shortcut", 2, True, int8=True),
+    "cf2_int8": Row("cf" + INT8, "cf", 2, True, phase="int8"),
+    "shortcut2_int8": Row("shortcut" + INT8, "shortcut", 2, True, phase="int8"),
     "lerobot10_int8": Row(
-        LEROBOT_LABEL + INT8, None, 10, False, int8=True
+        LEROBOT_LABEL + INT8, None, 10, False, phase="int8"
     ),  # like for like with the int8 rows
+    "cf2_vbf16": Row("cf" + VISION_BF16, "cf", 2, True, phase="vision_bf16"),
+    "shortcut2_vbf16": Row("shortcut" + VISION_BF16, "shortcut", 2, True, phase="vision_bf16"),
+    "lerobot10_vbf16": Row(
+        LEROBOT_LABEL + VISION_BF16, None, 10, False, phase="vision_bf16"
+    ),  # like for like
 }
+
+
+def default_rows(device: str) -> list[str]:
+    """Every float row, then the int8 rows on a CPU (PyTorch's int8 kernels are CPU-only), the vision-bf16 ones
+    elsewhere."""
+    converted = "int8" if device.startswith("cpu") else "vision_bf16"
+    return [row for row, spec in ROWS.items() if spec.phase in ("float", converted)]
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -90,7 +111,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="real prompt tokens, right-padded to pi05_tokenizer_max_length (default: all real, no padding)",
     )
-    parser.add_argument("--rows", nargs="+", choices=list(ROWS), default=list(ROWS))
+    parser.add_argument(
+        "--rows",
+        nargs="+",
+        choices=list(ROWS),
+        default=None,
+        help="default: every float row, then the int8 rows on a CPU or the vision-bf16 rows elsewhere",
+    )
     parser.add_argument(
         "--kinds",
         nargs="+",
@@ -120,6 +147,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.dtype_diff and args.dtype != "float32":
         parser.error("--dtype-diff builds in float32 and converts to bfloat16 itself; leave --dtype out")
+    args.rows = args.rows or default_rows(args.device)
+    converted = sorted({ROWS[row].phase for row in args.rows} - {"float"})
+    if len(converted) > 1:
+        parser.error(
+            f"--rows mixes rows of two prefix conversions ({', '.join(converted)}); a run converts one way, as "
+            "neither can be undone: run them in two invocations"
+        )
+    if "int8" in converted and not args.device.startswith("cpu"):
+        parser.error(
+            f"the int8 rows run on a CPU only (PyTorch's int8 kernels), not on --device {args.device}"
+        )
     return args
 
 
@@ -359,8 +397,8 @@ class Rows:
     def use(self, row: str) -> None:
         """Point the shared policy at ``row``'s sampler (and the switches of its pass)."""
         spec = ROWS[row]
-        if spec.int8 != self.backbone.prefix_is_int8:
-            raise RuntimeError(f"row {row} needs the prefix {'in int8' if spec.int8 else 'in float'}")
+        if spec.phase != self.phase:
+            raise RuntimeError(f"row {row} needs the {spec.phase} prefix, but it is {self.phase} now")
         self.policy.method = self.methods.get(row, self.methods["flow10"])
         self.backbone.log_var_head = (
             self.log_var_head if spec.method == "cf" else None
@@ -409,8 +447,16 @@ class Rows:
         """Largest action difference between two rows' chunks from the same noise and seed."""
         return float((self.actions(row_a) - self.actions(row_b)).abs().max())
 
+    @property
+    def phase(self) -> str:
+        """How the prefix computes now (``PHASES``)."""
+        if self.backbone.prefix_is_int8:
+            return "int8"
+        vision_dtype = self.backbone.pi05.paligemma_with_expert.vision_dtype
+        return "vision_bf16" if vision_dtype == torch.bfloat16 else "float"
+
     def reencode(self) -> None:
-        """Rebuild the prefix KV caches (after the prefix was converted to int8)."""
+        """Rebuild the prefix KV caches (after the prefix was converted)."""
         self.encode()
 
 
@@ -428,6 +474,11 @@ def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
         "cf2_int8_over_cf2": ("cf2_int8", "cf2"),
         "cf2_int8_over_lerobot_pi05_int8": ("cf2_int8", "lerobot10_int8"),
         "lerobot_pi05_int8_over_lerobot_pi05": ("lerobot10_int8", "lerobot10"),
+        "cf2_vbf16_over_lerobot_pi05": ("cf2_vbf16", "lerobot10"),
+        "shortcut2_vbf16_over_lerobot_pi05": ("shortcut2_vbf16", "lerobot10"),
+        "cf2_vbf16_over_cf2": ("cf2_vbf16", "cf2"),
+        "cf2_vbf16_over_lerobot_pi05_vbf16": ("cf2_vbf16", "lerobot10_vbf16"),
+        "lerobot_pi05_vbf16_over_lerobot_pi05": ("lerobot10_vbf16", "lerobot10"),
     }
     ratios = {}
     for name, (a, b) in pairs.items():
@@ -447,9 +498,13 @@ TARGETS = {
     "sampling_cf2_over_lerobot_pi05": 0.20,
     "chunk_cf2_over_lerobot_pi05": 0.65,
     "chunk_cf2_int8_over_lerobot_pi05_int8": 0.65,  # like for like: both with the approximate int8 prefix
+    "chunk_cf2_vbf16_over_lerobot_pi05_vbf16": 0.65,  # like for like: both with the vision tower in bf16
 }
-# not a target (int8 cf against float PI05Policy): how much faster than LeRobot's own pi0.5 as it ships
-REPORTED = ("chunk_cf2_int8_over_lerobot_pi05",)
+# not targets (a converted cf against PI05Policy as it ships): how much faster than LeRobot's own pi0.5 it is
+REPORTED = {
+    "chunk_cf2_int8_over_lerobot_pi05": "int8 cf against LeRobot's float pi0.5",
+    "chunk_cf2_vbf16_over_lerobot_pi05": "cf with a bf16 vision tower against LeRobot's pi0.5, whose tower is float32",
+}
 
 
 def default_out(args: argparse.Namespace) -> Path:
@@ -489,6 +544,7 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
                     "nfe": ROWS[row].nfe,
                     "fast_paths": ROWS[row].fast,
                     "int8_prefix": ROWS[row].int8,
+                    "prefix": ROWS[row].phase,
                     "batch_size": batch_size,
                     **{f"{kind}_ms": summary(times[(kind, row)]) for kind in args.kinds},
                 }
@@ -534,6 +590,7 @@ def run(args: argparse.Namespace, write=None) -> dict:
                     "nfe": ROWS[row].nfe,
                     "fast_paths": ROWS[row].fast,
                     "int8_prefix": ROWS[row].int8,
+                    "prefix": ROWS[row].phase,
                 }
                 for row in args.rows
             },
@@ -550,8 +607,8 @@ def run(args: argparse.Namespace, write=None) -> dict:
         "complete": False,
     }
     write = write or (lambda report: None)
-    float_rows = [row for row in args.rows if not ROWS[row].int8]
-    int8_rows = [row for row in args.rows if ROWS[row].int8]
+    float_rows = [row for row in args.rows if ROWS[row].phase == "float"]
+    converted_rows = [row for row in args.rows if ROWS[row].phase != "float"]
     rows_of: dict[int, Rows] = {}
     for batch_size in args.batch_sizes:
         log(f"batch {batch_size}: encoding")
@@ -561,41 +618,65 @@ def run(args: argparse.Namespace, write=None) -> dict:
         report["settings"]["prefix_tokens_fast_rows"] = int(contexts[True].prefix_pad_masks.shape[1])
         if float_rows:
             measure(rows_of[batch_size], float_rows, report, write)
-    if int8_rows:
-        # the float cf chunks the int8 rows are compared with, then the conversion (it drops the float weights)
-        reference = {b: rows.actions("cf2") for b, rows in rows_of.items()}
-        float_caches = {b: rows.context.past_key_values for b, rows in rows_of.items()}
-        rss_before = current_rss_mb()
-        started = time.perf_counter()
-        converted = policy.model.backbone.quantize_prefix()
-        report["int8_prefix"] = {
-            "converted_linear_layers": converted,
-            "conversion_s": time.perf_counter() - started,
-            "rss_before_mb": rss_before,
-            "rss_after_mb": current_rss_mb(),
-            "action_difference": {},
-            "prefix_cache_relative_l2": {},
-        }
-        rss_after = report["int8_prefix"]["rss_after_mb"]
-        log(f"prefix in int8: {converted} linear layers; RSS {rss_before:.0f} -> {rss_after:.0f} MB")
-        for batch_size, rows in rows_of.items():
-            rows.reencode()
-            measure(rows, int8_rows, report, write)
-            difference = rows.actions("cf2_int8") - reference[batch_size]
-            report["int8_prefix"]["prefix_cache_relative_l2"][str(batch_size)] = cache_difference(
-                float_caches[batch_size], rows.context.past_key_values
-            )
-            report["int8_prefix"]["action_difference"][str(batch_size)] = {
-                "cf2_int8_vs_cf2_max_abs": float(difference.abs().max()),
-                "cf2_int8_vs_cf2_mean_abs": float(difference.abs().mean()),
-                "cf2_relative_l2": float(difference.norm() / reference[batch_size].norm()),
-                "cf2_action_std": float(reference[batch_size].std()),
-            }
-            write(report)
+    if converted_rows:
+        measure_converted(policy, rows_of, converted_rows, report, write)
     report["peak_rss_mb"] = peak_rss_mb()
     report["complete"] = True
     write(report)
     return report
+
+
+CONVERSIONS = {  # phase: (report key, what converts the prefix in place and returns how much it converted)
+    "int8": ("int8_prefix", lambda backbone: {"converted_linear_layers": backbone.quantize_prefix()}),
+    "vision_bf16": (
+        "vision_bf16",
+        lambda backbone: {"converted_parameters": vision_to_bfloat16(backbone.pi05.paligemma_with_expert)},
+    ),
+}
+
+
+def vision_to_bfloat16(module: nn.Module) -> int:
+    """``pi05_vision_dtype=bfloat16`` on a built module: its vision tower and projector in bf16; how many weights."""
+    module.vision_to(torch.bfloat16)
+    return sum(p.numel() for part in module.vision_parts() for p in part.parameters())
+
+
+def measure_converted(policy: CFVLAPolicy, rows_of: dict, names: list[str], report: dict, write) -> None:
+    """Convert the prefix in place (``names``' phase), time ``names``, and compare their cf chunk and prefix KV
+    cache with the float ones from the same noise and seed."""
+    phase = ROWS[names[0]].phase
+    key, convert = CONVERSIONS[phase]
+    cf_row = next(row for row, spec in ROWS.items() if spec.phase == phase and spec.method == "cf")
+    reference = {b: rows.actions("cf2") for b, rows in rows_of.items()}
+    float_caches = {b: rows.context.past_key_values for b, rows in rows_of.items()}
+    rss_before = current_rss_mb()
+    started = time.perf_counter()
+    converted = convert(policy.model.backbone)
+    report[key] = {
+        **converted,
+        "conversion_s": time.perf_counter() - started,
+        "rss_before_mb": rss_before,
+        "rss_after_mb": current_rss_mb(),
+        "action_difference": {},
+        "prefix_cache_relative_l2": {},
+    }
+    log(
+        f"prefix converted ({phase}): {converted}; RSS {rss_before:.0f} -> {report[key]['rss_after_mb']:.0f} MB"
+    )
+    for batch_size, rows in rows_of.items():
+        rows.reencode()
+        measure(rows, names, report, write)
+        difference = rows.actions(cf_row) - reference[batch_size]
+        report[key]["prefix_cache_relative_l2"][str(batch_size)] = cache_difference(
+            float_caches[batch_size], rows.context.past_key_values
+        )
+        report[key]["action_difference"][str(batch_size)] = {
+            f"{cf_row}_vs_cf2_max_abs": float(difference.abs().max()),
+            f"{cf_row}_vs_cf2_mean_abs": float(difference.abs().mean()),
+            "cf2_relative_l2": float(difference.norm() / reference[batch_size].norm()),
+            "cf2_action_std": float(reference[batch_size].std()),
+        }
+        write(report)
 
 
 def to_pi05_bfloat16(module: nn.Module) -> None:
@@ -623,7 +704,9 @@ def dtype_diff(args: argparse.Namespace) -> dict:
     log("built in float32")
     rows = Rows(policy, args, args.batch_sizes[0])
     compared = [
-        row for row in args.rows if ROWS[row].method is not None and ROWS[row].fast and not ROWS[row].int8
+        row
+        for row in args.rows
+        if ROWS[row].method is not None and ROWS[row].fast and ROWS[row].phase == "float"
     ]
     # seeded (cf's posterior sample draws noise), in the real action dims
     fp32 = {row: rows.actions(row) for row in compared}
@@ -681,30 +764,34 @@ def table(report: dict) -> str:
             if name in ratios:
                 verdict = "met" if ratios[name] <= target else "MISSED"
                 lines.append(f"- target {name} <= {target}: {ratios[name]:.3f} ({verdict})")
-        for name in REPORTED:
+        for name, what in REPORTED.items():
             if name in ratios:
-                lines.append(
-                    f"- {name}: {ratios[name]:.3f} (not a target: int8 cf against LeRobot's float pi0.5)"
-                )
+                lines.append(f"- {name}: {ratios[name]:.3f} (not a target: {what})")
     for batch_size, agreement in report["agreement"].items():
         parts = [f"{name} {value:.2e}" for name, value in agreement.items()]
         lines.append(f"batch {batch_size} same-chunk agreement: " + ", ".join(parts))
-    int8 = report.get("int8_prefix")
-    if int8:
+    for phase, (key, _) in CONVERSIONS.items():
+        converted = report.get(key)
+        if not converted:
+            continue
+        what = ", ".join(f"{k} {v}" for k, v in converted.items() if k.startswith("converted_"))
         lines.append(
-            f"int8 prefix: {int8['converted_linear_layers']} linear layers converted in {int8['conversion_s']:.1f} s, "
-            f"RSS {int8['rss_before_mb']:.0f} -> {int8['rss_after_mb']:.0f} MB"
+            f"{phase} prefix: {what}, converted in {converted['conversion_s']:.1f} s, "
+            f"RSS {converted['rss_before_mb']:.0f} -> {converted['rss_after_mb']:.0f} MB"
         )
-        for batch_size, diff in int8["prefix_cache_relative_l2"].items():
+        for batch_size, diff in converted["prefix_cache_relative_l2"].items():
             lines.append(
-                f"batch {batch_size} int8 vs float prefix KV cache, relative L2: keys {diff['keys']:.2e}, "
+                f"batch {batch_size} {phase} vs float prefix KV cache, relative L2: keys {diff['keys']:.2e}, "
                 f"values {diff['values']:.2e}"
             )
-        for batch_size, diff in int8["action_difference"].items():
+        for batch_size, diff in converted["action_difference"].items():
+            max_abs, mean_abs = (
+                value for name, value in diff.items() if name.endswith(("_max_abs", "_mean_abs"))
+            )
             lines.append(
-                f"batch {batch_size} int8 vs float cf chunk (same noise and seed): max abs "
-                f"{diff['cf2_int8_vs_cf2_max_abs']:.2e}, mean abs {diff['cf2_int8_vs_cf2_mean_abs']:.2e}, "
-                f"relative L2 {diff['cf2_relative_l2']:.2e} (action std {diff['cf2_action_std']:.2f})"
+                f"batch {batch_size} {phase} vs float cf chunk (same noise and seed): max abs {max_abs:.2e}, "
+                f"mean abs {mean_abs:.2e}, relative L2 {diff['cf2_relative_l2']:.2e} "
+                f"(action std {diff['cf2_action_std']:.2f})"
             )
     lines.append(
         f"peak RSS {report.get('peak_rss_mb', 0):.0f} MB (one process, one copy of the weights for every row); "

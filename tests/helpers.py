@@ -190,6 +190,18 @@ def pi05_batch(batch_size: int = 3, seed: int = 0, with_actions: bool = True) ->
     return batch
 
 
+def same_noise_chunks(policies, batch: dict, seed: int = 1) -> list[torch.Tensor]:
+    """Each policy's action chunk for ``batch`` from one noise draw and torch seed (cf's posterior sample)."""
+    noise = torch.randn(
+        len(next(iter(batch.values()))), CHUNK, 32, generator=torch.Generator().manual_seed(2)
+    )
+    chunks = []
+    for policy in policies:
+        torch.manual_seed(seed)
+        chunks.append(policy.predict_action_chunk(batch, noise=noise))
+    return chunks
+
+
 def lerobot_pi05_at_tiny_sizes():
     """Patch LeRobot's pi05 modules (test-only) so that ``PI05Policy`` builds at ``TINY_SIZES``.
 

@@ -223,3 +223,17 @@ def test_shortcut_ema_targets_are_refused_where_nothing_reads_them():
         tiny_config(
             method="shortcut", num_inference_steps=2, shortcut_map_fraction=0.0, shortcut_ema_targets=True
         )
+
+
+def test_every_config_field_of_the_plugin_is_documented_in_the_readme():
+    import dataclasses
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Every config field") : readme.index("### Reloading a checkpoint")]
+    documented = set(re.findall(r"`([a-z0-9_]+)`", section))
+    inherited = {field.name for field in dataclasses.fields(PreTrainedConfig)}
+    own = [field.name for field in dataclasses.fields(CFVLAConfig) if field.name not in inherited]
+    assert len(own) > 50
+    assert [name for name in own if name not in documented] == []

@@ -224,6 +224,8 @@ class CFVLAConfig(PreTrainedConfig):
     pi05_tokenizer_max_length: int = 200
     pi05_max_state_dim: int = 32
     pi05_dtype: str = "float32"  # or "bfloat16" (vision tower and norms stay float32, as in pi0.5)
+    # "bfloat16": the vision tower and projector too (approximate, for inference; pi0.5 keeps them float32)
+    pi05_vision_dtype: str = "float32"
     pi05_gradient_checkpointing: bool = False
     pi05_freeze_vision_encoder: bool = False
     pi05_train_expert_only: bool = False
@@ -499,6 +501,23 @@ class CFVLAConfig(PreTrainedConfig):
         if not 0.0 < self.pi05_min_period < self.pi05_max_period:
             raise ValueError(
                 f"Need 0 < pi05_min_period < pi05_max_period, got {self.pi05_min_period}, {self.pi05_max_period}."
+            )
+        _choice("pi05_vision_dtype", self.pi05_vision_dtype, PI05_DTYPES)
+        if self.pi05_vision_dtype != "float32" and self.backbone != "pi05":
+            raise ValueError(
+                f"pi05_vision_dtype applies to backbone=pi05 only, got backbone={self.backbone}."
+            )
+        if self.pi05_vision_dtype != "float32" and self.pi05_int8_prefix:
+            raise ValueError(
+                "pi05_vision_dtype=bfloat16 and pi05_int8_prefix=true both replace the vision tower's float32 "
+                "products (int8 covers it already): set one of them."
+            )
+        if self.pi05_vision_dtype != "float32" and self.ema_decay is not None:
+            raise ValueError(
+                f"ema_decay={self.ema_decay} needs float32 trained weights, but pi05_vision_dtype="
+                f"{self.pi05_vision_dtype} keeps the vision tower in low precision (an average there rounds its "
+                "small updates away). pi05_vision_dtype is an inference setting: train without it, or unset "
+                "ema_decay."
             )
         if self.pi05_int8_prefix and self.backbone != "pi05":
             raise ValueError(f"pi05_int8_prefix applies to backbone=pi05 only, got backbone={self.backbone}.")

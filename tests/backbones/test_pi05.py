@@ -13,6 +13,7 @@ from helpers import (
     CHUNK,
     lerobot_pi05_at_tiny_sizes,
     pi05_batch,
+    same_noise_chunks,
     save_tiny_lerobot_pi05,
     tiny_pi05_config,
 )
@@ -594,3 +595,55 @@ def test_shortcut_ema_targets_with_gradient_checkpointing_give_the_cached_loss_a
     (loss_a, grads_a), (loss_b, grads_b) = results
     torch.testing.assert_close(loss_a, loss_b, rtol=0, atol=PARITY_ATOL)
     assert_same_gradients(grads_a, grads_b)
+
+
+# --- pi05_vision_dtype ----------------------------------------------------------------------------------------
+
+
+def vision_and_rest(policy: CFVLAPolicy) -> tuple[set[torch.dtype], set[torch.dtype]]:
+    """The dtypes of the vision tower + projector's parameters, and of the VLM language model's."""
+    pwe = policy.model.backbone.pi05.paligemma_with_expert
+    vision = {p.dtype for part in pwe.vision_parts() for p in part.parameters()}
+    return vision, {p.dtype for p in pwe.paligemma.model.language_model.parameters()}
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_vision_in_bf16_casts_only_the_vision_tower_and_keeps_actions_close(pi05_dir, dtype):
+    reference = cfvla_from(pi05_dir, pi05_dtype=dtype, force_phase=2).eval()
+    policy = cfvla_from(pi05_dir, pi05_dtype=dtype, pi05_vision_dtype="bfloat16", force_phase=2).eval()
+    assert vision_and_rest(reference)[0] == {torch.float32}  # pi0.5's convention, in either dtype
+    assert vision_and_rest(policy) == ({torch.bfloat16}, vision_and_rest(reference)[1])
+    expert = policy.model.backbone.pi05.paligemma_with_expert.gemma_expert
+    assert {p.dtype for p in expert.parameters()} == {
+        p.dtype for p in reference.model.backbone.pi05.paligemma_with_expert.gemma_expert.parameters()
+    }
+    chunks = same_noise_chunks((reference, policy), pi05_batch(with_actions=False))
+    assert chunks[1].dtype == torch.float32 and torch.isfinite(chunks[1]).all()
+    difference = (chunks[0] - chunks[1]).norm() / chunks[0].norm()
+    assert 0 < difference < 0.05  # the images' features were rounded to bf16: close, not equal
+
+
+def test_vision_dtype_may_change_when_reloading_a_checkpoint(pi05_dir, tmp_path):
+    policy = cfvla_from(pi05_dir, force_phase=2).eval()
+    policy.save_pretrained(tmp_path / "cfvla")
+    config = tiny_pi05_config(pi05_weights=str(pi05_dir), force_phase=2, pi05_vision_dtype="bfloat16")
+    reloaded = CFVLAPolicy.from_pretrained(tmp_path / "cfvla", config=config)
+    assert vision_and_rest(reloaded) == ({torch.bfloat16}, {torch.float32})
+    vision = tuple(
+        f"model.backbone.pi05.paligemma_with_expert.paligemma.model.{part}."
+        for part in ("vision_tower", "multi_modal_projector")
+    )
+    for key, value in policy.state_dict().items():  # the saved float32 weights, rounded to bf16 in the tower
+        expected = value.to(torch.bfloat16) if key.startswith(vision) and value.is_floating_point() else value
+        assert torch.equal(reloaded.state_dict()[key], expected), key
+
+
+def test_vision_dtype_is_validated_with_what_it_cannot_combine_with():
+    with pytest.raises(ValueError, match="Unknown pi05_vision_dtype"):
+        tiny_pi05_config(pi05_vision_dtype="float16")
+    with pytest.raises(ValueError, match="pi05_vision_dtype applies to backbone=pi05 only"):
+        tiny_pi05_config(backbone="lite", pi05_vision_dtype="bfloat16")
+    with pytest.raises(ValueError, match="both replace the vision tower's float32"):
+        tiny_pi05_config(pi05_vision_dtype="bfloat16", pi05_int8_prefix=True, device="cpu")
+    with pytest.raises(ValueError, match="pi05_vision_dtype is an inference setting"):
+        tiny_pi05_config(pi05_vision_dtype="bfloat16", ema_decay=0.99)

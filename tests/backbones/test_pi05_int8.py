@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import CHUNK, pi05_batch, save_tiny_lerobot_pi05, tiny_pi05_config
+from helpers import CHUNK, pi05_batch, same_noise_chunks, save_tiny_lerobot_pi05, tiny_pi05_config
 from torch import nn
 
 from lerobot_policy_cfvla import CFVLAPolicy
@@ -51,11 +51,7 @@ def test_the_prefix_computes_in_int8_the_expert_in_float_and_actions_stay_close(
     expert = policy.model.backbone.pi05.paligemma_with_expert.gemma_expert
     expert_params = {name: p.clone() for name, p in expert.named_parameters()}
     batch = pi05_batch(with_actions=False)
-    noise = torch.randn(3, CHUNK, 32, generator=torch.Generator().manual_seed(2))
-    actions = []
-    for p in (reference, policy):
-        torch.manual_seed(1)
-        actions.append(p.predict_action_chunk(batch, noise=noise))
+    actions = same_noise_chunks((reference, policy), batch)
     assert policy.model.backbone.prefix_is_int8 and not reference.model.backbone.prefix_is_int8
     assert linears > 0 and count(prefix_parts(policy), Int8Linear) == linears
     assert count(prefix_parts(policy), nn.Linear) == 0
@@ -63,8 +59,9 @@ def test_the_prefix_computes_in_int8_the_expert_in_float_and_actions_stay_close(
     assert all(torch.equal(p, expert_params[name]) for name, p in expert.named_parameters())
     difference = (actions[0] - actions[1]).norm() / actions[0].norm()
     assert 0 < difference < 0.02
-    torch.manual_seed(1)  # a second chunk reuses the converted layers
-    assert torch.equal(policy.predict_action_chunk(batch, noise=noise), actions[1])
+    assert torch.equal(
+        same_noise_chunks((policy,), batch)[0], actions[1]
+    )  # a second chunk reuses the converted layers
 
 
 def test_a_training_pass_with_the_switch_on_is_refused_before_converting(pi05_dir):
@@ -102,12 +99,9 @@ def test_bf16_weights_with_an_int8_prefix_stay_close_to_bf16_and_survive_a_cpu_m
     policy = tiny_policy(pi05_dir, pi05_dtype="bfloat16", pi05_int8_prefix=True)
     policy.to("cpu")
     assert policy.model.backbone.pi05.uses_bfloat16  # the layers still report pi0.5's bf16 dtype
-    batch = pi05_batch(with_actions=False)
-    noise = torch.randn(3, CHUNK, 32, generator=torch.Generator().manual_seed(2))
-    actions = []
-    for p in (reference, policy):
-        torch.manual_seed(1)
-        actions.append(p.predict_action_chunk(batch, noise=noise).float())
+    actions = [
+        chunk.float() for chunk in same_noise_chunks((reference, policy), pi05_batch(with_actions=False))
+    ]
     assert (actions[0] - actions[1]).norm() / actions[0].norm() < 0.05
 
 

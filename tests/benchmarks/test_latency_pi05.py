@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import sys
 
+import pytest
 import torch
 
 from benchmarks import latency_pi05
@@ -18,8 +19,13 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
     written = []
     report = latency_pi05.run(args, lambda report: written.append(copy.deepcopy(report)))
     assert {(r["row"], r["batch_size"]) for r in report["results"]} == {
-        (row, b) for row in latency_pi05.ROWS for b in (1, 2)
+        (row, b) for row in latency_pi05.default_rows("cpu") for b in (1, 2)
     }
+    assert (
+        args.rows == latency_pi05.default_rows("cpu")
+        and "cf2_int8" in args.rows
+        and "cf2_vbf16" not in args.rows
+    )
     # LeRobot's PI05Policy sampled the plugin's own module: flow NFE 10 is the same chunk, and the shortcuts of
     # pi05_fast_paths change no action (dropping the prompt's padding changes the float rounding at most)
     for b in ("1", "2"):
@@ -28,7 +34,7 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
         assert all(0 <= difference <= 1e-5 for difference in agreement.values())
         assert report["ratios"][b]["sampling_cf2_over_lerobot_pi05"] > 0
         assert set(report["memory_mb"][b]) == {
-            f"{k}_{row}" for k in ("sampling", "chunk") for row in latency_pi05.ROWS
+            f"{k}_{row}" for k in ("sampling", "chunk") for row in latency_pi05.default_rows("cpu")
         }
     assert "one copy of the weights" in report["settings"]["lerobot_row"]
     # half of the prompt positions are padding: the fast rows' prefix pass drops them, LeRobot's runs them all
@@ -63,13 +69,50 @@ def test_dtype_diff_reports_bf16_against_fp32_on_the_same_weights(monkeypatch, t
     assert set(diffs) == {
         row
         for row, spec in latency_pi05.ROWS.items()
-        if spec.method is not None and spec.fast and not spec.int8
+        if spec.method is not None and spec.fast and spec.phase == "float"
     }
     for diff in diffs.values():  # bf16 rounds, so the actions move, but far less than their own spread
         assert 0 < diff["max_abs_diff"] < diff["fp32_action_std"]
         assert 0 < diff["relative_l2"] < 0.1
     cache = json.loads(out.read_text())["prefix_cache_relative_l2"]
     assert set(cache) == {"keys", "values"} and all(0 < error < 0.1 for error in cache.values())
+
+
+def test_vision_bf16_rows_run_after_the_float_rows_on_the_converted_tower():
+    rows = ["cf2", "lerobot10", "cf2_vbf16", "shortcut2_vbf16", "lerobot10_vbf16"]
+    args = latency_pi05.parse_args(["--size", "tiny", "--repeats", "1", "--warmup", "1", "--rows", *rows])
+    report = latency_pi05.run(args)
+    assert [r["row"] for r in report["results"]] == rows
+    assert [r["prefix"] for r in report["results"]] == ["float"] * 2 + ["vision_bf16"] * 3
+    converted = report["vision_bf16"]
+    assert converted["converted_parameters"] > 0 and "int8_prefix" not in report
+    difference = converted["action_difference"]["1"]
+    assert (
+        0 < difference["cf2_relative_l2"] < 0.05
+    )  # rounded image features: close to the float chunk, not equal
+    assert 0 < difference["cf2_vbf16_vs_cf2_max_abs"] < difference["cf2_action_std"]
+    assert all(0 < error < 0.05 for error in converted["prefix_cache_relative_l2"]["1"].values())
+    ratios = report["ratios"]["1"]
+    assert (
+        ratios["chunk_cf2_vbf16_over_lerobot_pi05_vbf16"] > 0
+        and ratios["chunk_cf2_vbf16_over_lerobot_pi05"] > 0
+    )
+    text = latency_pi05.table(report)
+    assert "| cf, vision bf16 | 2 | 1 |" in text and "batch 1 vision_bf16 vs float cf chunk" in text
+    assert "not a target: cf with a bf16 vision tower" in text
+
+
+def test_rows_of_two_conversions_or_int8_off_the_cpu_are_refused(capsys):
+    with pytest.raises(SystemExit):
+        latency_pi05.parse_args(["--rows", "cf2", "cf2_int8", "cf2_vbf16"])
+    assert "mixes rows of two prefix conversions (int8, vision_bf16)" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        latency_pi05.parse_args(["--device", "cuda", "--rows", "cf2_int8"])
+    assert "int8 rows run on a CPU only" in capsys.readouterr().err
+    on_gpu = latency_pi05.parse_args(
+        ["--device", "cuda"]
+    ).rows  # the README's one GPU command converts the tower
+    assert "cf2_vbf16" in on_gpu and not any(latency_pi05.ROWS[row].int8 for row in on_gpu)
 
 
 def test_sampling_only_runs_skip_the_chunk_and_compare_sampler_outputs():

@@ -183,7 +183,7 @@ class Pi05Backbone(Backbone):
         self.chunk_size = config.chunk_size
         self.image_size = config.pi05_image_size
         self.image_keys = list(config.image_features)  # pi0.5's camera order: the order of input_features
-        self.pi05 = SizedPI05(pi05_config(config), pi05_sizes(config))
+        self.pi05 = SizedPI05(pi05_config(config), pi05_sizes(config), config.pi05_vision_dtype)
         if config.pi05_gradient_checkpointing:
             self.pi05.gradient_checkpointing_enable()
 

@@ -141,6 +141,7 @@ class SizedPaliGemmaWithExpert(PaliGemmaWithExpertModel):
         precision: Literal["bfloat16", "float32"] = "float32",
         freeze_vision_encoder: bool = False,
         train_expert_only: bool = False,
+        vision_precision: Literal["bfloat16", "float32"] = "float32",
     ) -> None:
         nn.Module.__init__(self)  # the parent's __init__ only knows LeRobot's two Gemma variants
         self.sizes = sizes
@@ -150,7 +151,31 @@ class SizedPaliGemmaWithExpert(PaliGemmaWithExpertModel):
         self.gemma_expert = PiGemmaForCausalLM(config=expert_hf_config(sizes))
         self.gemma_expert.model.embed_tokens = None  # the expert reads action embeddings, never tokens
         self.to_bfloat16_for_selected_params(precision)
+        if vision_precision == "bfloat16":
+            self.vision_to(torch.bfloat16)
         self._set_requires_grad()
+
+    def vision_parts(self) -> tuple[nn.Module, nn.Module]:
+        """Return the vision tower (SigLIP) and the projector into the VLM's width: what pi0.5 keeps in float32."""
+        return self.paligemma.model.vision_tower, self.paligemma.model.multi_modal_projector
+
+    def vision_to(self, dtype: torch.dtype) -> None:
+        """Cast the vision tower and projector's parameters (norms included) to ``dtype``, in place."""
+        for part in self.vision_parts():
+            for parameter in part.parameters():
+                parameter.data = parameter.data.to(dtype)
+
+    @property
+    def vision_dtype(self) -> torch.dtype:
+        """The vision tower's dtype (read off its patch embedding, a convolution the int8 prefix keeps float)."""
+        return self.paligemma.model.vision_tower.vision_model.embeddings.patch_embedding.weight.dtype
+
+    def embed_image(self, image: torch.Tensor) -> torch.Tensor:
+        """LeRobot's image embedding, which feeds the tower float32, or in the tower's dtype when it is not."""
+        if self.vision_dtype == torch.float32:
+            return super().embed_image(image)
+        features = self.paligemma.model.get_image_features(image.to(self.vision_dtype)).pooler_output
+        return features.to(image.dtype)
 
 
 class SizedPI05(PI05Pytorch):
@@ -159,7 +184,12 @@ class SizedPI05(PI05Pytorch):
     Parameter names equal LeRobot's, so ``state_dict()`` keys are a pi0.5 checkpoint's without ``model.``.
     """
 
-    def __init__(self, config: PI05Config, sizes: Pi05Sizes) -> None:
+    def __init__(
+        self,
+        config: PI05Config,
+        sizes: Pi05Sizes,
+        vision_precision: Literal["bfloat16", "float32"] = "float32",
+    ) -> None:
         nn.Module.__init__(self)  # the parent's __init__ only knows LeRobot's two Gemma variants
         self.config = config
         self.rtc_processor = None
@@ -168,6 +198,7 @@ class SizedPI05(PI05Pytorch):
             precision=config.dtype,
             freeze_vision_encoder=config.freeze_vision_encoder,
             train_expert_only=config.train_expert_only,
+            vision_precision=vision_precision,
         )
         width = sizes.expert_width
         self.action_in_proj = nn.Linear(config.max_action_dim, width)
