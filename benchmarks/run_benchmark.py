@@ -6,8 +6,10 @@
 The MetaWorld state tier runs ``sim_tier.py --profile state`` (``state_quick`` for the quick profile). The gates
 tiers run in the full profile only, so that the quick profile stays a 15-minute smoke run (the bypass tier's quick
 profile smoke-runs the same code): ``bypass_tier.py --task gates`` (into ``benchmarks/results/gates_full``), the
-closed-gates probe (``--task gates_closed``, its two seeds and five rows, into ``gates_closed_probe``), and the two
-hidden-closure tiers (``--task gates_hidden_inner`` and ``gates_hidden_outer``, into ``<task>_full``).
+closed-gates probe (``--task gates_closed``, its five sampler rows, into ``gates_closed_probe``), and the two
+hidden-closure tiers (``--task gates_hidden_inner`` and ``gates_hidden_outer``, into ``<task>_full``). The full
+profile also evaluates the bypass tier's main rows on 100 episodes per seed (``--eval-episodes 100``, on the same
+cached trainings, into ``bypass_full_episodes100``: the README's headline bypass table).
 Each tier caches every finished run under its results folder (``benchmarks/results/synthetic_<profile>``,
 ``benchmarks/results/sim_<profile>``, ``benchmarks/results/bypass_<profile>``), so rerunning the command after
 an interruption continues where it stopped. ``--out-root`` and ``--work-dir`` put the results, and the datasets
@@ -27,13 +29,26 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 # The full profile's gates tiers: (task, results folder, extra bypass_tier.py arguments). The closed-gates probe
-# reproduces its committed report (two seeds, the samplers of one flow training); the others run their task's rows.
+# reproduces its committed report (the samplers of one flow training); the others run their task's rows.
 PROBE_ROWS = ("flow10", "flow2", "flow1", "shortcut_ftnfeall2", "shortcut_ft2")
 GATES_TIERS = (
     ("gates", "gates_full", ()),
-    ("gates_closed", "gates_closed_probe", ("--seeds", "0,1", "--rows", ",".join(PROBE_ROWS))),
+    ("gates_closed", "gates_closed_probe", ("--rows", ",".join(PROBE_ROWS))),
     ("gates_hidden_inner", "gates_hidden_inner_full", ()),
     ("gates_hidden_outer", "gates_hidden_outer_full", ()),
+)
+# The bypass rows evaluated on 100 episodes per seed in the full profile (the stochastic main rows; MIP and ACT repeat
+# one trajectory from the fixed start, so more episodes add nothing)
+BYPASS_WIDE_ROWS = (
+    *("cf", "flow10", "flow2", "flow1", "shortcut2", "shortcut_ft1", "shortcut_ft2", "shortcut_ft4"),
+    *(
+        "shortcut_ftnfe2",
+        "shortcut_ftnfeall2",
+        "shortcut_ftnfeall1",
+        "shortcut_ftonpol1",
+        "shortcut_ftonpol2",
+    ),
+    "diffusion",
 )
 
 
@@ -85,6 +100,10 @@ def main(argv: list[str] | None = None) -> int:
         steps.append(tier("sim_tier.py", state, f"sim_{state}", "--no-progress"))
     if not args.skip_bypass:
         steps.append(tier("bypass_tier.py", args.profile, f"bypass_{args.profile}"))
+        if args.profile == "full":  # the same trainings, their main rows on 100 episodes per seed
+            wide = ("--eval-episodes", "100", "--runs", str(args.out_root / "bypass_full" / "runs"))
+            rows = ("--rows", ",".join(BYPASS_WIDE_ROWS))
+            steps.append(tier("bypass_tier.py", "full", "bypass_full_episodes100", *wide, *rows))
     skipped = {"gates": args.skip_gates, "gates_closed": args.skip_closed}
     skipped |= {"gates_hidden_inner": args.skip_hidden, "gates_hidden_outer": args.skip_hidden}
     for task, folder, extra in GATES_TIERS if args.profile == "full" else ():

@@ -77,23 +77,34 @@ def test_the_gates_tiers_run_in_the_full_profile_only(monkeypatch, tmp_path):
     ran = commands(
         monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", "--out-root", str(tmp_path)]
     )
-    assert [Path(c[0]).name for c in ran] == ["sim_tier.py", *["bypass_tier.py"] * 5]
+    assert [Path(c[0]).name for c in ran] == ["sim_tier.py", *["bypass_tier.py"] * 6]
     tiers = [bypass_tier.parse_args(c[1:]) for c in ran[1:]]
-    tasks = ["bypass", "gates", "gates_closed", "gates_hidden_inner", "gates_hidden_outer"]
+    tasks = ["bypass", "bypass", "gates", "gates_closed", "gates_hidden_inner", "gates_hidden_outer"]
     assert [t.task for t in tiers] == tasks and all(t.profile == "full" for t in tiers[1:])
     folders = ["gates_full", "gates_closed_probe", "gates_hidden_inner_full", "gates_hidden_outer_full"]
-    assert [Path(t.out) for t in tiers[1:]] == [tmp_path / f for f in folders]
-    assert [t.runs for t in tiers] == [None] * 5  # each caches under its own results folder
+    assert [Path(t.out) for t in tiers[2:]] == [tmp_path / f for f in folders]
+    assert [t.runs for t in tiers[2:]] == [None] * 4  # each caches under its own results folder
+    # the bypass tier's main rows again on 100 episodes per seed, from the full profile's cached trainings
+    assert (tiers[0].runs, tiers[0].eval_episodes) == (None, None)
+    wide = tiers[1]
+    assert (Path(wide.out), Path(wide.runs)) == (
+        tmp_path / "bypass_full_episodes100",
+        tmp_path / "bypass_full" / "runs",
+    )
+    assert wide.eval_episodes == 100 and "diffusion" in wide.rows.split(",")
     quick = commands(monkeypatch, ["--profile", "quick", "--skip-synthetic", "--skip-state"])
     assert [bypass_tier.parse_args(c[1:]).task for c in quick[1:]] == ["bypass"]
     for flag, gone in (("--skip-gates", "gates"), ("--skip-closed", "gates_closed")):
         left = commands(monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", flag])
         assert [bypass_tier.parse_args(c[1:]).task for c in left[1:]] == [t for t in tasks if t != gone]
     left = commands(monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", "--skip-hidden"])
-    assert [bypass_tier.parse_args(c[1:]).task for c in left[1:]] == tasks[:3]
+    assert [bypass_tier.parse_args(c[1:]).task for c in left[1:]] == tasks[:4]
 
 
-@pytest.mark.parametrize("task, folder", [(t, f) for t, f, _ in run_benchmark.GATES_TIERS])
+@pytest.mark.parametrize(
+    "task, folder",
+    [(t, f) for t, f, _ in run_benchmark.GATES_TIERS] + [("bypass", "bypass_full_episodes100")],
+)
 def test_each_gates_tier_runs_at_least_the_rows_and_seeds_of_its_committed_report(monkeypatch, task, folder):
     command = next(
         c for c in commands(monkeypatch, ["--profile", "full"]) if value(c, "--out").endswith(folder)
