@@ -815,7 +815,7 @@ def plot(report: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2 if with_chunk else 1, figsize=(11 if with_chunk else 6, 4), squeeze=False)
     left = axes[0][0]
     for r in results:
-        marker = "s" if r["row"] == "lerobot10" else ("x" if not r["fast_paths"] else "o")
+        marker = "s" if ROWS[r["row"]].method is None else ("x" if not r["fast_paths"] else "o")
         left.scatter(
             r["nfe"], r["sampling_ms"]["median"], marker=marker, s=60, label=f"{r['method']} NFE {r['nfe']}"
         )
