@@ -665,7 +665,7 @@ def test_the_committed_closed_gates_episodes_meet_the_layouts_their_seeds_draw()
         / "eval"
     )
     records = [json.loads(p.read_text()) for p in sorted(runs.glob("*/*.json"))]
-    assert len(records) >= 10 and {r["seed"] for r in records} == {0, 1}
+    assert len(records) >= 10 and {r["seed"] for r in records} == {0, 1, 2}
     for record in records:
         layouts = [e["layout"] for e in record["result"]["episodes"]]
         assert layouts == [(env.reset(seed=1000 + i), env.layout)[1] for i in range(len(layouts))]
