@@ -512,7 +512,8 @@ class CFVLAConfig(PreTrainedConfig):
                 "pi05_vision_dtype=bfloat16 and pi05_int8_prefix=true both replace the vision tower's float32 "
                 "products (int8 covers it already): set one of them."
             )
-        if self.pi05_vision_dtype != "float32" and self.ema_decay is not None:
+        vision_trains = not (self.pi05_freeze_vision_encoder or self.pi05_train_expert_only)
+        if self.pi05_vision_dtype != "float32" and self.ema_decay is not None and vision_trains:
             raise ValueError(
                 f"ema_decay={self.ema_decay} needs float32 trained weights, but pi05_vision_dtype="
                 f"{self.pi05_vision_dtype} keeps the vision tower in low precision (an average there rounds its "

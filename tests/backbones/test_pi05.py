@@ -647,3 +647,5 @@ def test_vision_dtype_is_validated_with_what_it_cannot_combine_with():
         tiny_pi05_config(pi05_vision_dtype="bfloat16", pi05_int8_prefix=True, device="cpu")
     with pytest.raises(ValueError, match="pi05_vision_dtype is an inference setting"):
         tiny_pi05_config(pi05_vision_dtype="bfloat16", ema_decay=0.99)
+    # a frozen tower is not averaged, so its dtype does not matter to the EMA
+    tiny_pi05_config(pi05_vision_dtype="bfloat16", ema_decay=0.99, pi05_freeze_vision_encoder=True)
