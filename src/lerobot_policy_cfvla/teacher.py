@@ -66,6 +66,7 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
         teacher_config.pretrained_path = None
         teacher_config.pi05_compile_sampler = False
         teacher_config.pi05_int8_prefix = False  # the teacher's targets are float, as in training
+        teacher_config.pi05_vision_dtype = "float32"
         teacher_config.ema_decay = None  # the student's setting: a frozen teacher has nothing to average
         teacher = CFVLAPolicy(teacher_config)
     elif saved.get("type") == "cfvla":
@@ -75,7 +76,12 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
                 "be a method=flow checkpoint (its velocity field is integrated over each step)."
             )
         teacher_config = PreTrainedConfig.from_pretrained(
-            str(path), cli_overrides=["--pi05_compile_sampler=false", "--pi05_int8_prefix=false"]
+            str(path),
+            cli_overrides=[
+                "--pi05_compile_sampler=false",
+                "--pi05_int8_prefix=false",
+                "--pi05_vision_dtype=float32",  # float targets, as in training
+            ],
         )
         teacher = CFVLAPolicy.from_pretrained(path, config=teacher_config)
         check_compatible(config, teacher.config, path)

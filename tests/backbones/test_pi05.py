@@ -647,5 +647,28 @@ def test_vision_dtype_is_validated_with_what_it_cannot_combine_with():
         tiny_pi05_config(pi05_vision_dtype="bfloat16", pi05_int8_prefix=True, device="cpu")
     with pytest.raises(ValueError, match="pi05_vision_dtype is an inference setting"):
         tiny_pi05_config(pi05_vision_dtype="bfloat16", ema_decay=0.99)
-    # a frozen tower is not averaged, so its dtype does not matter to the EMA
-    tiny_pi05_config(pi05_vision_dtype="bfloat16", ema_decay=0.99, pi05_freeze_vision_encoder=True)
+    with pytest.raises(
+        ValueError, match="pi05_vision_dtype is an inference setting"
+    ):  # the projector still trains
+        tiny_pi05_config(pi05_vision_dtype="bfloat16", ema_decay=0.99, pi05_freeze_vision_encoder=True)
+
+
+def test_training_a_bf16_vision_tower_is_refused_and_a_frozen_one_trains(pi05_dir):
+    policy = cfvla_from(pi05_dir, pi05_vision_dtype="bfloat16", force_phase=2)
+    with pytest.raises(RuntimeError, match="pi05_vision_dtype=float32 to train"):
+        policy.train()
+    frozen = cfvla_from(pi05_dir, pi05_vision_dtype="bfloat16", pi05_train_expert_only=True, force_phase=2)
+    frozen.train()  # nothing of the tower trains, so nothing is rounded away
+    loss, _ = frozen.forward(pi05_batch())
+    assert torch.isfinite(loss)
+    averaged = (
+        CFVLAPolicy(  # an EMA of the trained (float32) weights: the frozen bf16 tower is not among them
+            tiny_pi05_config(
+                pi05_weights=str(pi05_dir),
+                pi05_vision_dtype="bfloat16",
+                pi05_train_expert_only=True,
+                ema_decay=0.99,
+            )
+        )
+    )
+    assert vision_and_rest(averaged)[0] == {torch.bfloat16}

@@ -264,10 +264,22 @@ class Pi05Backbone(Backbone):
         """
         if mode and (reason := self.inference_only()):
             raise RuntimeError(reason)
+        if mode and self._trains_a_bf16_vision_tower():
+            raise RuntimeError(
+                "pi05_vision_dtype=bfloat16 is an inference setting: training would update the vision tower and "
+                "projector in bf16, where small updates round away. Set --policy.pi05_vision_dtype=float32 to train "
+                "(or freeze them with --policy.pi05_train_expert_only=true)."
+            )
         super().train(mode)
         if not mode and self.int8_prefix and not self.prefix_is_int8:
             self.quantize_prefix()
         return self
+
+    def _trains_a_bf16_vision_tower(self) -> bool:
+        pwe = self.pi05.paligemma_with_expert
+        return pwe.vision_dtype != torch.float32 and any(
+            p.requires_grad for part in pwe.vision_parts() for p in part.parameters()
+        )
 
     def inference_only(self) -> str | None:
         return INFERENCE_ONLY.format(what="train or be saved") if self.prefix_is_int8 else None
