@@ -638,7 +638,7 @@ CONVERSIONS = {  # phase: (report key, what converts the prefix in place and ret
 def vision_to_bfloat16(module: nn.Module) -> int:
     """``pi05_vision_dtype=bfloat16`` on a built module: its vision tower and projector in bf16; how many weights."""
     module.vision_to(torch.bfloat16)
-    return sum(p.numel() for part in module.vision_parts() for p in part.parameters())
+    return sum(p.numel() for p in module.vision_parameters())
 
 
 def measure_converted(policy: CFVLAPolicy, rows_of: dict, names: list[str], report: dict, write) -> None:

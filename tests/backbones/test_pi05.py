@@ -603,7 +603,7 @@ def test_shortcut_ema_targets_with_gradient_checkpointing_give_the_cached_loss_a
 def vision_and_rest(policy: CFVLAPolicy) -> tuple[set[torch.dtype], set[torch.dtype]]:
     """The dtypes of the vision tower + projector's parameters, and of the VLM language model's."""
     pwe = policy.model.backbone.pi05.paligemma_with_expert
-    vision = {p.dtype for part in pwe.vision_parts() for p in part.parameters()}
+    vision = {p.dtype for p in pwe.vision_parameters()}
     return vision, {p.dtype for p in pwe.paligemma.model.language_model.parameters()}
 
 

@@ -277,9 +277,7 @@ class Pi05Backbone(Backbone):
 
     def _trains_a_bf16_vision_tower(self) -> bool:
         pwe = self.pi05.paligemma_with_expert
-        return pwe.vision_dtype != torch.float32 and any(
-            p.requires_grad for part in pwe.vision_parts() for p in part.parameters()
-        )
+        return pwe.vision_dtype != torch.float32 and any(p.requires_grad for p in pwe.vision_parameters())
 
     def inference_only(self) -> str | None:
         return INFERENCE_ONLY.format(what="train or be saved") if self.prefix_is_int8 else None

@@ -10,6 +10,7 @@ pi0.5 checkpoints load key for key.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Literal
 
@@ -155,15 +156,15 @@ class SizedPaliGemmaWithExpert(PaliGemmaWithExpertModel):
             self.vision_to(torch.bfloat16)
         self._set_requires_grad()
 
-    def vision_parts(self) -> tuple[nn.Module, nn.Module]:
-        """Return the vision tower (SigLIP) and the projector into the VLM's width: what pi0.5 keeps in float32."""
-        return self.paligemma.model.vision_tower, self.paligemma.model.multi_modal_projector
+    def vision_parameters(self) -> Iterator[nn.Parameter]:
+        """Yield the vision tower (SigLIP) and projector's parameters, norms included: what pi0.5 keeps float32."""
+        yield from self.paligemma.model.vision_tower.parameters()
+        yield from self.paligemma.model.multi_modal_projector.parameters()
 
     def vision_to(self, dtype: torch.dtype) -> None:
-        """Cast the vision tower and projector's parameters (norms included) to ``dtype``, in place."""
-        for part in self.vision_parts():
-            for parameter in part.parameters():
-                parameter.data = parameter.data.to(dtype)
+        """Cast the vision tower and projector's parameters to ``dtype``, in place."""
+        for parameter in self.vision_parameters():
+            parameter.data = parameter.data.to(dtype)
 
     @property
     def vision_dtype(self) -> torch.dtype:
