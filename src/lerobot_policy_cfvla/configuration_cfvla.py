@@ -512,19 +512,6 @@ class CFVLAConfig(PreTrainedConfig):
                 "pi05_vision_dtype=bfloat16 and pi05_int8_prefix=true both replace the vision tower's float32 "
                 "products (int8 covers it already): set one of them."
             )
-        # pi05_freeze_vision_encoder freezes SigLIP only: the projector still trains (train_expert_only freezes both)
-        if (
-            self.pi05_vision_dtype != "float32"
-            and self.ema_decay is not None
-            and not self.pi05_train_expert_only
-        ):
-            raise ValueError(
-                f"ema_decay={self.ema_decay} needs float32 trained weights, but pi05_vision_dtype="
-                f"{self.pi05_vision_dtype} keeps the vision tower and projector in low precision (an average there "
-                "rounds its small updates away). pi05_vision_dtype is an inference setting: train without it; to "
-                "sample an EMA checkpoint with its average, keep --policy.pi05_vision_dtype=float32 (unsetting "
-                "ema_decay would sample the trained weights instead)."
-            )
         if self.pi05_int8_prefix and self.backbone != "pi05":
             raise ValueError(f"pi05_int8_prefix applies to backbone=pi05 only, got backbone={self.backbone}.")
         if self.pi05_int8_prefix and self.device is not None and not str(self.device).startswith("cpu"):

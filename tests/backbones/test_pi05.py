@@ -17,6 +17,7 @@ from helpers import (
     save_tiny_lerobot_pi05,
     tiny_pi05_config,
 )
+from lerobot.configs.policies import PreTrainedConfig
 from safetensors.torch import load_file, save_file
 
 from lerobot_policy_cfvla import CFVLAPolicy
@@ -645,12 +646,6 @@ def test_vision_dtype_is_validated_with_what_it_cannot_combine_with():
         tiny_pi05_config(backbone="lite", pi05_vision_dtype="bfloat16")
     with pytest.raises(ValueError, match="both replace the vision tower's float32"):
         tiny_pi05_config(pi05_vision_dtype="bfloat16", pi05_int8_prefix=True, device="cpu")
-    with pytest.raises(ValueError, match="pi05_vision_dtype is an inference setting"):
-        tiny_pi05_config(pi05_vision_dtype="bfloat16", ema_decay=0.99)
-    with pytest.raises(
-        ValueError, match="pi05_vision_dtype is an inference setting"
-    ):  # the projector still trains
-        tiny_pi05_config(pi05_vision_dtype="bfloat16", ema_decay=0.99, pi05_freeze_vision_encoder=True)
 
 
 def test_training_a_bf16_vision_tower_is_refused_and_a_frozen_one_trains(pi05_dir):
@@ -672,3 +667,48 @@ def test_training_a_bf16_vision_tower_is_refused_and_a_frozen_one_trains(pi05_di
         )
     )
     assert vision_and_rest(averaged)[0] == {torch.bfloat16}
+
+
+def test_a_training_vision_tower_is_cast_at_eval_and_refuses_sampling_before(pi05_dir):
+    policy = cfvla_from(pi05_dir, pi05_vision_dtype="bfloat16", force_phase=2)
+    assert vision_and_rest(policy)[0] == {torch.float32}  # not cast yet: the tower would train
+    with pytest.raises(RuntimeError, match=r"Call policy.eval\(\) before inference"):
+        policy.predict_action_chunk(pi05_batch(with_actions=False))
+    policy.eval()
+    assert vision_and_rest(policy)[0] == {torch.bfloat16}
+    assert torch.isfinite(policy.predict_action_chunk(pi05_batch(with_actions=False))).all()
+
+
+def ema_checkpoint(pi05_dir, directory):
+    """Save a tiny pi05 policy whose EMA differs from its trained weights (the vision tower's included)."""
+    policy = cfvla_from(pi05_dir, ema_decay=0.5, force_phase=2).train()
+    policy.update()  # the average copies the weights; then the weights move away from it
+    with torch.no_grad():
+        for p in policy.model.backbone.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    policy.save_pretrained(directory)
+    return directory
+
+
+def test_an_ema_checkpoint_samples_its_average_with_a_bf16_vision_tower(pi05_dir, tmp_path):
+    checkpoint = ema_checkpoint(pi05_dir, tmp_path / "ema")
+    averaged = CFVLAPolicy.from_pretrained(checkpoint)  # float32, sampling with the average (eval())
+    config = PreTrainedConfig.from_pretrained(str(checkpoint), cli_overrides=["--pi05_vision_dtype=bfloat16"])
+    cast = CFVLAPolicy.from_pretrained(checkpoint, config=config)
+    assert cast.model.ema is None  # the average became the weights; the trained copy was freed
+    assert vision_and_rest(cast) == ({torch.bfloat16}, {torch.float32})
+    weights, reference = dict(cast.named_parameters()), dict(averaged.named_parameters())
+    for name, value in reference.items():  # the average, rounded to bf16 in the vision tower only
+        expected = value.to(weights[name].dtype)
+        assert torch.equal(weights[name], expected), name
+    trained = CFVLAPolicy.from_pretrained(checkpoint)
+    trained.model.ema.use_average(trained.model.backbone, False)
+    chunks = same_noise_chunks((averaged, cast, trained), pi05_batch(with_actions=False))
+    cast_error = (chunks[1] - chunks[0]).norm() / chunks[0].norm()
+    average_gap = (chunks[2] - chunks[0]).norm() / chunks[0].norm()
+    assert 0 < cast_error < 0.05 and cast_error < average_gap  # nearer the average than the trained weights
+    with pytest.raises(RuntimeError, match="cannot train or be saved"):
+        cast.train()
+    with pytest.raises(RuntimeError, match=r"without --policy\.pi05_vision_dtype=bfloat16"):
+        cast.save_pretrained(tmp_path / "again")
+    assert not (tmp_path / "again" / "model.safetensors").exists()

@@ -57,6 +57,12 @@ from .pi05_network import Pi05Sizes, SizedPI05
 
 logger = logging.getLogger(__name__)
 
+VISION_CAST_INFERENCE_ONLY = (
+    "the pi05 vision tower was cast to bf16 for inference when the policy was put in evaluation mode "
+    "(pi05_vision_dtype=bfloat16; an EMA's average, if any, became the weights and the trained copy was freed): it "
+    "cannot train or be saved. Reload the checkpoint without --policy.pi05_vision_dtype=bfloat16 to train or save it."
+)
+
 
 @dataclass
 class Pi05Context:
@@ -183,7 +189,7 @@ class Pi05Backbone(Backbone):
         self.chunk_size = config.chunk_size
         self.image_size = config.pi05_image_size
         self.image_keys = list(config.image_features)  # pi0.5's camera order: the order of input_features
-        self.pi05 = SizedPI05(pi05_config(config), pi05_sizes(config), config.pi05_vision_dtype)
+        self.pi05 = SizedPI05(pi05_config(config), pi05_sizes(config))
         if config.pi05_gradient_checkpointing:
             self.pi05.gradient_checkpointing_enable()
 
@@ -205,6 +211,17 @@ class Pi05Backbone(Backbone):
             nn.init.zeros_(self.step_mlp_out.bias)
         if config.pi05_weights and load_initial_weights:
             load_pi05_weights(self.pi05, config.pi05_weights, self.spec_parameters())
+        # pi05_vision_dtype=bfloat16 (approximate, inference): a tower that does not train is cast now; one that
+        # trains stays float32 (so an EMA averages float32 weights) until the first eval(), which casts it after
+        # the policy has put an EMA's average in; the policy then only samples.
+        self.vision_cast_pending = False
+        if config.pi05_vision_dtype == "bfloat16":
+            pwe = self.pi05.paligemma_with_expert
+            if any(p.requires_grad for p in pwe.vision_parameters()):
+                self.vision_cast_pending = True
+            else:
+                pwe.vision_to(torch.bfloat16)
+        self.vision_cast_at_eval = False  # whether eval() has cast the tower (inference only from then on)
         # Exact sampling shortcuts (pi05_fast_paths); plain attributes so a benchmark can time both ways.
         self.read_only_prefix_cache = config.pi05_read_only_prefix_cache
         self.reuse_time_conditioning = config.pi05_reuse_time_conditioning
@@ -257,10 +274,11 @@ class Pi05Backbone(Backbone):
         return self.step_mlp_out(torch.nn.functional.silu(self.step_mlp_in(emb.to(d.dtype))))
 
     def train(self, mode: bool = True) -> Pi05Backbone:
-        """Switch mode; with ``pi05_int8_prefix`` the first switch to evaluation converts the prefix to int8.
+        """Switch mode; the first switch to evaluation converts what the approximate inference settings ask for.
 
-        ``from_pretrained`` (so ``lerobot-eval``) calls ``eval()`` after loading the weights; a converted prefix
-        refuses training.
+        ``pi05_int8_prefix`` makes the prefix int8; ``pi05_vision_dtype=bfloat16`` casts a vision tower that
+        trains (a frozen one was cast at construction). ``from_pretrained`` (so ``lerobot-eval``) calls ``eval()``
+        after loading the weights; a converted policy refuses training and saving.
         """
         if mode and (reason := self.inference_only()):
             raise RuntimeError(reason)
@@ -273,14 +291,22 @@ class Pi05Backbone(Backbone):
         super().train(mode)
         if not mode and self.int8_prefix and not self.prefix_is_int8:
             self.quantize_prefix()
+        if not mode and self.vision_cast_pending:
+            self.pi05.paligemma_with_expert.vision_to(torch.bfloat16)
+            self.vision_cast_pending, self.vision_cast_at_eval = False, True
         return self
 
     def _trains_a_bf16_vision_tower(self) -> bool:
         pwe = self.pi05.paligemma_with_expert
-        return pwe.vision_dtype != torch.float32 and any(p.requires_grad for p in pwe.vision_parameters())
+        trainable = any(p.requires_grad for p in pwe.vision_parameters())
+        return trainable and (self.vision_cast_pending or pwe.vision_dtype != torch.float32)
 
     def inference_only(self) -> str | None:
-        return INFERENCE_ONLY.format(what="train or be saved") if self.prefix_is_int8 else None
+        if self.prefix_is_int8:
+            return INFERENCE_ONLY.format(what="train or be saved")
+        if self.vision_cast_at_eval:
+            return VISION_CAST_INFERENCE_ONLY
+        return None
 
     def check_move(self, fn: Callable[[Tensor], Tensor]) -> None:
         if self.prefix_is_int8:
@@ -341,6 +367,12 @@ class Pi05Backbone(Backbone):
                 "pi05_int8_prefix=true is for inference: the prefix becomes int8 when the policy is put in "
                 "evaluation mode (policy.eval(), as from_pretrained and lerobot-eval do), and int8 weights cannot "
                 "train. Call policy.eval() before inference, or set --policy.pi05_int8_prefix=false to train."
+            )
+        if self.vision_cast_pending:  # never put in eval(): the tower is still float32
+            raise RuntimeError(
+                "pi05_vision_dtype=bfloat16 is for inference: a vision tower that trains is cast to bf16 when the "
+                "policy is put in evaluation mode (policy.eval(), as from_pretrained and lerobot-eval do). Call "
+                "policy.eval() before inference, or set --policy.pi05_vision_dtype=float32 to train."
             )
         images, image_masks = preprocess_images(batch, self.image_keys, self.image_size)
         tokens, token_masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]

@@ -142,7 +142,6 @@ class SizedPaliGemmaWithExpert(PaliGemmaWithExpertModel):
         precision: Literal["bfloat16", "float32"] = "float32",
         freeze_vision_encoder: bool = False,
         train_expert_only: bool = False,
-        vision_precision: Literal["bfloat16", "float32"] = "float32",
     ) -> None:
         nn.Module.__init__(self)  # the parent's __init__ only knows LeRobot's two Gemma variants
         self.sizes = sizes
@@ -152,8 +151,6 @@ class SizedPaliGemmaWithExpert(PaliGemmaWithExpertModel):
         self.gemma_expert = PiGemmaForCausalLM(config=expert_hf_config(sizes))
         self.gemma_expert.model.embed_tokens = None  # the expert reads action embeddings, never tokens
         self.to_bfloat16_for_selected_params(precision)
-        if vision_precision == "bfloat16":
-            self.vision_to(torch.bfloat16)
         self._set_requires_grad()
 
     def vision_parameters(self) -> Iterator[nn.Parameter]:
@@ -185,12 +182,7 @@ class SizedPI05(PI05Pytorch):
     Parameter names equal LeRobot's, so ``state_dict()`` keys are a pi0.5 checkpoint's without ``model.``.
     """
 
-    def __init__(
-        self,
-        config: PI05Config,
-        sizes: Pi05Sizes,
-        vision_precision: Literal["bfloat16", "float32"] = "float32",
-    ) -> None:
+    def __init__(self, config: PI05Config, sizes: Pi05Sizes) -> None:
         nn.Module.__init__(self)  # the parent's __init__ only knows LeRobot's two Gemma variants
         self.config = config
         self.rtc_processor = None
@@ -199,7 +191,6 @@ class SizedPI05(PI05Pytorch):
             precision=config.dtype,
             freeze_vision_encoder=config.freeze_vision_encoder,
             train_expert_only=config.train_expert_only,
-            vision_precision=vision_precision,
         )
         width = sizes.expert_width
         self.action_in_proj = nn.Linear(config.max_action_dim, width)
