@@ -14,6 +14,9 @@ Each tier caches every finished run under its results folder (``benchmarks/resul
 ``benchmarks/results/sim_<profile>``, ``benchmarks/results/bypass_<profile>``), so rerunning the command after
 an interruption continues where it stopped. ``--out-root`` and ``--work-dir`` put the results, and the datasets
 and checkpoints, elsewhere: two empty folders time a run from scratch without touching the committed results.
+``--lanes 2`` (the quick profile's default) runs two tiers at a time, each with half the CPU threads, its output in
+``run.log`` in its results folder and no latency columns (a side-by-side timing needs the cores to itself); the
+full profile runs one tier at a time unless told otherwise.
 Extra arguments after ``--`` go to the MetaWorld pixel tier (``benchmarks/sim_tier.py --help``), not to the state
 tier. The state tier's full profile is several hours per training seed on 2 CPU cores (``--skip-state`` leaves it
 out).
@@ -22,9 +25,13 @@ out).
 from __future__ import annotations
 
 import argparse
+import os
+import queue
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -50,6 +57,81 @@ BYPASS_WIDE_ROWS = (
     ),
     "diffusion",
 )
+
+
+# Rough cost of each results folder's tier (minutes: the quick profile's measured from scratch on 2 cores on
+# 2026-12-24; the full profile's as recorded in benchmarks/results/README.md), only to start the longest first
+# when tiers share lanes.
+TIER_MINUTES = {
+    **{"sim_state_quick": 6.6, "sim_quick": 5.6, "bypass_quick": 4.8, "synthetic": 3.9},
+    **{"sim_state": 1640, "gates_full": 490, "bypass_full": 440, "gates_hidden_inner_full": 418},
+    **{"gates_hidden_outer_full": 277, "sim_full": 210, "gates_closed_probe": 66, "synthetic_full": 30},
+}
+
+
+def folder_of(command: Sequence[str]) -> Path:
+    """The results folder a tier command writes (its ``--out``)."""
+    return Path(command[list(command).index("--out") + 1])
+
+
+def run_chain(chain: Sequence[Sequence[str]], env: dict[str, str] | None, log_dir: bool) -> int:
+    """Run one tier's commands in turn (a later one reads an earlier one's cache); stop at the first failure."""
+    for command in chain:
+        start = time.perf_counter()
+        if not log_dir:
+            print("+ python " + " ".join(command), flush=True)
+            code = subprocess.run([sys.executable, *command], check=False).returncode
+            print(f"({(time.perf_counter() - start) / 60:.1f} min)", flush=True)
+        else:
+            log = folder_of(command) / "run.log"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            print(f"+ python {' '.join(command)}  (output: {log})", flush=True)
+            with log.open("w") as out:
+                code = subprocess.run(
+                    [sys.executable, *command], check=False, stdout=out, stderr=subprocess.STDOUT, env=env
+                ).returncode
+            print(f"({(time.perf_counter() - start) / 60:.1f} min: {folder_of(command).name})", flush=True)
+            if code:
+                tail = log.read_text(errors="replace").splitlines()[-30:]
+                print(f"{folder_of(command).name} failed (exit {code}); the end of {log}:", *tail, sep="\n")
+        if code:
+            return code
+    return 0
+
+
+def run_in_lanes(chains: list[list[list[str]]], lanes: int) -> int:
+    """Run the chains ``lanes`` at a time (the longest first), each with its share of the CPU threads.
+
+    A failing chain lets the running ones finish and starts no other; the first failure's exit code is returned.
+    """
+    threads = max(1, (os.cpu_count() or 1) // lanes)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
+    todo: queue.Queue[list[list[str]]] = queue.Queue()
+    for chain in sorted(chains, key=lambda c: -TIER_MINUTES.get(folder_of(c[0]).name, 0.0)):
+        todo.put([[*command, "--threads", str(threads), *no_latency(command)] for command in chain])
+    codes: list[int] = []
+
+    def lane() -> None:
+        while not codes or not any(codes):
+            try:
+                chain = todo.get_nowait()
+            except queue.Empty:
+                return
+            codes.append(run_chain(chain, env, log_dir=True))
+
+    workers = [threading.Thread(target=lane) for _ in range(lanes)]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
+    return next((code for code in codes if code), 0)
+
+
+def no_latency(command: Sequence[str]) -> list[str]:
+    """``--no-latency`` for a tier that would time its samplers (the MetaWorld tiers) while another lane runs."""
+    return (
+        ["--no-latency"] if Path(command[0]).name == "sim_tier.py" and "--no-latency" not in command else []
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,8 +161,17 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="datasets and checkpoints of the MetaWorld and bypass tiers (default ~/.cache/lerobot_policy_cfvla/bench)",
     )
+    parser.add_argument(
+        "--lanes",
+        type=int,
+        default=None,
+        help="tiers run side by side, each with CPU threads / lanes torch threads (default: 2 for quick, 1 for full)",
+    )
     parser.add_argument("sim_args", nargs=argparse.REMAINDER, help="-- then arguments for sim_tier.py")
     args = parser.parse_args(argv)
+    lanes = args.lanes if args.lanes is not None else (2 if args.profile == "quick" else 1)
+    if lanes < 1:
+        parser.error(f"--lanes must be at least 1, got {lanes}")
     sim_args = [a for a in args.sim_args if a != "--"]
     work = ["--work-dir", str(args.work_dir)] if args.work_dir else []
 
@@ -89,34 +180,34 @@ def main(argv: list[str] | None = None) -> int:
         out = ["--out", str(args.out_root / folder)]
         return [str(HERE / script), "--profile", profile, *out, *(work if uses_work_dir else []), *extra]
 
-    steps = []
+    chains: list[list[list[str]]] = []  # each tier's commands, run in turn
     if not args.skip_synthetic:  # the synthetic tier keeps no datasets or checkpoints: no --work-dir
         folder = "synthetic" if args.profile == "quick" else "synthetic_full"
-        steps.append(tier("synthetic_tier.py", args.profile, folder, uses_work_dir=False))
-    steps.append(tier("sim_tier.py", args.profile, f"sim_{args.profile}", "--no-progress", *sim_args))
+        chains.append([tier("synthetic_tier.py", args.profile, folder, uses_work_dir=False)])
+    chains.append([tier("sim_tier.py", args.profile, f"sim_{args.profile}", "--no-progress", *sim_args)])
     if not args.skip_state:
         state = "state" if args.profile == "full" else "state_quick"
         # The extra arguments are the pixel tier's: its tasks, steps or rows do not fit the state profile.
-        steps.append(tier("sim_tier.py", state, f"sim_{state}", "--no-progress"))
+        chains.append([tier("sim_tier.py", state, f"sim_{state}", "--no-progress")])
     if not args.skip_bypass:
-        steps.append(tier("bypass_tier.py", args.profile, f"bypass_{args.profile}"))
-        if args.profile == "full":  # the same trainings, their main rows on 100 episodes per seed
+        chains.append([tier("bypass_tier.py", args.profile, f"bypass_{args.profile}")])
+        if args.profile == "full":  # the same trainings, their main rows on 100 episodes per seed: after them
             wide = ("--eval-episodes", "100", "--runs", str(args.out_root / "bypass_full" / "runs"))
             rows = ("--rows", ",".join(BYPASS_WIDE_ROWS))
-            steps.append(tier("bypass_tier.py", "full", "bypass_full_episodes100", *wide, *rows))
+            chains[-1].append(tier("bypass_tier.py", "full", "bypass_full_episodes100", *wide, *rows))
     skipped = {"gates": args.skip_gates, "gates_closed": args.skip_closed}
     skipped |= {"gates_hidden_inner": args.skip_hidden, "gates_hidden_outer": args.skip_hidden}
     for task, folder, extra in GATES_TIERS if args.profile == "full" else ():
         if not skipped[task]:
-            steps.append(tier("bypass_tier.py", "full", folder, "--task", task, *extra))
+            chains.append([tier("bypass_tier.py", "full", folder, "--task", task, *extra)])
     total = time.perf_counter()
-    for command in steps:
-        start = time.perf_counter()
-        print("+ python " + " ".join(command), flush=True)
-        code = subprocess.run([sys.executable, *command], check=False).returncode
-        print(f"({(time.perf_counter() - start) / 60:.1f} min)", flush=True)
-        if code:
-            return code
+    if lanes == 1:
+        code = next((c for c in (run_chain(chain, None, log_dir=False) for chain in chains) if c), 0)
+    else:
+        print(f"{len(chains)} tiers in {lanes} lanes", flush=True)
+        code = run_in_lanes(chains, lanes)
+    if code:
+        return code
     print(
         f"every tier of the {args.profile} profile: {(time.perf_counter() - total) / 60:.1f} min", flush=True
     )

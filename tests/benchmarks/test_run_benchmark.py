@@ -2,6 +2,7 @@
 
 import json
 import subprocess
+import threading
 from pathlib import Path
 
 import pytest
@@ -23,7 +24,7 @@ def commands(monkeypatch, argv, code=0, with_glance=False):
     ``verdicts.py`` unless ``with_glance``)."""
     ran = []
 
-    def fake_run(command, check):
+    def fake_run(command, check, **_output):
         ran.append(command[1:])  # without the interpreter
         return subprocess.CompletedProcess(command, code)
 
@@ -44,7 +45,9 @@ def test_a_finished_run_ends_with_the_pairs_at_a_glance_of_its_results(monkeypat
     ) in verdicts.TIERS:  # every column reads a folder the full profile writes (or a wider rerun of one)
         assert {Path(tier.results).parent.name, Path(tier.fallback or tier.results).parent.name} & written
     quick = commands(monkeypatch, ["--profile", "quick", "--out-root", str(tmp_path)], with_glance=True)
-    assert Path(quick[-1][0]).name == "bypass_tier.py"  # smoke runs: no verdicts
+    assert len(quick) == 4 and not any(
+        Path(c[0]).name == "verdicts.py" for c in quick
+    )  # smoke runs: no verdicts
     failed = commands(monkeypatch, ["--profile", "full", "--skip-synthetic"], code=3, with_glance=True)
     assert not any(Path(c[0]).name == "verdicts.py" for c in failed)  # a failed tier stops the run first
 
@@ -54,7 +57,8 @@ def value(command, flag):
 
 
 def test_every_tier_writes_under_out_root_and_caches_under_work_dir(monkeypatch, tmp_path):
-    ran = commands(monkeypatch, ["--profile", "quick", "--out-root", str(tmp_path / "r"), "--work-dir", "/w"])
+    argv = ["--profile", "quick", "--lanes", "1", "--out-root", str(tmp_path / "r"), "--work-dir", "/w"]
+    ran = commands(monkeypatch, argv)
     scripts = [Path(c[0]).name for c in ran]
     assert scripts == ["synthetic_tier.py", "sim_tier.py", "sim_tier.py", "bypass_tier.py"]
     outs = [Path(value(c, "--out")) for c in ran]
@@ -92,7 +96,7 @@ def test_the_gates_tiers_run_in_the_full_profile_only(monkeypatch, tmp_path):
         tmp_path / "bypass_full" / "runs",
     )
     assert wide.eval_episodes == 100 and "diffusion" in wide.rows.split(",")
-    quick = commands(monkeypatch, ["--profile", "quick", "--skip-synthetic", "--skip-state"])
+    quick = commands(monkeypatch, ["--profile", "quick", "--lanes", "1", "--skip-synthetic", "--skip-state"])
     assert [bypass_tier.parse_args(c[1:]).task for c in quick[1:]] == ["bypass"]
     for flag, gone in (("--skip-gates", "gates"), ("--skip-closed", "gates_closed")):
         left = commands(monkeypatch, ["--profile", "full", "--skip-synthetic", "--skip-state", flag])
@@ -117,7 +121,7 @@ def test_each_gates_tier_runs_at_least_the_rows_and_seeds_of_its_committed_repor
 
 
 def test_pixel_arguments_go_to_the_pixel_tier_only(monkeypatch):
-    ran = commands(monkeypatch, ["--skip-synthetic", "--skip-bypass", "--", "--steps", "7"])
+    ran = commands(monkeypatch, ["--lanes", "1", "--skip-synthetic", "--skip-bypass", "--", "--steps", "7"])
     assert value(ran[0], "--steps") == "7" and "--steps" not in ran[1]
 
 
@@ -157,3 +161,49 @@ def test_bypass_tier_names_an_unknown_row_and_the_known_ones():
         bypass_tier.tier_row("flow3")
     _, rows = bypass_tier.select(bypass_tier.parse_args(["--rows", "cf_release"]))  # a MetaWorld row runs too
     assert [r.id for r in rows] == ["cf_release"]
+
+
+def test_the_quick_profile_runs_its_tiers_in_two_lanes_each_on_its_share_of_the_threads(
+    monkeypatch, tmp_path
+):
+    monkeypatch.setattr(run_benchmark.os, "cpu_count", lambda: 2)
+    both_running = threading.Barrier(2, timeout=10)  # the first two tiers must be running at the same time
+    calls = []
+
+    def fake_run(command, check, stdout, stderr, env):
+        calls.append((command[1:], stdout.name, env))
+        if len(calls) <= 2:
+            both_running.wait()
+        stdout.write(f"the output of {Path(command[1]).name}\n")
+        return subprocess.CompletedProcess(command, 0)
+
+    monkeypatch.setattr(run_benchmark.subprocess, "run", fake_run)
+    assert run_benchmark.main(["--profile", "quick", "--out-root", str(tmp_path)]) == 0
+    folders = [Path(value(c, "--out")).name for c, _, _ in calls]
+    assert sorted(folders) == ["bypass_quick", "sim_quick", "sim_state_quick", "synthetic"]
+    assert set(folders[:2]) == {"sim_state_quick", "sim_quick"}  # the two longest first
+    for command, log, env in calls:
+        args = PARSERS[Path(command[0]).name](command[1:])  # each tier's own parser takes the extra flags
+        assert args.threads == 1 and env["OMP_NUM_THREADS"] == "1"
+        assert Path(log) == Path(value(command, "--out")) / "run.log"
+        assert Path(log).read_text().startswith("the output of")
+        assert getattr(args, "no_latency", True)  # no tier times its samplers while another runs
+    sequential = commands(monkeypatch, ["--profile", "quick", "--lanes", "1", "--out-root", str(tmp_path)])
+    assert not any("--threads" in c or "--no-latency" in c for c in sequential)  # each tier's own defaults
+
+
+def test_a_failing_tier_stops_the_lanes_and_shows_its_log(monkeypatch, tmp_path, capsys):
+    ran = []
+
+    def fake_run(command, check, stdout, stderr, env):
+        ran.append(command)
+        stdout.write("Traceback: the tier broke\n")
+        return subprocess.CompletedProcess(command, 5)
+
+    monkeypatch.setattr(run_benchmark.subprocess, "run", fake_run)
+    argv = ["--profile", "full", "--lanes", "2", "--skip-synthetic", "--out-root", str(tmp_path)]
+    assert run_benchmark.main(argv) == 5
+    assert 1 <= len(ran) <= 2  # at most the two lanes' first tiers of seven; no verdicts
+    assert "Traceback: the tier broke" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        run_benchmark.main(["--lanes", "0"])
