@@ -87,6 +87,13 @@ def load_device(map_location: str | None) -> str:
     return resolve_safetensors_device(map_location)
 
 
+AVERAGE_ONLY = (
+    "This policy's EMA became its weights when it was put in evaluation mode, where {what} for inference, and the "
+    "trained copy was freed: it cannot train or be saved. Reload the checkpoint without that setting to train or "
+    "save it."
+)
+
+
 class CFVLAModel(nn.Module):
     """Everything saved in ``model.safetensors``: the backbone, the optimizer-step counter and the weights' EMA.
 
@@ -219,14 +226,19 @@ class CFVLAPolicy(PreTrainedPolicy):
         so the run's own schedule (CF's Phase I over ``phase1_steps``) starts from its first step; resuming
         (``--resume=true``) keeps it. A run too short to reach CF's Phase II is warned about here.
         """
-        if mode and (reason := self.model.backbone.inference_only()):
+        if mode and (reason := self.model.backbone.inference_only() or self.__dict__.get("_average_only")):
             raise RuntimeError(reason)
         ema = self.model.ema if "model" in self._modules else None
         if ema is not None:
-            ema.use_average(self.model.backbone, not mode)  # before the backbone's own switch (int8 prefix)
+            ema.use_average(
+                self.model.backbone, not mode
+            )  # before the backbone's own switch (int8, bf16 tower)
         super().train(mode)
-        if ema is not None and self.model.backbone.inference_only():  # converted from the average: for good
+        if ema is not None and (
+            what := self.model.backbone.converted_at_eval()
+        ):  # from the average: for good
             self.model.keep_only_average()
+            self.__dict__["_average_only"] = AVERAGE_ONLY.format(what=what)
         if not mode or self.__dict__.get("_run_settled", True):
             return self
         self.__dict__["_run_settled"] = True
@@ -269,7 +281,7 @@ class CFVLAPolicy(PreTrainedPolicy):
 
     def _save_pretrained(self, save_directory: Any, state_dict: Any = None) -> None:
         """Save as LeRobot does, with the steps and phase reached written into the config and the phase logged."""
-        if reason := self.model.backbone.inference_only():
+        if reason := self.model.backbone.inference_only() or self.__dict__.get("_average_only"):
             raise RuntimeError(reason)  # before anything is written
         self._mirror_progress_in_config()
         if self.trained_phase is not None:

@@ -707,8 +707,44 @@ def test_an_ema_checkpoint_samples_its_average_with_a_bf16_vision_tower(pi05_dir
     cast_error = (chunks[1] - chunks[0]).norm() / chunks[0].norm()
     average_gap = (chunks[2] - chunks[0]).norm() / chunks[0].norm()
     assert 0 < cast_error < 0.05 and cast_error < average_gap  # nearer the average than the trained weights
-    with pytest.raises(RuntimeError, match="cannot train or be saved"):
+    refusal = (
+        r"EMA became its weights.*pi05_vision_dtype=bfloat16 cast the vision tower.*cannot train or be saved"
+    )
+    with pytest.raises(RuntimeError, match=refusal):
         cast.train()
-    with pytest.raises(RuntimeError, match=r"without --policy\.pi05_vision_dtype=bfloat16"):
+    with pytest.raises(RuntimeError, match=refusal):
         cast.save_pretrained(tmp_path / "again")
     assert not (tmp_path / "again" / "model.safetensors").exists()
+
+
+def test_the_average_stays_cast_when_a_submodule_was_put_in_eval_first(pi05_dir, tmp_path):
+    checkpoint = ema_checkpoint(pi05_dir, tmp_path / "ema")
+    config = PreTrainedConfig.from_pretrained(str(checkpoint), cli_overrides=["--pi05_vision_dtype=bfloat16"])
+    policy = CFVLAPolicy(config)
+    policy.load_state_dict(CFVLAPolicy.from_pretrained(checkpoint).state_dict())
+    policy.model.eval()  # casts the trained weights; the policy's eval() then swaps the float32 average in
+    policy.eval()
+    assert vision_and_rest(policy) == ({torch.bfloat16}, {torch.float32}) and policy.model.ema is None
+    with pytest.raises(RuntimeError, match="would change its dtype"):
+        policy.float()
+
+
+def test_a_vision_tower_frozen_after_building_is_cast_and_trains(pi05_dir, tmp_path):
+    """PEFT freezes the base weights after the policy is built (or loaded, and so put in eval())."""
+    built = cfvla_from(pi05_dir, pi05_vision_dtype="bfloat16", force_phase=2)
+    built.model.backbone.pi05.paligemma_with_expert.requires_grad_(False)
+    built.train()  # nothing of the tower trains now: it is cast, and the rest trains
+    assert vision_and_rest(built)[0] == {torch.bfloat16}
+    assert torch.isfinite(built.forward(pi05_batch())[0])
+    cfvla_from(pi05_dir, force_phase=2).save_pretrained(tmp_path / "cfvla")
+    config = tiny_pi05_config(pi05_weights=str(pi05_dir), force_phase=2, pi05_vision_dtype="bfloat16")
+    loaded = CFVLAPolicy.from_pretrained(tmp_path / "cfvla", config=config)  # eval() cast the tower
+    with pytest.raises(RuntimeError, match="pi05_train_expert_only=true"):
+        loaded.train()  # the tower would train in bf16
+    loaded.model.backbone.pi05.paligemma_with_expert.requires_grad_(False)
+    loaded.train()
+    assert torch.isfinite(loaded.forward(pi05_batch())[0])
+    loaded.save_pretrained(
+        tmp_path / "again"
+    )  # without an EMA nothing was freed: it saves (the tower in bf16)
+    assert (tmp_path / "again" / "model.safetensors").exists()

@@ -108,6 +108,10 @@ class Backbone(nn.Module, ABC):
         """Why this backbone can no longer train or be saved (None: it can); the policy checks it before either."""
         return None
 
+    def converted_at_eval(self) -> str | None:
+        """Say what ``eval()`` converted in place, naming its setting (None: nothing); an EMA swap would undo it."""
+        return None
+
     def check_move(self, fn: Callable[[Tensor], Tensor]) -> None:
         """Raise if the backbone cannot take the move ``fn`` (``.to()``, ``.cuda()``); checked before anything moves."""
 

@@ -57,12 +57,6 @@ from .pi05_network import Pi05Sizes, SizedPI05
 
 logger = logging.getLogger(__name__)
 
-VISION_CAST_INFERENCE_ONLY = (
-    "the pi05 vision tower was cast to bf16 for inference when the policy was put in evaluation mode "
-    "(pi05_vision_dtype=bfloat16; an EMA's average, if any, became the weights and the trained copy was freed): it "
-    "cannot train or be saved. Reload the checkpoint without --policy.pi05_vision_dtype=bfloat16 to train or save it."
-)
-
 
 @dataclass
 class Pi05Context:
@@ -211,17 +205,13 @@ class Pi05Backbone(Backbone):
             nn.init.zeros_(self.step_mlp_out.bias)
         if config.pi05_weights and load_initial_weights:
             load_pi05_weights(self.pi05, config.pi05_weights, self.spec_parameters())
-        # pi05_vision_dtype=bfloat16 (approximate, inference): a tower that does not train is cast now; one that
-        # trains stays float32 (so an EMA averages float32 weights) until the first eval(), which casts it after
-        # the policy has put an EMA's average in; the policy then only samples.
-        self.vision_cast_pending = False
-        if config.pi05_vision_dtype == "bfloat16":
-            pwe = self.pi05.paligemma_with_expert
-            if any(p.requires_grad for p in pwe.vision_parameters()):
-                self.vision_cast_pending = True
-            else:
-                pwe.vision_to(torch.bfloat16)
-        self.vision_cast_at_eval = False  # whether eval() has cast the tower (inference only from then on)
+        # pi05_vision_dtype=bfloat16 (approximate, inference): the tower is cast as soon as nothing of it trains
+        # (now, or at train() once PEFT has frozen it), else at the first eval(), after the policy has put an EMA's
+        # average in; until then it stays float32, so that an EMA averages float32 weights.
+        self.vision_bf16 = config.pi05_vision_dtype == "bfloat16"
+        self.vision_cast_pending = self.vision_bf16
+        self.vision_cast_at_eval = False  # whether eval() cast a tower that trains
+        self._settle_vision_cast()
         # Exact sampling shortcuts (pi05_fast_paths); plain attributes so a benchmark can time both ways.
         self.read_only_prefix_cache = config.pi05_read_only_prefix_cache
         self.reuse_time_conditioning = config.pi05_reuse_time_conditioning
@@ -276,41 +266,61 @@ class Pi05Backbone(Backbone):
     def train(self, mode: bool = True) -> Pi05Backbone:
         """Switch mode; the first switch to evaluation converts what the approximate inference settings ask for.
 
-        ``pi05_int8_prefix`` makes the prefix int8; ``pi05_vision_dtype=bfloat16`` casts a vision tower that
-        trains (a frozen one was cast at construction). ``from_pretrained`` (so ``lerobot-eval``) calls ``eval()``
-        after loading the weights; a converted policy refuses training and saving.
+        ``pi05_int8_prefix`` makes the prefix int8 (which then refuses training and saving);
+        ``pi05_vision_dtype=bfloat16`` casts a vision tower that trains (one that does not is cast already).
+        ``from_pretrained`` (so ``lerobot-eval``) calls ``eval()`` after loading the weights.
         """
+        if mode:
+            self._settle_vision_cast()
         if mode and (reason := self.inference_only()):
             raise RuntimeError(reason)
         if mode and self._trains_a_bf16_vision_tower():
             raise RuntimeError(
                 "pi05_vision_dtype=bfloat16 is an inference setting: training would update the vision tower and "
-                "projector in bf16, where small updates round away. Set --policy.pi05_vision_dtype=float32 to train "
-                "(or freeze them with --policy.pi05_train_expert_only=true)."
+                "projector in bf16 (they are cast at eval()), where small updates round away. Set "
+                "--policy.pi05_vision_dtype=float32 to train (or freeze them with "
+                "--policy.pi05_train_expert_only=true)."
             )
         super().train(mode)
         if not mode and self.int8_prefix and not self.prefix_is_int8:
             self.quantize_prefix()
-        if not mode and self.vision_cast_pending:
+        if not mode and (self.vision_cast_pending or self.vision_cast_at_eval):
+            # again on every switch: an EMA swapped in after an earlier eval() of this module brings float32 back
             self.pi05.paligemma_with_expert.vision_to(torch.bfloat16)
             self.vision_cast_pending, self.vision_cast_at_eval = False, True
         return self
 
+    def _vision_trains(self) -> bool:
+        return any(p.requires_grad for p in self.pi05.paligemma_with_expert.vision_parameters())
+
+    def _settle_vision_cast(self) -> None:
+        """Cast a pending bf16 vision tower now if nothing of it trains (built frozen, or frozen by PEFT since)."""
+        if self.vision_cast_pending and not self._vision_trains():
+            self.pi05.paligemma_with_expert.vision_to(torch.bfloat16)
+            self.vision_cast_pending = False
+
     def _trains_a_bf16_vision_tower(self) -> bool:
-        pwe = self.pi05.paligemma_with_expert
-        trainable = any(p.requires_grad for p in pwe.vision_parameters())
-        return trainable and (self.vision_cast_pending or pwe.vision_dtype != torch.float32)
+        bf16 = self.vision_cast_pending or self.pi05.paligemma_with_expert.vision_dtype != torch.float32
+        return bf16 and self._vision_trains()
 
     def inference_only(self) -> str | None:
+        return INFERENCE_ONLY.format(what="train or be saved") if self.prefix_is_int8 else None
+
+    def converted_at_eval(self) -> str | None:
         if self.prefix_is_int8:
-            return INFERENCE_ONLY.format(what="train or be saved")
+            return "pi05_int8_prefix=true made the prefix int8"
         if self.vision_cast_at_eval:
-            return VISION_CAST_INFERENCE_ONLY
+            return "pi05_vision_dtype=bfloat16 cast the vision tower to bf16"
         return None
 
     def check_move(self, fn: Callable[[Tensor], Tensor]) -> None:
         if self.prefix_is_int8:
             Int8Linear.check_move(fn, self.pi05.action_in_proj.weight.dtype)
+        if self.vision_bf16 and fn(torch.zeros((), dtype=torch.bfloat16)).dtype != torch.bfloat16:
+            raise RuntimeError(
+                "This policy keeps its vision tower in bf16 (pi05_vision_dtype=bfloat16), and this move would change "
+                "its dtype. Reload the checkpoint with --policy.pi05_vision_dtype=float32 for a float32 tower."
+            )
 
     def quantize_prefix(self) -> int:
         """Convert the prefix's linear layers (SigLIP, projector, Gemma-2B) to int8, in place; return how many."""
@@ -368,7 +378,8 @@ class Pi05Backbone(Backbone):
                 "evaluation mode (policy.eval(), as from_pretrained and lerobot-eval do), and int8 weights cannot "
                 "train. Call policy.eval() before inference, or set --policy.pi05_int8_prefix=false to train."
             )
-        if self.vision_cast_pending:  # never put in eval(): the tower is still float32
+        self._settle_vision_cast()
+        if self.vision_cast_pending:  # never put in eval(), and the tower trains: it is still float32
             raise RuntimeError(
                 "pi05_vision_dtype=bfloat16 is for inference: a vision tower that trains is cast to bf16 when the "
                 "policy is put in evaluation mode (policy.eval(), as from_pretrained and lerobot-eval do). Call "
