@@ -74,64 +74,128 @@ def folder_of(command: Sequence[str]) -> Path:
     return Path(command[list(command).index("--out") + 1])
 
 
-def run_chain(chain: Sequence[Sequence[str]], env: dict[str, str] | None, log_dir: bool) -> int:
-    """Run one tier's commands in turn (a later one reads an earlier one's cache); stop at the first failure."""
+def run_chain(chain: Sequence[Sequence[str]]) -> int:
+    """Run one tier's commands in turn, printing as they go; stop at the first failure."""
     for command in chain:
         start = time.perf_counter()
-        if not log_dir:
-            print("+ python " + " ".join(command), flush=True)
-            code = subprocess.run([sys.executable, *command], check=False).returncode
-            print(f"({(time.perf_counter() - start) / 60:.1f} min)", flush=True)
-        else:
-            log = folder_of(command) / "run.log"
-            log.parent.mkdir(parents=True, exist_ok=True)
-            print(f"+ python {' '.join(command)}  (output: {log})", flush=True)
-            with log.open("w") as out:
-                code = subprocess.run(
-                    [sys.executable, *command], check=False, stdout=out, stderr=subprocess.STDOUT, env=env
-                ).returncode
-            print(f"({(time.perf_counter() - start) / 60:.1f} min: {folder_of(command).name})", flush=True)
-            if code:
-                tail = log.read_text(errors="replace").splitlines()[-30:]
-                print(f"{folder_of(command).name} failed (exit {code}); the end of {log}:", *tail, sep="\n")
+        print("+ python " + " ".join(command), flush=True)
+        code = subprocess.run([sys.executable, *command], check=False).returncode
+        print(f"({(time.perf_counter() - start) / 60:.1f} min)", flush=True)
         if code:
             return code
     return 0
 
 
-def run_in_lanes(chains: list[list[list[str]]], lanes: int) -> int:
-    """Run the chains ``lanes`` at a time (the longest first), each with its share of the CPU threads.
+class Lanes:
+    """Tier chains run ``lanes`` at a time, each command's output in ``run.log`` in its results folder.
 
-    A failing chain lets the running ones finish and starts no other; the first failure's exit code is returned.
+    A failing chain (or one whose lane raised) lets the running ones finish and starts no other. An interrupt of
+    the parent (Ctrl-C) terminates every running tier before it propagates.
     """
-    threads = max(1, (os.cpu_count() or 1) // lanes)
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads)}
-    todo: queue.Queue[list[list[str]]] = queue.Queue()
-    for chain in sorted(chains, key=lambda c: -TIER_MINUTES.get(folder_of(c[0]).name, 0.0)):
-        todo.put([[*command, "--threads", str(threads), *no_latency(command)] for command in chain])
-    codes: list[int] = []
 
-    def lane() -> None:
-        while not codes or not any(codes):
+    def __init__(self, lanes: int, env: dict[str, str]) -> None:
+        self.lanes, self.env = lanes, env
+        self.codes: list[int] = []
+        self.errors: list[BaseException] = []
+        self.running: set[subprocess.Popen] = set()
+        self.lock = threading.Lock()
+        self.stopped = threading.Event()
+
+    def run(self, chains: list[list[list[str]]]) -> int:
+        todo: queue.Queue[list[list[str]]] = queue.Queue()
+        for chain in chains:
+            todo.put(chain)
+        workers = [threading.Thread(target=self._lane, args=(todo,), daemon=True) for _ in range(self.lanes)]
+        for worker in workers:
+            worker.start()
+        try:
+            while any(worker.is_alive() for worker in workers):
+                for worker in workers:
+                    worker.join(timeout=0.2)
+        except KeyboardInterrupt:
+            self.stop()
+            for worker in workers:  # their tiers are gone: let them report and return
+                worker.join(timeout=5)
+            raise
+        if self.errors:
+            raise self.errors[0]
+        return next((code for code in self.codes if code), 0)
+
+    def stop(self) -> None:
+        """Start nothing more and terminate the running tiers (waiting for each)."""
+        self.stopped.set()
+        with self.lock:
+            running = list(self.running)
+        for process in running:
+            process.terminate()
+        for process in running:
+            try:
+                process.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+    def _failed(self) -> bool:
+        return self.stopped.is_set() or bool(self.errors) or any(self.codes)
+
+    def _lane(self, todo: queue.Queue[list[list[str]]]) -> None:
+        while not self._failed():
             try:
                 chain = todo.get_nowait()
             except queue.Empty:
                 return
-            codes.append(run_chain(chain, env, log_dir=True))
+            try:
+                self.codes.append(self._chain(chain))
+            except BaseException as error:  # re-raised in the main thread
+                self.errors.append(error)
 
-    workers = [threading.Thread(target=lane) for _ in range(lanes)]
-    for worker in workers:
-        worker.start()
-    for worker in workers:
-        worker.join()
-    return next((code for code in codes if code), 0)
+    def _chain(self, chain: list[list[str]]) -> int:
+        for command in chain:
+            if self.stopped.is_set():
+                return 1
+            log = folder_of(command) / "run.log"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            start = time.perf_counter()
+            print(f"+ python {' '.join(command)}  (output: {log})", flush=True)
+            with log.open("a") as out:  # a resumed run adds to the earlier runs' output
+                out.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')}: python {' '.join(command)}\n")
+                out.flush()
+                process = subprocess.Popen(
+                    [sys.executable, *command], stdout=out, stderr=subprocess.STDOUT, env=self.env
+                )
+                with self.lock:
+                    self.running.add(process)
+                code = process.wait()
+                with self.lock:
+                    self.running.discard(process)
+            print(f"({(time.perf_counter() - start) / 60:.1f} min: {folder_of(command).name})", flush=True)
+            if code and not self.stopped.is_set():
+                tail = log.read_text(errors="replace").splitlines()[-30:]
+                print(f"{folder_of(command).name} failed (exit {code}); the end of {log}:", *tail, sep="\n")
+            if code:
+                return code
+        return 0
 
 
-def no_latency(command: Sequence[str]) -> list[str]:
-    """``--no-latency`` for a tier that would time its samplers (the MetaWorld tiers) while another lane runs."""
-    return (
-        ["--no-latency"] if Path(command[0]).name == "sim_tier.py" and "--no-latency" not in command else []
-    )
+def run_in_lanes(chains: list[list[list[str]]], lanes: int) -> int:
+    """Run the chains ``lanes`` at a time (the longest first), each with its share of the CPU threads."""
+    threads = max(1, (os.cpu_count() or 1) // lanes)
+    ordered = sorted(chains, key=lambda c: -TIER_MINUTES.get(folder_of(c[0]).name, 0.0))
+    laned = [[[*command, *lane_flags(command, threads)] for command in chain] for chain in ordered]
+    return Lanes(lanes, {**os.environ, "OMP_NUM_THREADS": str(threads)}).run(laned)
+
+
+def lane_flags(command: Sequence[str], threads: int) -> list[str]:
+    """What a tier gets in a lane: its share of the threads, and no sampler timing while another lane runs.
+
+    A ``--threads`` already given (after ``--``) is kept; the synthetic tier keeps its own default (1: its tiny
+    networks get slower with more).
+    """
+    script = Path(command[0]).name
+    flags = [] if "--threads" in command or script == "synthetic_tier.py" else ["--threads", str(threads)]
+    if script == "sim_tier.py" and "--no-latency" not in command:
+        flags.append("--no-latency")
+    return flags
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -202,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
             chains.append([tier("bypass_tier.py", "full", folder, "--task", task, *extra)])
     total = time.perf_counter()
     if lanes == 1:
-        code = next((c for c in (run_chain(chain, None, log_dir=False) for chain in chains) if c), 0)
+        code = next((c for c in (run_chain(chain) for chain in chains) if c), 0)
     else:
         print(f"{len(chains)} tiers in {lanes} lanes", flush=True)
         code = run_in_lanes(chains, lanes)

@@ -239,10 +239,14 @@ def write_report(
         f"seeds from {profile.eval_start_seed}, at most {profile.max_episode_steps} steps). {observations}",
         "",
         "Cells: success % over the episodes pooled across seeds, with the Wilson 95% interval; the per-seed "
-        "column is the mean of the seeds' overall rates with a t 95% interval (between-seed spread). Latency: "
-        "batch 1 on one real observation, medians, measured side by side in this invocation on the lowest-seed "
-        "checkpoint; action sampling = the cfvla sampler alone; whole chunk = `select_action` after `reset` "
-        "(encoding plus sampling) for every policy; ratios to flow NFE 10.",
+        "column is the mean of the seeds' overall rates with a t 95% interval (between-seed spread). "
+        + (
+            "Latency: batch 1 on one real observation, medians, measured side by side in this invocation on the "
+            "lowest-seed checkpoint; action sampling = the cfvla sampler alone; whole chunk = `select_action` "
+            "after `reset` (encoding plus sampling) for every policy; ratios to flow NFE 10."
+            if latency
+            else "Latency: not measured in this invocation (`--no-latency`)."
+        ),
         "",
         markdown_table(entries, profile.evaluated_tasks),
         "Main pairs (all tasks; separated when each row's success lies outside the other's Wilson 95% "
@@ -302,7 +306,8 @@ def main(argv: list[str] | None = None) -> None:
         latency = measure_latency(latency_checkpoints(outcome["evaluations"], rows), profile)
     write_report(out, args.profile, profile, rows, outcome, latency, meta, time.perf_counter() - start)
     print((out / "sim_table.md").read_text())
-    print(f"wrote {out}/sim_results.json, sim_table.md, sim_success_vs_latency.png, sim_success_per_task.png")
+    written = ["sim_results.json", "sim_table.md", *sorted(p.name for p in out.glob("sim_*.png"))]
+    print(f"wrote {out}/: {', '.join(written)}")
 
 
 if __name__ == "__main__":

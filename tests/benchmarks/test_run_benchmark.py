@@ -1,9 +1,12 @@
 """benchmarks/run_benchmark.py: which tier commands it runs, and where their results and caches go."""
 
+import _thread
 import json
 import subprocess
 import threading
+import time
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 
@@ -29,6 +32,8 @@ def commands(monkeypatch, argv, code=0, with_glance=False):
         return subprocess.CompletedProcess(command, code)
 
     monkeypatch.setattr(run_benchmark.subprocess, "run", fake_run)
+    monkeypatch.setattr(run_benchmark.subprocess, "Popen", None)  # one tier at a time (lanes: FakeTier)
+    argv = argv if "--lanes" in argv else ["--lanes", "1", *argv]
     assert run_benchmark.main(argv) == code
     return ran if with_glance else [c for c in ran if Path(c[0]).name != "verdicts.py"]
 
@@ -163,47 +168,100 @@ def test_bypass_tier_names_an_unknown_row_and_the_known_ones():
     assert [r.id for r in rows] == ["cf_release"]
 
 
-def test_the_quick_profile_runs_its_tiers_in_two_lanes_each_on_its_share_of_the_threads(
-    monkeypatch, tmp_path
-):
-    monkeypatch.setattr(run_benchmark.os, "cpu_count", lambda: 2)
-    both_running = threading.Barrier(2, timeout=10)  # the first two tiers must be running at the same time
-    calls = []
+class FakeTier:
+    """A stand-in for ``subprocess.Popen`` of a tier: writes a line to its log, then exits with ``code``."""
 
-    def fake_run(command, check, stdout, stderr, env):
-        calls.append((command[1:], stdout.name, env))
-        if len(calls) <= 2:
-            both_running.wait()
+    instances: ClassVar[list] = []
+    code = 0
+    both_running: threading.Barrier | None = None
+    release = threading.Event()  # set: ``wait`` returns at once; else it blocks until terminated
+
+    def __init__(self, command, stdout, stderr, env):
+        self.command, self.log, self.env, self.terminated = command[1:], stdout.name, env, False
+        FakeTier.instances.append(self)
         stdout.write(f"the output of {Path(command[1]).name}\n")
-        return subprocess.CompletedProcess(command, 0)
 
-    monkeypatch.setattr(run_benchmark.subprocess, "run", fake_run)
-    assert run_benchmark.main(["--profile", "quick", "--out-root", str(tmp_path)]) == 0
-    folders = [Path(value(c, "--out")).name for c, _, _ in calls]
+    def wait(self, timeout=None):
+        if FakeTier.both_running is not None and len(FakeTier.instances) <= 2:
+            FakeTier.both_running.wait()
+        while not (FakeTier.release.is_set() or self.terminated):
+            time.sleep(0.01)
+        return -15 if self.terminated else FakeTier.code
+
+    def terminate(self):
+        self.terminated = True
+
+
+@pytest.fixture
+def fake_tiers(monkeypatch):
+    monkeypatch.setattr(run_benchmark.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(run_benchmark.subprocess, "Popen", FakeTier)
+    FakeTier.instances, FakeTier.code, FakeTier.both_running = [], 0, None
+    FakeTier.release.set()
+    return FakeTier
+
+
+def test_the_quick_profile_runs_its_tiers_in_two_lanes_each_on_its_share_of_the_threads(
+    fake_tiers, tmp_path, monkeypatch
+):
+    fake_tiers.both_running = threading.Barrier(
+        2, timeout=10
+    )  # the first two tiers must run at the same time
+    assert run_benchmark.main(["--profile", "quick", "--out-root", str(tmp_path), "--", "--steps", "9"]) == 0
+    folders = [Path(value(t.command, "--out")).name for t in fake_tiers.instances]
     assert sorted(folders) == ["bypass_quick", "sim_quick", "sim_state_quick", "synthetic"]
     assert set(folders[:2]) == {"sim_state_quick", "sim_quick"}  # the two longest first
-    for command, log, env in calls:
-        args = PARSERS[Path(command[0]).name](command[1:])  # each tier's own parser takes the extra flags
-        assert args.threads == 1 and env["OMP_NUM_THREADS"] == "1"
-        assert Path(log) == Path(value(command, "--out")) / "run.log"
-        assert Path(log).read_text().startswith("the output of")
-        assert getattr(args, "no_latency", True)  # no tier times its samplers while another runs
+    for tier in fake_tiers.instances:
+        script = Path(tier.command[0]).name
+        args = PARSERS[script](tier.command[1:])  # each tier's own parser takes the extra flags
+        assert tier.env["OMP_NUM_THREADS"] == "1"
+        assert ("--threads" in tier.command) == (script != "synthetic_tier.py")  # synthetic: its own default
+        assert args.threads == 1
+        assert ("--no-latency" in tier.command) == (script == "sim_tier.py")  # no timing beside another lane
+        assert Path(tier.log) == Path(value(tier.command, "--out")) / "run.log"
+        assert Path(tier.log).read_text().splitlines()[1].startswith("the output of")  # after the header
     sequential = commands(monkeypatch, ["--profile", "quick", "--lanes", "1", "--out-root", str(tmp_path)])
     assert not any("--threads" in c or "--no-latency" in c for c in sequential)  # each tier's own defaults
 
 
-def test_a_failing_tier_stops_the_lanes_and_shows_its_log(monkeypatch, tmp_path, capsys):
-    ran = []
+def test_threads_given_after_the_dashes_are_kept_in_a_lane(fake_tiers, tmp_path):
+    argv = [
+        "--skip-synthetic",
+        "--skip-state",
+        "--skip-bypass",
+        "--out-root",
+        str(tmp_path),
+        "--",
+        "--threads",
+        "2",
+    ]
+    assert run_benchmark.main(argv) == 0
+    (tier,) = fake_tiers.instances
+    assert sim_tier.parse_args(tier.command[1:]).threads == 2
 
-    def fake_run(command, check, stdout, stderr, env):
-        ran.append(command)
-        stdout.write("Traceback: the tier broke\n")
-        return subprocess.CompletedProcess(command, 5)
 
-    monkeypatch.setattr(run_benchmark.subprocess, "run", fake_run)
+def test_a_failing_tier_stops_the_lanes_and_shows_its_log(fake_tiers, tmp_path, capsys):
+    fake_tiers.code = 5
     argv = ["--profile", "full", "--lanes", "2", "--skip-synthetic", "--out-root", str(tmp_path)]
     assert run_benchmark.main(argv) == 5
-    assert 1 <= len(ran) <= 2  # at most the two lanes' first tiers of seven; no verdicts
-    assert "Traceback: the tier broke" in capsys.readouterr().out
+    assert 1 <= len(fake_tiers.instances) <= 2  # at most the two lanes' first tiers of seven; no verdicts
+    assert "the output of" in capsys.readouterr().out  # the end of the failed tier's log
     with pytest.raises(SystemExit):
         run_benchmark.main(["--lanes", "0"])
+
+
+def test_a_lane_that_raises_fails_the_run(fake_tiers, tmp_path, monkeypatch):
+    def broken(*args, **kwargs):
+        raise OSError("no such interpreter")
+
+    monkeypatch.setattr(run_benchmark.subprocess, "Popen", broken)
+    with pytest.raises(OSError, match="no such interpreter"):
+        run_benchmark.main(["--profile", "quick", "--out-root", str(tmp_path)])
+
+
+def test_an_interrupt_terminates_the_running_tiers(fake_tiers, tmp_path):
+    fake_tiers.release.clear()  # the tiers run until terminated
+    threading.Timer(0.5, _thread.interrupt_main).start()
+    with pytest.raises(KeyboardInterrupt):
+        run_benchmark.main(["--profile", "quick", "--out-root", str(tmp_path)])
+    assert len(fake_tiers.instances) == 2 and all(t.terminated for t in fake_tiers.instances)
