@@ -88,6 +88,12 @@ def test_latency_and_report(run):
     table = (out / "sim_table.md").read_text()
     assert "LeRobot diffusion" in table and "--env.type=metaworld_fast" in table
     assert (out / "sim_success_vs_latency.png").is_file() and (out / "sim_success_per_task.png").is_file()
+    assert "measured side by side in this invocation" in table
+    untimed = root / "report_untimed"
+    untimed.mkdir()
+    write_report(untimed, "toy", PROFILE, ROWS, outcome, {}, run_metadata(), 1.0)  # --no-latency
+    assert "Latency: not measured in this invocation" in (untimed / "sim_table.md").read_text()
+    assert not (untimed / "sim_success_vs_latency.png").exists()
 
 
 def test_quoted_lerobot_eval_command_gives_the_same_episodes(run, tmp_path):
