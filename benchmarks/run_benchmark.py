@@ -123,8 +123,8 @@ class Lanes:
 
     def stop(self) -> None:
         """Start nothing more and terminate the running tiers (waiting for each)."""
-        self.stopped.set()
-        with self.lock:
+        with self.lock:  # a lane starts its tiers under the lock: none starts after this
+            self.stopped.set()
             running = list(self.running)
         for process in running:
             process.terminate()
@@ -160,10 +160,12 @@ class Lanes:
             with log.open("a") as out:  # a resumed run adds to the earlier runs' output
                 out.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')}: python {' '.join(command)}\n")
                 out.flush()
-                process = subprocess.Popen(
-                    [sys.executable, *command], stdout=out, stderr=subprocess.STDOUT, env=self.env
-                )
                 with self.lock:
+                    if self.stopped.is_set():
+                        return 1
+                    process = subprocess.Popen(
+                        [sys.executable, *command], stdout=out, stderr=subprocess.STDOUT, env=self.env
+                    )
                     self.running.add(process)
                 code = process.wait()
                 with self.lock:
