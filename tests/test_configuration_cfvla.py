@@ -52,6 +52,24 @@ def test_release_recipe_sets_the_release_switches_and_explicit_fields_win():
         ({"kl_weight": -0.1}, "kl_weight"),
         ({"log_var_min": 1.0, "log_var_max": 0.0}, "log_var_min"),
         ({"lite_dim": 40, "lite_heads": 3}, "divisible"),
+        ({"lite_heads": 0}, "lite_heads must be >= 1"),
+        ({"lite_dropout": 1.5}, r"lite_dropout must lie in \[0, 1\)"),
+        (
+            {"backbone": "lite", "lite_pretrained_vision_weights": True},
+            "--policy.lite_vision_encoder=resnet18",
+        ),
+        (
+            {"backbone": "pi05", "lite_pretrained_vision_weights": True, "lite_vision_encoder": "resnet18"},
+            "backbone=pi05 with lite_vision_encoder=resnet18 has none to load",
+        ),
+        (
+            {"backbone": "lite", "pi05_weights": "lerobot/pi05_base"},
+            "pi05_weights='lerobot/pi05_base'.*lite would",
+        ),
+        (
+            {"backbone": "lite", "pi05_train_expert_only": True, "pi05_dtype": "bfloat16"},
+            "pi05_dtype='bfloat16', pi05_train_expert_only=True: pi05 settings",
+        ),
         ({"lite_dim": 36}, "multiple of 8"),
         ({"task_when_missing": "  "}, "task_when_missing"),
         ({"method": "shortcut", "num_inference_steps": 3}, "power|K = 1, 2, 4"),
@@ -237,3 +255,15 @@ def test_every_config_field_of_the_plugin_is_documented_in_the_readme():
     own = [field.name for field in dataclasses.fields(CFVLAConfig) if field.name not in inherited]
     assert len(own) > 50
     assert [name for name in own if name not in documented] == []
+
+
+def test_settings_a_method_never_reads_are_warned_about(caplog):
+    with caplog.at_level("WARNING"):
+        CFVLAConfig(device="cpu", method="cf")
+        CFVLAConfig(device="cpu", method="flow", num_inference_steps=4)
+    assert "has no effect" not in caplog.text  # the defaults, and a setting the method reads
+    with caplog.at_level("WARNING"):
+        CFVLAConfig(device="cpu", method="mip", num_inference_steps=4)
+        CFVLAConfig(device="cpu", method="flow", force_phase=1)
+    assert "num_inference_steps=4 has no effect with method=mip" in caplog.text
+    assert "force_phase=1 has no effect with method=flow" in caplog.text

@@ -428,8 +428,14 @@ def test_shortcut_distils_from_a_flow_checkpoint_teacher_kept_out_of_the_state_d
     with pytest.raises(ValueError, match="method=flow"):
         wrong.forward(pre(raw_batch(4)))
     other, _, _ = make_policy(method="shortcut", shortcut_teacher_path=str(tmp_path / "none"))
-    with pytest.raises(FileNotFoundError, match="shortcut_teacher_path"):
-        other.forward(pre(raw_batch(4)))
+    with pytest.raises(
+        FileNotFoundError, match=r"shortcut_teacher_path=.* could not be read \(.*method=flow"
+    ):
+        other.forward(pre(raw_batch(4)))  # not a directory, and not a hub repo either
+    (tmp_path / "empty").mkdir()
+    empty, _, _ = make_policy(method="shortcut", shortcut_teacher_path=str(tmp_path / "empty"))
+    with pytest.raises(FileNotFoundError, match=r"shortcut_teacher_path=.* has no config\.json"):
+        empty.forward(pre(raw_batch(4)))
     # a teacher normalised with other statistics (another dataset) or other features is refused, naming them
     shifted = tiny_stats()
     shifted["action"] = {**shifted["action"], "mean": shifted["action"]["mean"] + 0.5}

@@ -231,6 +231,20 @@ def test_full_size_pi05_without_weights_is_refused_unless_from_scratch_is_asked_
     assert sum(p.numel() for p in policy.parameters()) > 3e9
 
 
+def test_a_big_pi05_with_one_size_reduced_is_still_refused_from_random_weights():
+    inputs, outputs = tiny_features()
+    config = CFVLAConfig(
+        device="cpu", backbone="pi05", input_features=inputs, output_features=outputs, pi05_vlm_depth=6
+    )
+    assert not config.pi05_full_size  # the old guard, full size only, let this ~2.5B network through
+    # on the meta device, so that a guard that lets it through fails here instead of allocating 10 GB
+    with (
+        torch.device("meta"),
+        pytest.raises(ValueError, match=r"~2\.5B parameters.*pi05_weights=.*from_scratch"),
+    ):
+        CFVLAPolicy(config)
+
+
 class _AcceleratorMadeError(Exception):
     pass
 
@@ -267,11 +281,15 @@ def test_lerobot_train_autocasts_from_pi05_dtype_as_for_lerobots_pi05(monkeypatc
 
 
 def test_use_amp_with_pi05_warns_that_lerobot_train_uses_pi05_dtype(caplog):
-    from helpers import tiny_pi05_config
+    from helpers import tiny_config, tiny_pi05_config
 
     with caplog.at_level("WARNING"):
         tiny_pi05_config(use_amp=True, pi05_from_scratch=True)
     assert "autocasts from pi05_dtype" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        tiny_config(use_amp=True)  # lite: lerobot-train honours use_amp, so nothing to warn about
+    assert "use_amp" not in caplog.text
 
 
 def test_a_bf16_pi05_trains_under_lerobot_trains_bf16_autocast():

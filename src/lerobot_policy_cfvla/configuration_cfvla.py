@@ -36,6 +36,15 @@ EMPTY_CAMERA_TAG = (
 )
 LITE_VISION_ENCODERS = ("cnn", "resnet18")
 PI05_DTYPES = ("float32", "bfloat16")
+# pi05 settings that change what a training run does; refused with another backbone, which would ignore them.
+PI05_TRAINING_FIELDS = (
+    "pi05_weights",
+    "pi05_from_scratch",
+    "pi05_dtype",
+    "pi05_gradient_checkpointing",
+    "pi05_freeze_vision_encoder",
+    "pi05_train_expert_only",
+)
 # The fields that size the pi05 network (each >= 1; a checkpoint's weights fit only its saved values).
 PI05_SIZE_FIELDS = (
     "pi05_vlm_width",
@@ -335,6 +344,15 @@ class CFVLAConfig(PreTrainedConfig):
             raise ValueError(f"phase1_steps must be >= 0 (0 skips the warm-up), got {self.phase1_steps}.")
         if self.force_phase not in (None, 1, 2):
             raise ValueError(f"force_phase must be 1, 2 or null, got {self.force_phase}.")
+        if self.force_phase is not None and self.method != "cf":
+            logger.warning(
+                f"force_phase={self.force_phase} has no effect with method={self.method}: only CF trains in phases."
+            )
+        if self.method in ("cf", "mip") and self.num_inference_steps != FLOW.num_inference_steps:
+            logger.warning(
+                f"num_inference_steps={self.num_inference_steps} has no effect with method={self.method}, which "
+                "always samples with its two passes; it sets the step count of method=flow and method=shortcut."
+            )
         if self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}.")
         if not 1 <= self.n_action_steps <= self.chunk_size:
@@ -350,6 +368,8 @@ class CFVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"lite_dim must be a multiple of 8 (GroupNorm groups of the CNN), got {self.lite_dim}."
             )
+        if self.lite_heads < 1:
+            raise ValueError(f"lite_heads must be >= 1, got {self.lite_heads}.")
         if self.lite_dim % self.lite_heads != 0:
             raise ValueError(
                 f"lite_dim ({self.lite_dim}) must be divisible by lite_heads ({self.lite_heads})."
@@ -357,6 +377,17 @@ class CFVLAConfig(PreTrainedConfig):
         for name in ("lite_encoder_layers", "lite_expert_layers", "lite_image_size", "lite_max_task_tokens"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")
+        if not 0.0 <= self.lite_dropout < 1.0:
+            raise ValueError(f"lite_dropout must lie in [0, 1) (a probability), got {self.lite_dropout}.")
+        if self.lite_pretrained_vision_weights and (self.backbone, self.lite_vision_encoder) != (
+            "lite",
+            "resnet18",
+        ):
+            raise ValueError(
+                "lite_pretrained_vision_weights loads ImageNet weights into the lite backbone's resnet18 encoder, "
+                f"but backbone={self.backbone} with lite_vision_encoder={self.lite_vision_encoder} has none to "
+                "load: add --policy.lite_vision_encoder=resnet18 (backbone=lite), or unset it."
+            )
         if not self.optimizer_lr > 0 or not self.scheduler_decay_lr >= 0:
             raise ValueError(
                 f"optimizer_lr must be > 0 and scheduler_decay_lr >= 0, got {self.optimizer_lr}, "
@@ -472,7 +503,7 @@ class CFVLAConfig(PreTrainedConfig):
 
     def _validate_pi05(self) -> None:
         _choice("pi05_dtype", self.pi05_dtype, PI05_DTYPES)
-        if self.use_amp:
+        if self.use_amp and self.backbone == "pi05":
             logger.warning(
                 "use_amp=true with backbone=pi05: lerobot-train ignores use_amp for a policy with a precision "
                 "setting (as for LeRobot's pi05) and autocasts from pi05_dtype instead; lerobot-eval does honour "
@@ -503,6 +534,17 @@ class CFVLAConfig(PreTrainedConfig):
                 f"Need 0 < pi05_min_period < pi05_max_period, got {self.pi05_min_period}, {self.pi05_max_period}."
             )
         _choice("pi05_vision_dtype", self.pi05_vision_dtype, PI05_DTYPES)
+        if self.backbone != "pi05":
+            changed = [
+                f"{name}={getattr(self, name)!r}"
+                for name in PI05_TRAINING_FIELDS
+                if getattr(self, name) != getattr(type(self), name)
+            ]
+            if changed:
+                raise ValueError(
+                    f"{', '.join(changed)}: pi05 settings, which backbone={self.backbone} would ignore (it would "
+                    "train without them). Pass --policy.backbone=pi05 to use them, or unset them."
+                )
         if self.pi05_vision_dtype != "float32" and self.backbone != "pi05":
             raise ValueError(
                 f"pi05_vision_dtype applies to backbone=pi05 only, got backbone={self.backbone}."

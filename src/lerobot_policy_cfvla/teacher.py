@@ -9,6 +9,7 @@ dataset (same normalisation statistics) with the same observation and action fea
 from __future__ import annotations
 
 import copy
+import json
 import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -17,7 +18,7 @@ import torch
 from safetensors.torch import load_file
 from torch import Tensor
 
-from .backbones.pi05_checkpoint import checkpoint_config
+from .backbones.pi05_checkpoint import CheckpointUnreachableError, checkpoint_config, fetch_file
 
 EMPTY_CAMERA = "empty_camera"  # pi05_empty_cameras adds these padding-only cameras to the features
 
@@ -49,13 +50,16 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
     from .modeling_cfvla import CFVLAPolicy
 
     path = config.shortcut_teacher_path
-    saved = checkpoint_config(path)
+    fix = (
+        "point it at a method=flow CF-VLA checkpoint (checkpoints/<step>/pretrained_model) or a pi0.5 "
+        "checkpoint, or set it to null to distil from the policy's own smallest-step prediction."
+    )
+    try:
+        saved = checkpoint_config(path)
+    except CheckpointUnreachableError as e:
+        raise FileNotFoundError(f"shortcut_teacher_path={path!r} could not be read ({e}): {fix}") from e
     if saved is None:
-        raise FileNotFoundError(
-            f"shortcut_teacher_path={path!r} has no readable config.json: point it at a method=flow CF-VLA "
-            "checkpoint (checkpoints/<step>/pretrained_model) or a pi0.5 checkpoint, or set it to null to "
-            "distil from the policy's own smallest-step prediction."
-        )
+        raise FileNotFoundError(f"shortcut_teacher_path={path!r} has no config.json: {fix}")
     if saved.get("type") == "pi05":
         if config.backbone != "pi05":
             raise ValueError(f"The teacher {path} is a pi0.5 checkpoint: it needs backbone=pi05.")
@@ -170,30 +174,52 @@ MODE_STATS = {"MEAN_STD": ("mean", "std"), "MIN_MAX": ("min", "max"), "QUANTILES
 MODE_STATS["QUANTILE10"] = ("q10", "q90")
 
 
+PREPROCESSOR_FILE = "policy_preprocessor.json"
+
+
+def saved_normaliser(path: Any) -> Path | None:
+    """Return the teacher's saved normaliser statistics file (local, or from the hub through its cache), if any.
+
+    The preprocessor's JSON names the normaliser step's state file; a checkpoint saved without its processors
+    (``policy.save_pretrained`` alone) has none.
+    """
+    try:
+        spec = json.loads(fetch_file(path, PREPROCESSOR_FILE).read_text())
+    except CheckpointUnreachableError:
+        raise
+    except FileNotFoundError:
+        return None
+    for step in spec.get("steps", []):
+        if step.get("registry_name") == "normalizer_processor" and step.get("state_file"):
+            return fetch_file(path, step["state_file"])
+    return None
+
+
 def check_statistics(student: CFVLAConfig, dataset_stats: dict | None, path: Any) -> None:
-    """Refuse a teacher whose saved normalisation statistics differ from this dataset's (local checkpoints)."""
-    files = sorted(Path(str(path)).glob("policy_preprocessor_step_*_normalizer_processor.safetensors"))
-    if dataset_stats is None or not files:
+    """Refuse a teacher whose saved normalisation statistics differ from, or lack, this dataset's."""
+    file = saved_normaliser(path)
+    if dataset_stats is None or file is None:
         why = (
             "the policy was built without dataset statistics"
             if dataset_stats is None
-            else (
-                "it holds no saved normaliser statistics (a hub id, or a checkpoint saved without its processors)"
-            )
+            else "it holds no saved normaliser statistics (a checkpoint saved without its processors)"
         )
         logger.warning(
             f"shortcut: could not compare the teacher {path}'s normalisation statistics with this dataset's: "
             f"{why}. It must have been trained on this dataset."
         )
         return
-    saved = load_file(str(files[0]))
+    saved = load_file(str(file))
     modes = _modes(student.normalization_mapping)
     features = {**(student.input_features or {}), **(student.output_features or {})}
     wrong = []
     for key, feature in features.items():
         for stat in MODE_STATS.get(modes.get(feature.type.value, "IDENTITY"), ()):
             name = f"{key}.{stat}"
-            if key not in dataset_stats or stat not in dataset_stats[key] or name not in saved:
+            if key not in dataset_stats or stat not in dataset_stats[key]:
+                continue
+            if name not in saved:  # the teacher's normaliser passed this feature through unnormalised
+                wrong.append(f"{name} is missing from the teacher's statistics")
                 continue
             ours = torch.as_tensor(dataset_stats[key][stat], dtype=torch.float32).flatten()
             theirs = saved[name].to(torch.float32).flatten()

@@ -22,7 +22,7 @@ from safetensors.torch import load_file, save_file
 
 from lerobot_policy_cfvla import CFVLAPolicy
 from lerobot_policy_cfvla.backbones.pi05 import Pi05Backbone, Pi05Context
-from lerobot_policy_cfvla.backbones.pi05_network import FULL_SIZES, SizedPI05
+from lerobot_policy_cfvla.backbones.pi05_network import FULL_SIZES, TINY_SIZES, SizedPI05
 
 # Float32 on CPU: the cached and joint passes sum attention in different orders, so equal up to rounding.
 PARITY_ATOL = 1e-5
@@ -93,6 +93,18 @@ def test_full_size_network_is_lerobots_pi05_key_for_key():
         a = getattr(theirs.paligemma_with_expert, name).config.to_dict()
         b = getattr(ours.paligemma_with_expert, name).config.to_dict()
         assert a == b, name
+    built = sum(p.numel() for p in ours.parameters())
+    assert (
+        abs(FULL_SIZES.parameter_estimate() / built - 1) < 0.01
+    )  # the estimate the random-weights guard reads
+
+
+def test_the_parameter_estimate_is_near_the_tiny_networks_count():
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+
+    config = PI05Config(device="cpu", image_resolution=(TINY_SIZES.image_size,) * 2)
+    built = sum(p.numel() for p in SizedPI05(config, TINY_SIZES).parameters())
+    assert abs(TINY_SIZES.parameter_estimate() / built - 1) < 0.06
 
 
 # --- parity with LeRobot's pi0.5 ---------------------------------------------------------------------------
@@ -382,6 +394,25 @@ def test_missing_weights_are_an_error_never_a_random_init(tmp_path, monkeypatch)
         cfvla_from(tmp_path)
     with pytest.raises(FileNotFoundError, match="not a local directory"):
         cfvla_from("nobody/no-such-pi05-checkpoint")
+
+
+def test_a_config_that_is_absent_unreadable_or_unreachable_is_told_apart(tmp_path, monkeypatch):
+    import huggingface_hub.constants
+
+    from lerobot_policy_cfvla.backbones.pi05_checkpoint import CheckpointUnreachableError, checkpoint_config
+
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)  # no network in tests
+    assert checkpoint_config(tmp_path) is None  # a directory without one: the only "no config"
+    (tmp_path / "config.json").write_text('{"type": "pi05",')
+    with pytest.raises(ValueError, match=r"config\.json of the checkpoint .* is unreadable"):
+        checkpoint_config(tmp_path)
+    (tmp_path / "config.json").write_text("[1, 2]")
+    with pytest.raises(ValueError, match="not a JSON object"):
+        checkpoint_config(tmp_path)
+    with pytest.raises(
+        CheckpointUnreachableError, match="hub download failed"
+    ):  # offline: not "has no config"
+        checkpoint_config("nobody/no-such-checkpoint")
 
 
 def test_unreadable_weights_are_an_error(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -39,6 +40,9 @@ PI05_LEROBOT_API = (
 # Set while a CF-VLA checkpoint is being loaded: its weights replace every initial weight, so a backbone
 # skips reading its initialisation checkpoint (pi05_weights), which may not even exist on this machine.
 _LOADING_CHECKPOINT: ContextVar[bool] = ContextVar("cfvla_loading_checkpoint", default=False)
+logger = logging.getLogger(__name__)
+# A pi05 network bigger than this (parameters) is refused from random weights unless pi05_from_scratch is set.
+RANDOM_PI05_LIMIT = 1_000_000_000
 
 
 @contextmanager
@@ -64,16 +68,21 @@ def _pi05(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Backbone:
     from .._compat import check_lerobot_api
 
     check_lerobot_api(PI05_LEROBOT_API)
-    from .pi05 import Pi05Backbone
+    from .pi05 import Pi05Backbone, pi05_sizes
 
     fresh = not _LOADING_CHECKPOINT.get()
-    if fresh and not config.pi05_weights and config.pi05_full_size and not config.pi05_from_scratch:
-        raise ValueError(
-            "backbone=pi05 at pi0.5's full size with no pi05_weights would train a 3.6B-parameter network from "
-            "random weights, which is almost never meant. Start from pi0.5 with "
-            "--policy.pi05_weights=lerobot/pi05_base (a hub id or a local checkpoint directory), train the small "
-            "backbone with --policy.backbone=lite, or, to train pi0.5 from scratch on purpose, pass "
-            "--policy.pi05_from_scratch=true."
+    if fresh and not config.pi05_weights:
+        size = pi05_sizes(config).parameter_estimate()
+        if size > RANDOM_PI05_LIMIT and not config.pi05_from_scratch:
+            raise ValueError(
+                f"backbone=pi05 at these sizes (~{size / 1e9:.1f}B parameters; pi0.5's full size is ~4.1B) with no "
+                "pi05_weights would train from random weights, which is almost never meant. Start from pi0.5 with "
+                "--policy.pi05_weights=lerobot/pi05_base (a hub id or a local checkpoint directory), train the "
+                "small backbone with --policy.backbone=lite, or, to train this network from scratch on purpose, "
+                "pass --policy.pi05_from_scratch=true."
+            )
+        logger.info(
+            f"backbone=pi05 with no pi05_weights: its ~{size:,} parameters start from random weights."
         )
     return Pi05Backbone(config, action_dim=action_dim, spec=spec, load_initial_weights=fresh)
 

@@ -23,36 +23,55 @@ WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 
 
-def _fetch(source: str | os.PathLike, filename: str, revision: str | None = None) -> Path:
+class CheckpointUnreachableError(FileNotFoundError):
+    """A checkpoint that is not a local directory and could not be downloaded (offline, unknown, gated repo)."""
+
+
+def fetch_file(source: str | os.PathLike, filename: str, revision: str | None = None) -> Path:
     """``filename`` from a local checkpoint directory or a hub repo id (downloaded through the hub cache)."""
     path = Path(source)
     if path.is_dir():
         file = path / filename
         if not file.is_file():
-            raise FileNotFoundError(f"No {filename} in the pi0.5 checkpoint directory {path}.")
+            raise FileNotFoundError(f"No {filename} in the checkpoint directory {path}.")
         return file
     if path.suffix == ".safetensors" and filename == WEIGHTS_FILE:
         if not path.is_file():
             raise FileNotFoundError(f"pi0.5 weights file {path} does not exist.")
         return path
     from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import RemoteEntryNotFoundError
 
     try:
         return Path(hf_hub_download(repo_id=str(source), filename=filename, revision=revision))
+    except RemoteEntryNotFoundError as e:  # the repo is there and lacks the file (not: offline, uncached)
+        raise FileNotFoundError(f"No {filename} in the hub repo {str(source)!r}.") from e
     except Exception as e:  # offline, unknown repo, gated repo, invalid id: all end the same way
-        raise FileNotFoundError(
-            f"Could not get {filename} of the pi0.5 checkpoint {str(source)!r}: it is not a local directory and "
+        raise CheckpointUnreachableError(
+            f"Could not get {filename} of the checkpoint {str(source)!r}: it is not a local directory and "
             f"the hub download failed ({type(e).__name__}: {e})."
         ) from e
 
 
 def checkpoint_config(source: str | os.PathLike, revision: str | None = None) -> dict | None:
-    """Read a checkpoint's config.json (a directory, or a hub repo at ``revision``); None when it has none."""
+    """Read a checkpoint's config.json (a directory, or a hub repo at ``revision``); None when it has none.
+
+    A config.json that is there but not a JSON object raises ``ValueError``, and a hub repo that could not be
+    reached raises ``CheckpointUnreachableError`` with the download's error: neither is taken for "no config".
+    """
     try:
-        config = json.loads(_fetch(source, CONFIG_FILE, revision).read_text())
-    except (FileNotFoundError, OSError, json.JSONDecodeError):
+        file = fetch_file(source, CONFIG_FILE, revision)
+    except CheckpointUnreachableError:
+        raise
+    except FileNotFoundError:
         return None
-    return config if isinstance(config, dict) else None
+    try:
+        config = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"The config.json of the checkpoint {str(source)!r} is unreadable ({e}).") from e
+    if not isinstance(config, dict):
+        raise ValueError(f"The config.json of the checkpoint {str(source)!r} is not a JSON object.")
+    return config
 
 
 def checkpoint_type(source: str | os.PathLike) -> str | None:
@@ -70,7 +89,7 @@ def read_pi05_state_dict(source: str | os.PathLike, pi05: nn.Module) -> dict[str
     """
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-    file = _fetch(source, WEIGHTS_FILE)
+    file = fetch_file(source, WEIGHTS_FILE)
     try:
         state = load_file(str(file))
     except (SafetensorError, OSError, ValueError) as e:

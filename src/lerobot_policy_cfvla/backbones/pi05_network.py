@@ -59,6 +59,28 @@ class Pi05Sizes:
             head_dim=self.head_dim,
         )
 
+    def parameter_estimate(self) -> int:
+        """About how many parameters the network at these sizes holds (its linear layers and embeddings).
+
+        Within a few per cent of the built network's count (tested at the tiny and the full sizes), so a config
+        can tell a network that is too big to train from random weights before building it.
+        """
+        width, vision = self.vlm_width, self.vision_width
+
+        def gemma(width: int, mlp_dim: int, adaptive_norms: bool) -> int:
+            attention = width * self.head_dim * 2 * (NUM_HEADS + NUM_KV_HEADS)
+            modulation = 2 * width * 3 * width if adaptive_norms else 0  # AdaRMS: width -> 3 width, per norm
+            return self.vlm_depth * (attention + 3 * width * mlp_dim + modulation)
+
+        patches = (self.image_size // self.vision_patch_size) ** 2
+        siglip = self.vision_depth * (4 * vision**2 + 2 * vision * self.vision_mlp_dim)
+        siglip += (3 * self.vision_patch_size**2 + patches + width) * vision  # patches, positions, projection
+        expert = gemma(self.expert_width, self.expert_mlp_dim, adaptive_norms=True)
+        vocabulary = self.vocab_size * (
+            2 * width + self.expert_width
+        )  # embedding, the VLM's and expert's heads
+        return gemma(width, self.vlm_mlp_dim, adaptive_norms=False) + vocabulary + expert + siglip
+
 
 FULL_SIZES = Pi05Sizes()  # pi0.5: PaliGemma 3B (gemma_2b + SigLIP So400m/14) + gemma_300m expert
 
