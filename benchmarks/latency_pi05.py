@@ -375,6 +375,12 @@ def transient_memory_mb(fn, device: str) -> float:
     return max(peak[0], current_rss_mb()) - before
 
 
+def method_config(config: CFVLAConfig, method: str, nfe: int) -> CFVLAConfig:
+    """``config`` for one row's sampler: the method's own settings only (cf and mip take no step count)."""
+    steps = {"num_inference_steps": nfe} if method in ("flow", "shortcut") else {}
+    return replace(config, method=method, force_phase=config.force_phase if method == "cf" else None, **steps)
+
+
 class Rows:
     """Every row's sampling and whole-chunk call on one module, for one batch size."""
 
@@ -388,7 +394,7 @@ class Rows:
         )
         self.encode()
         self.methods = {
-            row: make_method(replace(policy.config, method=spec.method, num_inference_steps=spec.nfe))
+            row: make_method(method_config(policy.config, spec.method, spec.nfe))
             for row, spec in ROWS.items()
             if spec.method is not None
         }

@@ -226,7 +226,7 @@ def test_full_size_pi05_without_weights_is_refused_unless_from_scratch_is_asked_
     ):
         CFVLAPolicy(config)
     config.pi05_from_scratch = True
-    with torch.device("meta"):  # the 3.6B network is built (on the meta device: no memory)
+    with torch.device("meta"):  # the ~4.1B network is built (on the meta device: no memory)
         policy = CFVLAPolicy(config)
     assert sum(p.numel() for p in policy.parameters()) > 3e9
 

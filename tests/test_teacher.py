@@ -79,3 +79,26 @@ def test_an_unreachable_hub_teacher_is_an_error_naming_the_download(hub):
 
     with pytest.raises(CheckpointUnreachableError, match=r"hub download failed.*RepositoryNotFoundError"):
         saved_normaliser("someone/elsewhere")
+
+
+def test_a_hub_teacher_cached_as_having_no_processors_is_warned_about_offline(
+    teacher_dir, monkeypatch, caplog
+):
+    from huggingface_hub.errors import LocalEntryNotFoundError
+
+    def offline(repo_id, filename, revision=None, **_):
+        raise LocalEntryNotFoundError(f"{filename} is not in the cache and outgoing traffic is disabled")
+
+    monkeypatch.setattr(huggingface_hub, "hf_hub_download", offline)
+    monkeypatch.setattr(  # an earlier online lookup recorded that the repo has no such file
+        huggingface_hub, "try_to_load_from_cache", lambda *a, **k: huggingface_hub._CACHED_NO_EXIST
+    )
+    assert saved_normaliser(REPO) is None
+    check_statistics(tiny_config(method="shortcut", shortcut_teacher_path=REPO), shifted_stats(), REPO)
+    assert "could not compare" in caplog.text
+
+
+def test_a_corrupt_preprocessor_file_is_an_error_naming_it(teacher_dir):
+    (teacher_dir / "policy_preprocessor.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"policy_preprocessor\.json is unreadable"):
+        saved_normaliser(teacher_dir)

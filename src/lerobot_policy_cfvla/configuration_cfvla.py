@@ -214,7 +214,9 @@ class CFVLAConfig(PreTrainedConfig):
     # LeRobot's pi0.5 (PaliGemma + Gemma action expert with AdaRMS). Sizes default to pi0.5's; smaller ones build
     # a structurally identical network (tests, CPU). The VLM and the expert have 8 query heads, 1 KV head.
     pi05_weights: str | None = None  # pi0.5 checkpoint (hub id or local dir) to initialise a fresh model from
-    pi05_from_scratch: bool = False  # allow a pi0.5-sized network from random weights (no pi05_weights)
+    pi05_from_scratch: bool = (
+        False  # allow a pi05 network over 1B parameters from random weights (no pi05_weights)
+    )
     pi05_vlm_width: int = 2048
     pi05_vlm_depth: int = 18  # also the expert's depth (the two share every attention layer)
     pi05_vlm_mlp_dim: int = 16_384
@@ -383,10 +385,15 @@ class CFVLAConfig(PreTrainedConfig):
             "lite",
             "resnet18",
         ):
+            missing = " ".join(
+                f"--policy.{name}={want}"
+                for name, want in (("backbone", "lite"), ("lite_vision_encoder", "resnet18"))
+                if getattr(self, name) != want
+            )
             raise ValueError(
                 "lite_pretrained_vision_weights loads ImageNet weights into the lite backbone's resnet18 encoder, "
                 f"but backbone={self.backbone} with lite_vision_encoder={self.lite_vision_encoder} has none to "
-                "load: add --policy.lite_vision_encoder=resnet18 (backbone=lite), or unset it."
+                f"load: add {missing}, or unset it."
             )
         if not self.optimizer_lr > 0 or not self.scheduler_decay_lr >= 0:
             raise ValueError(

@@ -583,7 +583,9 @@ class CFVLAPolicy(PreTrainedPolicy):
         config = kwargs.get("config")
         # LeRobot loads a PEFT adapter's base with the adapter's config (pretrained_path = the adapter)
         adapter = str(config.pretrained_path) if config is not None and config.use_peft else None
-        if config is not None and adopt_initialisation_checkpoint(config, pretrained_name_or_path):
+        if config is not None and adopt_initialisation_checkpoint(
+            config, pretrained_name_or_path, kwargs.get("revision")
+        ):
             logger.info(
                 f"{pretrained_name_or_path} is a pi0.5 checkpoint: initialising a fresh CF-VLA policy from it."
             )

@@ -43,7 +43,7 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
 
     It must read the student's batch as its own: same features and chunks (compared with its saved config), same
     normalisation modes, and the same normalisation statistics as ``dataset_stats`` (compared with the
-    statistics saved in its preprocessor, for a local checkpoint directory).
+    statistics saved in its preprocessor, from a local checkpoint directory or the hub).
     """
     from lerobot.configs.policies import PreTrainedConfig
 
@@ -184,11 +184,19 @@ def saved_normaliser(path: Any) -> Path | None:
     (``policy.save_pretrained`` alone) has none.
     """
     try:
-        spec = json.loads(fetch_file(path, PREPROCESSOR_FILE).read_text())
+        file = fetch_file(path, PREPROCESSOR_FILE)
     except CheckpointUnreachableError:
         raise
     except FileNotFoundError:
         return None
+    try:
+        spec = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"The teacher {path}'s {PREPROCESSOR_FILE} is unreadable ({e}).") from e
+    if not isinstance(spec, dict) or not isinstance(spec.get("steps", []), list):
+        raise ValueError(
+            f"The teacher {path}'s {PREPROCESSOR_FILE} is not a processor pipeline (no steps list)."
+        )
     for step in spec.get("steps", []):
         if step.get("registry_name") == "normalizer_processor" and step.get("state_file"):
             return fetch_file(path, step["state_file"])

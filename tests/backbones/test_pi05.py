@@ -415,6 +415,23 @@ def test_a_config_that_is_absent_unreadable_or_unreachable_is_told_apart(tmp_pat
         checkpoint_config("nobody/no-such-checkpoint")
 
 
+def test_the_pi05_adoption_check_reads_the_revision_asked_for(monkeypatch):
+    import huggingface_hub
+
+    from lerobot_policy_cfvla.backbones import adopt_initialisation_checkpoint
+
+    asked = []
+
+    def download(repo_id, filename, revision=None, **_):
+        asked.append(revision)
+        raise huggingface_hub.errors.LocalEntryNotFoundError("offline")
+
+    monkeypatch.setattr(huggingface_hub, "hf_hub_download", download)
+    with pytest.raises(FileNotFoundError):
+        adopt_initialisation_checkpoint(tiny_pi05_config(), "someone/cfvla-run", "0123abc")
+    assert asked == ["0123abc"]  # a pinned checkpoint is looked up at its revision, not at main
+
+
 def test_unreadable_weights_are_an_error(tmp_path):
     (tmp_path / "model.safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(RuntimeError, match=r"Could not read the pi0\.5 weights"):

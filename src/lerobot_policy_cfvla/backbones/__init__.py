@@ -110,7 +110,9 @@ def make_backbone(config: CFVLAConfig, action_dim: int, spec: ExpertSpec) -> Bac
     return BACKBONES[config.backbone].build(config, action_dim, spec)
 
 
-def adopt_initialisation_checkpoint(config: CFVLAConfig, path: str | os.PathLike) -> bool:
+def adopt_initialisation_checkpoint(
+    config: CFVLAConfig, path: str | os.PathLike, revision: str | None = None
+) -> bool:
     """Whether ``path`` is a checkpoint of the policy the backbone is built on (pi0.5 for ``pi05``).
 
     If it is, the config is turned into a fresh run initialised from it (e.g. ``pi05_weights = path``,
@@ -121,7 +123,7 @@ def adopt_initialisation_checkpoint(config: CFVLAConfig, path: str | os.PathLike
         return False
     from .pi05_checkpoint import checkpoint_type
 
-    if checkpoint_type(path) != entry.initialised_from:
+    if checkpoint_type(path, revision) != entry.initialised_from:
         return False
     setattr(config, entry.weights_field, str(path))
     config.pretrained_path = None

@@ -47,10 +47,23 @@ def fetch_file(source: str | os.PathLike, filename: str, revision: str | None = 
     except RemoteEntryNotFoundError as e:  # the repo is there and lacks the file (not: offline, uncached)
         raise FileNotFoundError(f"No {filename} in the hub repo {str(source)!r}.") from e
     except Exception as e:  # offline, unknown repo, gated repo, invalid id: all end the same way
+        if _cached_as_absent(str(source), filename, revision):  # offline, but an earlier download found none
+            raise FileNotFoundError(f"No {filename} in the hub repo {str(source)!r} (as cached).") from e
         raise CheckpointUnreachableError(
             f"Could not get {filename} of the checkpoint {str(source)!r}: it is not a local directory and "
             f"the hub download failed ({type(e).__name__}: {e})."
         ) from e
+
+
+def _cached_as_absent(repo_id: str, filename: str, revision: str | None) -> bool:
+    """Whether the hub cache records that ``repo_id`` has no ``filename`` (an online lookup that found none)."""
+    from huggingface_hub import try_to_load_from_cache
+    from huggingface_hub.file_download import _CACHED_NO_EXIST
+
+    try:
+        return try_to_load_from_cache(repo_id, filename, revision=revision) is _CACHED_NO_EXIST
+    except Exception:  # not a valid repo id, or no cache: nothing recorded
+        return False
 
 
 def checkpoint_config(source: str | os.PathLike, revision: str | None = None) -> dict | None:
@@ -74,9 +87,9 @@ def checkpoint_config(source: str | os.PathLike, revision: str | None = None) ->
     return config
 
 
-def checkpoint_type(source: str | os.PathLike) -> str | None:
-    """Return the policy ``type`` in a checkpoint's config.json, or None when it has no readable config."""
-    config = checkpoint_config(source)
+def checkpoint_type(source: str | os.PathLike, revision: str | None = None) -> str | None:
+    """Return the policy ``type`` in a checkpoint's config.json (at ``revision``), or None when it has none."""
+    config = checkpoint_config(source, revision)
     return None if config is None else config.get("type")
 
 
