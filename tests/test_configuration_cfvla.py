@@ -267,3 +267,23 @@ def test_settings_a_method_never_reads_are_warned_about(caplog):
         CFVLAConfig(device="cpu", method="flow", force_phase=1)
     assert "num_inference_steps=4 has no effect with method=mip" in caplog.text
     assert "force_phase=1 has no effect with method=flow" in caplog.text
+
+
+def test_lerobot_train_shows_the_configs_own_message_not_only_draccus_generic_one(tmp_path):
+    import os
+    import subprocess
+
+    from helpers import BIN
+
+    args = [
+        str(BIN / "lerobot-train"),
+        "--policy.type=cfvla",
+        "--policy.backbone=lite",
+        "--policy.lite_heads=0",
+    ]
+    args += ["--policy.push_to_hub=false", "--dataset.repo_id=local/none", f"--output_dir={tmp_path / 'out'}"]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    proc = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "Couldn't instantiate class CFVLAConfig" in proc.stderr  # what draccus alone would show
+    assert "Invalid --policy settings: lite_heads must be >= 1, got 0." in proc.stderr

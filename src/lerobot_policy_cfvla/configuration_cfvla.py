@@ -270,6 +270,15 @@ class CFVLAConfig(PreTrainedConfig):
     ema_decay: float | None = None
 
     def __post_init__(self) -> None:
+        try:
+            self._resolve_and_validate()
+        except ValueError as e:
+            # lerobot-train / lerobot-eval parse the config with draccus, which replaces this message with
+            # "Couldn't instantiate class CFVLAConfig using the given arguments": log it so that the user sees it.
+            logger.error(f"Invalid --policy settings: {e}")
+            raise
+
+    def _resolve_and_validate(self) -> None:
         super().__post_init__()
         _choice("backbone", self.backbone, BACKBONES)
         if self.backbone in NORMALIZATION_DEFAULTS and isinstance(
