@@ -214,9 +214,8 @@ class CFVLAConfig(PreTrainedConfig):
     # LeRobot's pi0.5 (PaliGemma + Gemma action expert with AdaRMS). Sizes default to pi0.5's; smaller ones build
     # a structurally identical network (tests, CPU). The VLM and the expert have 8 query heads, 1 KV head.
     pi05_weights: str | None = None  # pi0.5 checkpoint (hub id or local dir) to initialise a fresh model from
-    pi05_from_scratch: bool = (
-        False  # allow a pi05 network over 1B parameters from random weights (no pi05_weights)
-    )
+    # allow a pi05 network of over 1B parameters from random weights (no pi05_weights)
+    pi05_from_scratch: bool = False
     pi05_vlm_width: int = 2048
     pi05_vlm_depth: int = 18  # also the expert's depth (the two share every attention layer)
     pi05_vlm_mlp_dim: int = 16_384
@@ -362,7 +361,7 @@ class CFVLAConfig(PreTrainedConfig):
         if self.method in ("cf", "mip") and self.num_inference_steps != FLOW.num_inference_steps:
             logger.warning(
                 f"num_inference_steps={self.num_inference_steps} has no effect with method={self.method}, which "
-                "always samples with its two passes; it sets the step count of method=flow and method=shortcut."
+                "samples with its own fixed passes; it sets the step count of method=flow and method=shortcut."
             )
         if self.chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1, got {self.chunk_size}.")

@@ -76,9 +76,8 @@ class Pi05Sizes:
         siglip = self.vision_depth * (4 * vision**2 + 2 * vision * self.vision_mlp_dim)
         siglip += (3 * self.vision_patch_size**2 + patches + width) * vision  # patches, positions, projection
         expert = gemma(self.expert_width, self.expert_mlp_dim, adaptive_norms=True)
-        vocabulary = self.vocab_size * (
-            2 * width + self.expert_width
-        )  # embedding, the VLM's and expert's heads
+        # the embedding, and the VLM's and the expert's output heads
+        vocabulary = self.vocab_size * (2 * width + self.expert_width)
         return gemma(width, self.vlm_mlp_dim, adaptive_norms=False) + vocabulary + expert + siglip
 
 
