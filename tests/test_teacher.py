@@ -100,5 +100,5 @@ def test_a_hub_teacher_cached_as_having_no_processors_is_warned_about_offline(
 
 def test_a_corrupt_preprocessor_file_is_an_error_naming_it(teacher_dir):
     (teacher_dir / "policy_preprocessor.json").write_text("{not json")
-    with pytest.raises(ValueError, match=r"policy_preprocessor\.json is unreadable"):
+    with pytest.raises(ValueError, match=r"policy_preprocessor\.json of the checkpoint .* is unreadable"):
         saved_normaliser(teacher_dir)

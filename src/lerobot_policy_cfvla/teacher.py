@@ -9,7 +9,6 @@ dataset (same normalisation statistics) with the same observation and action fea
 from __future__ import annotations
 
 import copy
-import json
 import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -18,7 +17,12 @@ import torch
 from safetensors.torch import load_file
 from torch import Tensor
 
-from .backbones.pi05_checkpoint import CheckpointUnreachableError, checkpoint_config, fetch_file
+from .backbones.pi05_checkpoint import (
+    CheckpointUnreachableError,
+    checkpoint_config,
+    fetch_file,
+    read_json_file,
+)
 
 EMPTY_CAMERA = "empty_camera"  # pi05_empty_cameras adds these padding-only cameras to the features
 
@@ -183,17 +187,10 @@ def saved_normaliser(path: Any) -> Path | None:
     The preprocessor's JSON names the normaliser step's state file; a checkpoint saved without its processors
     (``policy.save_pretrained`` alone) has none.
     """
-    try:
-        file = fetch_file(path, PREPROCESSOR_FILE)
-    except CheckpointUnreachableError:
-        raise
-    except FileNotFoundError:
+    spec = read_json_file(path, PREPROCESSOR_FILE)
+    if spec is None:
         return None
-    try:
-        spec = json.loads(file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"The teacher {path}'s {PREPROCESSOR_FILE} is unreadable ({e}).") from e
-    if not isinstance(spec, dict) or not isinstance(spec.get("steps", []), list):
+    if not isinstance(spec.get("steps", []), list):
         raise ValueError(
             f"The teacher {path}'s {PREPROCESSOR_FILE} is not a processor pipeline (no steps list)."
         )

@@ -66,25 +66,31 @@ def _cached_as_absent(repo_id: str, filename: str, revision: str | None) -> bool
         return False
 
 
-def checkpoint_config(source: str | os.PathLike, revision: str | None = None) -> dict | None:
-    """Read a checkpoint's config.json (a directory, or a hub repo at ``revision``); None when it has none.
+def read_json_file(source: str | os.PathLike, filename: str, revision: str | None = None) -> dict | None:
+    """Read a checkpoint's JSON object ``filename`` (a directory, or a hub repo at ``revision``), else None.
 
-    A config.json that is there but not a JSON object raises ``ValueError``, and a hub repo that could not be
-    reached raises ``CheckpointUnreachableError`` with the download's error: neither is taken for "no config".
+    None means the checkpoint has no such file. A file that is there but not a JSON object raises ``ValueError``,
+    and a hub repo that could not be reached raises ``CheckpointUnreachableError`` with the download's error:
+    neither is taken for "no such file".
     """
     try:
-        file = fetch_file(source, CONFIG_FILE, revision)
+        file = fetch_file(source, filename, revision)
     except CheckpointUnreachableError:
         raise
     except FileNotFoundError:
         return None
     try:
-        config = json.loads(file.read_text())
+        content = json.loads(file.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"The config.json of the checkpoint {str(source)!r} is unreadable ({e}).") from e
-    if not isinstance(config, dict):
-        raise ValueError(f"The config.json of the checkpoint {str(source)!r} is not a JSON object.")
-    return config
+        raise ValueError(f"The {filename} of the checkpoint {str(source)!r} is unreadable ({e}).") from e
+    if not isinstance(content, dict):
+        raise ValueError(f"The {filename} of the checkpoint {str(source)!r} is not a JSON object.")
+    return content
+
+
+def checkpoint_config(source: str | os.PathLike, revision: str | None = None) -> dict | None:
+    """Read a checkpoint's config.json (``read_json_file``); None when it has none."""
+    return read_json_file(source, CONFIG_FILE, revision)
 
 
 def checkpoint_type(source: str | os.PathLike, revision: str | None = None) -> str | None:
