@@ -36,14 +36,16 @@ EMPTY_CAMERA_TAG = (
 )
 LITE_VISION_ENCODERS = ("cnn", "resnet18")
 PI05_DTYPES = ("float32", "bfloat16")
-# pi05 settings that change what a training run does; refused with another backbone, which would ignore them.
-PI05_TRAINING_FIELDS = (
+# pi05 settings that change what training or inference does; refused with another backbone, which would ignore them.
+PI05_ONLY_FIELDS = (
     "pi05_weights",
     "pi05_from_scratch",
     "pi05_dtype",
     "pi05_gradient_checkpointing",
     "pi05_freeze_vision_encoder",
     "pi05_train_expert_only",
+    "pi05_vision_dtype",
+    "pi05_int8_prefix",
 )
 # The fields that size the pi05 network (each >= 1; a checkpoint's weights fit only its saved values).
 PI05_SIZE_FIELDS = (
@@ -552,25 +554,19 @@ class CFVLAConfig(PreTrainedConfig):
         if self.backbone != "pi05":
             changed = [
                 f"{name}={getattr(self, name)!r}"
-                for name in PI05_TRAINING_FIELDS
+                for name in PI05_ONLY_FIELDS
                 if getattr(self, name) != getattr(type(self), name)
             ]
             if changed:
                 raise ValueError(
                     f"{', '.join(changed)}: pi05 settings, which backbone={self.backbone} would ignore (it would "
-                    "train without them). Pass --policy.backbone=pi05 to use them, or unset them."
+                    "train and run without them). Pass --policy.backbone=pi05 to use them, or unset them."
                 )
-        if self.pi05_vision_dtype != "float32" and self.backbone != "pi05":
-            raise ValueError(
-                f"pi05_vision_dtype applies to backbone=pi05 only, got backbone={self.backbone}."
-            )
         if self.pi05_vision_dtype != "float32" and self.pi05_int8_prefix:
             raise ValueError(
                 "pi05_vision_dtype=bfloat16 and pi05_int8_prefix=true both replace the vision tower's float32 "
                 "products (int8 covers it already): set one of them."
             )
-        if self.pi05_int8_prefix and self.backbone != "pi05":
-            raise ValueError(f"pi05_int8_prefix applies to backbone=pi05 only, got backbone={self.backbone}.")
         if self.pi05_int8_prefix and self.device is not None and not str(self.device).startswith("cpu"):
             from .backbones.pi05_int8 import ON_CPU_ONLY
 

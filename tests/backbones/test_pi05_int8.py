@@ -153,7 +153,9 @@ def test_config_refuses_the_switch_where_it_cannot_run(monkeypatch):
     monkeypatch.setattr("lerobot.configs.policies.is_torch_device_available", lambda device: True)
     with pytest.raises(ValueError, match=r"runs on a CPU only.*--policy\.device=cpu"):
         tiny_pi05_config(pi05_int8_prefix=True, device="cuda")
-    with pytest.raises(ValueError, match="backbone=pi05 only"):
+    with pytest.raises(
+        ValueError, match=r"pi05_int8_prefix=True: pi05 settings, which backbone=lite would ignore"
+    ):
         tiny_pi05_config(pi05_int8_prefix=True, backbone="lite")
     assert tiny_pi05_config(pi05_int8_prefix=True, device="cpu").pi05_int8_prefix
 
