@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> None:
     teacher_targets = [(None, str(args.teacher), {"num_inference_steps": n}) for n in TEACHER_NFES]
     for row, path, overrides in teacher_targets + targets:
         policy, _, _ = load_policy(path, overrides, None, dataset.meta)  # the method is built at load
-        nfe = policy.config.num_inference_steps
+        nfe = policy.config.inference_steps
         entry = {"checkpoint": path, "label": f"{policy.config.method} NFE {nfe}", "nfe": nfe, "row": row}
         result["samplers"].append(entry | scores(endpoints(policy, batch, noise), reference))
     result["seconds"] = round(time.perf_counter() - start, 1)

@@ -3,7 +3,9 @@
     python examples/python_api.py --root outputs/quickstart/dataset --repo-id local/cfvla_quickstart --steps 200
 
 It builds the policy and processors exactly as lerobot-train does (make_policy / make_pre_post_processors),
-trains a few steps (Phase I, then Phase II), saves, reloads, and samples one chunk with each method setting.
+trains a few steps (Phase I, then Phase II) with the config's AdamW preset (a plain loop: no LR schedule, unlike
+lerobot-train), saves, reloads, and samples one chunk with each CF inference setting (posterior sample, posterior
+mean, no refinement) on the same checkpoint.
 """
 
 from __future__ import annotations

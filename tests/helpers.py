@@ -54,6 +54,8 @@ def tiny_config(**overrides) -> CFVLAConfig:
         "push_to_hub": False,
     }
     fields.update(overrides)
+    if fields["backbone"] != "lite":  # the lite sizes above are refused with another backbone
+        fields = {k: v for k, v in fields.items() if not k.startswith("lite_") or k in overrides}
     return CFVLAConfig(**fields)
 
 

@@ -10,7 +10,8 @@ def test_registered_as_cfvla_with_paper_defaults():
     assert PreTrainedConfig.get_choice_class("cfvla") is CFVLAConfig
     config = CFVLAConfig(device="cpu")
     assert config.type == "cfvla"
-    assert (config.method, config.num_inference_steps, config.backbone) == ("cf", 10, "pi05")
+    assert (config.method, config.num_inference_steps, config.backbone) == ("cf", None, "pi05")
+    assert config.inference_steps is None  # cf samples with its own two passes
     assert (config.coarse_input, config.coarse_inference, config.fine_step_size) == (
         "gaussian",
         "sample",
@@ -68,7 +69,7 @@ def test_release_recipe_sets_the_release_switches_and_explicit_fields_win():
         ),
         (
             {"backbone": "lite", "pi05_train_expert_only": True, "pi05_dtype": "bfloat16"},
-            "pi05_dtype='bfloat16', pi05_train_expert_only=True: pi05 settings",
+            "pi05_dtype='bfloat16', pi05_train_expert_only=True: settings of backbone=pi05",
         ),
         ({"lite_dim": 36}, "multiple of 8"),
         ({"task_when_missing": "  "}, "task_when_missing"),
@@ -118,11 +119,9 @@ def test_bad_settings_raise_clear_errors(overrides, message):
 
 def test_map_nfe_samples_at_its_own_nfe_and_at_its_flow_step_while_flow_rows_train():
     shortcut = {"method": "shortcut", "shortcut_map_nfe": 2}
-    assert CFVLAConfig(device="cpu", **shortcut).num_inference_steps == 2
-    assert CFVLAConfig(device="cpu", num_inference_steps=8, **shortcut).num_inference_steps == 8
-    assert (
-        CFVLAConfig(device="cpu", method="shortcut", shortcut_map_nfe=4).num_inference_steps == 4
-    )  # its NFE
+    assert CFVLAConfig(device="cpu", **shortcut).inference_steps == 2
+    assert CFVLAConfig(device="cpu", num_inference_steps=8, **shortcut).inference_steps == 8
+    assert CFVLAConfig(device="cpu", method="shortcut", shortcut_map_nfe=4).inference_steps == 4  # its NFE
     every_row = {**shortcut, "shortcut_map_fraction": 1.0, "shortcut_teacher_path": "teacher"}
     assert CFVLAConfig(device="cpu", **every_row).shortcut_map_fraction == 1.0
     with pytest.raises(ValueError, match="which shortcut_map_fraction=1 never trains"):
@@ -137,9 +136,9 @@ def test_map_nfe_samples_at_its_own_nfe_and_at_its_flow_step_while_flow_rows_tra
 
 
 def test_num_inference_steps_default_depends_on_the_method_and_an_explicit_value_wins():
-    assert CFVLAConfig(device="cpu", method="flow").num_inference_steps == 10
-    assert CFVLAConfig(device="cpu", method="shortcut").num_inference_steps == 2
-    assert CFVLAConfig(device="cpu", method="shortcut", num_inference_steps=4).num_inference_steps == 4
+    assert CFVLAConfig(device="cpu", method="flow").inference_steps == 10
+    assert CFVLAConfig(device="cpu", method="shortcut").inference_steps == 2
+    assert CFVLAConfig(device="cpu", method="shortcut", num_inference_steps=4).inference_steps == 4
 
 
 def test_method_defaults_are_the_settings_dataclasses():
@@ -266,7 +265,80 @@ def test_settings_a_method_never_reads_are_warned_about(caplog):
         CFVLAConfig(device="cpu", method="mip", num_inference_steps=4)
         CFVLAConfig(device="cpu", method="flow", force_phase=1)
     assert "num_inference_steps=4 has no effect with method=mip" in caplog.text
-    assert "force_phase=1 has no effect with method=flow" in caplog.text
+    assert (
+        "force_phase=1 (read by method=cf): settings of other methods, which have no effect with method=flow"
+        in (caplog.text)
+    )
+
+
+@pytest.mark.parametrize(
+    "overrides, listed",
+    [
+        (
+            {"method": "flow", "refinement": False, "kl_weight": 9.0},
+            "kl_weight=9.0, refinement=False (read by method=cf)",
+        ),
+        (
+            {"method": "flow", "recipe": "release"},
+            "recipe='release', fine_step_size=0.1, coarse_input='zeros', coarse_inference='mean' (read by method=cf)",
+        ),
+        ({"method": "mip", "coarse_inference": "mean"}, "coarse_inference='mean' (read by method=cf)"),
+        ({"method": "cf", "mip_fine_time": 0.5}, "mip_fine_time=0.5 (read by method=mip)"),
+        ({"method": "cf", "shortcut_grid": 4}, "shortcut_grid=4 (read by method=shortcut)"),
+        (
+            {"method": "mip", "flow_time_beta_alpha": 2.0},
+            "flow_time_beta_alpha=2.0 (read by method=flow, shortcut)",
+        ),
+    ],
+)
+def test_every_setting_only_other_methods_read_is_named_when_set(caplog, overrides, listed):
+    with caplog.at_level("WARNING"):
+        CFVLAConfig(device="cpu", **overrides)
+    assert listed in caplog.text
+    assert f"have no effect with method={overrides['method']}" in caplog.text
+
+
+def test_a_setting_the_method_reads_or_a_default_is_not_warned_about(caplog):
+    with caplog.at_level("WARNING"):
+        CFVLAConfig(device="cpu", method="cf", refinement=False, recipe="release", phase1_steps=10)
+        CFVLAConfig(device="cpu", method="shortcut", flow_time_beta_alpha=2.0, shortcut_grid=4)
+        CFVLAConfig(device="cpu", method="mip", mip_fine_time=0.3)
+        CFVLAConfig(device="cpu", method="flow")
+    assert "settings of other methods" not in caplog.text
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (
+            {"backbone": "pi05", "lite_dim": 64},
+            r"lite_dim=64: settings of backbone=lite, which backbone=pi05 would",
+        ),
+        ({"backbone": "pi05", "lite_image_size": 32}, r"--policy\.backbone=lite to use them"),
+        ({"backbone": "pi05", "lite_vision_encoder": "resnet18"}, "lite_vision_encoder='resnet18'"),
+        ({"backbone": "lite", "pi05_min_period": 1e-3}, "pi05_min_period=0.001: settings of backbone=pi05"),
+    ],
+)
+def test_settings_of_the_other_backbone_are_refused(overrides, message):
+    with pytest.raises(ValueError, match=message):
+        CFVLAConfig(device="cpu", **overrides)
+
+
+def test_a_default_step_count_is_saved_unset_so_another_method_takes_its_own(tmp_path):
+    import json
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    CFVLAConfig(device="cpu", backbone="lite", method="shortcut")._save_pretrained(tmp_path)
+    assert json.loads((tmp_path / "config.json").read_text())["num_inference_steps"] is None
+    as_flow = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--method=flow"])
+    assert (as_flow.method, as_flow.inference_steps) == ("flow", 10)
+    assert PreTrainedConfig.from_pretrained(tmp_path).inference_steps == 2
+    CFVLAConfig(device="cpu", backbone="lite", method="shortcut", num_inference_steps=4)._save_pretrained(
+        tmp_path
+    )
+    chosen = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--method=flow"])
+    assert chosen.inference_steps == 4  # a value the user chose is kept
 
 
 def test_lerobot_train_shows_the_configs_own_message_not_only_draccus_generic_one(tmp_path):

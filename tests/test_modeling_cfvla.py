@@ -173,6 +173,20 @@ def test_a_checkpoint_loaded_with_changed_training_settings_refuses_to_sample_un
     assert loaded.predict_action_chunk(batch).shape == (2, CHUNK, 2)
 
 
+def test_a_setting_only_another_method_reads_does_not_block_sampling(make_policy, tmp_path):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    policy, pre, _ = make_policy(method="flow")
+    policy.update()
+    policy.save_pretrained(tmp_path)
+    overrides = ["--phase1_steps=10", "--fine_time=0.3", "--shortcut_grid=4", "--mip_fine_time=0.5"]
+    loaded = CFVLAPolicy.from_pretrained(
+        tmp_path, config=PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=overrides)
+    )
+    batch = pre(raw_batch(2, with_actions=False))
+    assert loaded.predict_action_chunk(batch).shape == (2, CHUNK, 2)  # a flow network reads none of them
+
+
 @pytest.mark.parametrize(
     "overrides",
     [

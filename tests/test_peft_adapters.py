@@ -140,3 +140,18 @@ def test_loading_an_adapter_folder_as_a_full_checkpoint_says_how_to_load_it(tmp_
     (tmp_path / "adapter_config.json").write_text("{}")
     with pytest.raises(FileNotFoundError, match="is a LoRA/PEFT adapter"):
         CFVLAPolicy.from_pretrained(tmp_path)
+
+
+def test_the_adapters_recorded_base_is_absolute_for_a_local_checkpoint(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from lerobot_policy_cfvla.peft_adapters import adapted_checkpoint
+
+    (tmp_path / "outputs" / "flow").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)
+    local = SimpleNamespace(config=SimpleNamespace(pretrained_path="outputs/flow", backbone="lite"))
+    assert adapted_checkpoint(local) == str(tmp_path / "outputs" / "flow")  # loads from any directory later
+    hub = SimpleNamespace(
+        config=SimpleNamespace(pretrained_path=None, backbone="pi05", pi05_weights="lerobot/pi05_base")
+    )
+    assert adapted_checkpoint(hub) == "lerobot/pi05_base"  # a hub id stays as given

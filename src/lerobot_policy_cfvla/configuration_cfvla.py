@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
@@ -17,7 +17,7 @@ from lerobot.policies.rtc.configuration_rtc import RTCConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 from .methods import METHODS as METHOD_REGISTRY
-from .methods import CFSettings, FlowSettings, MIPSettings, ShortcutSettings
+from .methods import CFSettings, FlowSettings, MIPSettings, ShortcutSettings, settings_from
 from .methods.shortcut import SHORTCUT_TARGETS
 
 logger = logging.getLogger(__name__)
@@ -36,17 +36,6 @@ EMPTY_CAMERA_TAG = (
 )
 LITE_VISION_ENCODERS = ("cnn", "resnet18")
 PI05_DTYPES = ("float32", "bfloat16")
-# pi05 settings that change what training or inference does; refused with another backbone, which would ignore them.
-PI05_ONLY_FIELDS = (
-    "pi05_weights",
-    "pi05_from_scratch",
-    "pi05_dtype",
-    "pi05_gradient_checkpointing",
-    "pi05_freeze_vision_encoder",
-    "pi05_train_expert_only",
-    "pi05_vision_dtype",
-    "pi05_int8_prefix",
-)
 # The fields that size the pi05 network (each >= 1; a checkpoint's weights fit only its saved values).
 PI05_SIZE_FIELDS = (
     "pi05_vlm_width",
@@ -146,7 +135,9 @@ class CFVLAConfig(PreTrainedConfig):
 
     # --- Method -----------------------------------------------------------------------------------
     method: str = "cf"
-    num_inference_steps: int | None = None  # flow: 10, shortcut: 2 when unset
+    # flow / shortcut steps; null: the method's default (flow 10, shortcut shortcut_map_nfe or 2), chosen anew when
+    # a checkpoint is loaded with another method (`inference_steps` is the value used)
+    num_inference_steps: int | None = None
     # flow / shortcut: the sampler starts from N(0, sampling_noise_scale^2) noise; 1 is the trained distribution,
     # below 1 a temperature that samples nearer the centre of each mode (README, Every config field)
     sampling_noise_scale: float = 1.0
@@ -290,12 +281,6 @@ class CFVLAConfig(PreTrainedConfig):
             if getattr(self, name) is None:
                 setattr(self, name, value)
         _choice("method", self.method, METHODS)
-        if self.num_inference_steps is None:
-            self.num_inference_steps = (
-                (self.shortcut_map_nfe or SHORTCUT.num_inference_steps)
-                if self.method == "shortcut"
-                else FLOW.num_inference_steps
-            )
         _choice("recipe", self.recipe, RECIPES)
         recipe = RELEASE_RECIPE if self.recipe == "release" else PAPER_RECIPE
         # Fields left unset take the recipe's value; fields set explicitly win over the recipe.
@@ -348,19 +333,16 @@ class CFVLAConfig(PreTrainedConfig):
             raise ValueError(
                 f"log_var_min ({self.log_var_min}) must be below log_var_max ({self.log_var_max})."
             )
-        if self.num_inference_steps < 1:
-            raise ValueError(f"num_inference_steps must be >= 1, got {self.num_inference_steps}.")
+        if self.num_inference_steps is not None and self.num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be >= 1 (or null), got {self.num_inference_steps}.")
         self._validate_noise_scale()
         self._validate_shortcut()
+        self._warn_other_method_settings()
         if self.phase1_steps < 0:
             raise ValueError(f"phase1_steps must be >= 0 (0 skips the warm-up), got {self.phase1_steps}.")
         if self.force_phase not in (None, 1, 2):
             raise ValueError(f"force_phase must be 1, 2 or null, got {self.force_phase}.")
-        if self.force_phase is not None and self.method != "cf":
-            logger.warning(
-                f"force_phase={self.force_phase} has no effect with method={self.method}: only CF trains in phases."
-            )
-        if self.method in ("cf", "mip") and self.num_inference_steps != FLOW.num_inference_steps:
+        if self.method in ("cf", "mip") and self.num_inference_steps not in (None, FLOW.num_inference_steps):
             logger.warning(
                 f"num_inference_steps={self.num_inference_steps} has no effect with method={self.method}, which "
                 "samples with its own fixed passes; it sets the step count of method=flow and method=shortcut."
@@ -423,6 +405,58 @@ class CFVLAConfig(PreTrainedConfig):
                 "average of the frozen base would change nothing. Unset ema_decay (--policy.ema_decay=null)."
             )
         self._validate_pi05()
+
+    @property
+    def inference_steps(self) -> int | None:
+        """The steps the sampler takes: ``num_inference_steps``, or the method's default; None for cf and mip."""
+        settings = settings_from(METHOD_REGISTRY[self.method][1], self)
+        return getattr(settings, "num_inference_steps", None)
+
+    def _warn_other_method_settings(self) -> None:
+        """Log the settings only other methods read that are set away from their defaults: they have no effect.
+
+        A warning, not an error: a checkpoint loaded with another method (``--policy.method=...``) keeps its old
+        method's values in its config.json. ``num_inference_steps`` is warned about on its own.
+        """
+        readers: dict[str, list[str]] = {"recipe": ["cf"]}  # the methods that read each field
+        for method, (_, settings_class) in METHOD_REGISTRY.items():
+            for f in fields(settings_class):
+                readers.setdefault(f.name, []).append(method)
+        defaults = {name: getattr(CFVLAConfig, name, None) for name in readers}
+        defaults.update(
+            {f.name: getattr(s(), f.name) for _, s in METHOD_REGISTRY.values() for f in fields(s)}
+        )
+        unread = {
+            name: ", ".join(methods)
+            for name, methods in readers.items()
+            if self.method not in methods
+            and name != "num_inference_steps"
+            and getattr(self, name) != defaults[name]
+        }
+        if unread:
+            listed = "; ".join(
+                ", ".join(f"{name}={getattr(self, name)!r}" for name, m in unread.items() if m == methods)
+                + f" (read by method={methods})"
+                for methods in dict.fromkeys(unread.values())
+            )
+            logger.warning(
+                f"{listed}: settings of other methods, which have no effect with method={self.method} (a "
+                "checkpoint loaded with another method keeps its old one's values, unused); unset them if they "
+                "were meant for this run."
+            )
+
+    def _refuse_other_backbone_settings(self) -> None:
+        """Refuse a ``<backbone>_*`` field of another backbone set away from its default: it would be ignored."""
+        changed: dict[str, list[str]] = {}
+        for f in fields(self):
+            owner = f.name.split("_", 1)[0]
+            if owner in BACKBONES and owner != self.backbone and getattr(self, f.name) != f.default:
+                changed.setdefault(owner, []).append(f"{f.name}={getattr(self, f.name)!r}")
+        for owner, names in changed.items():
+            raise ValueError(
+                f"{', '.join(names)}: settings of backbone={owner}, which backbone={self.backbone} would ignore (it "
+                f"would train and run without them). Pass --policy.backbone={owner} to use them, or unset them."
+            )
 
     def _validate_noise_scale(self) -> None:
         scale = self.sampling_noise_scale
@@ -488,7 +522,7 @@ class CFVLAConfig(PreTrainedConfig):
                 f"which shortcut_map_nfe={nfe} never trains (it trains 1/{nfe} and the smallest step 1/{grid}): "
                 f"use --policy.shortcut_targets=distill, or shortcut_grid={2 * nfe}."
             )
-        k = self.num_inference_steps
+        k = self.inference_steps
         if k & (k - 1) or k > grid:
             raise ValueError(
                 f"method=shortcut samples with K = 1, 2, 4, ... Euler steps of size 1/K up to shortcut_grid={grid}, "
@@ -551,17 +585,7 @@ class CFVLAConfig(PreTrainedConfig):
                 f"Need 0 < pi05_min_period < pi05_max_period, got {self.pi05_min_period}, {self.pi05_max_period}."
             )
         _choice("pi05_vision_dtype", self.pi05_vision_dtype, PI05_DTYPES)
-        if self.backbone != "pi05":
-            changed = [
-                f"{name}={getattr(self, name)!r}"
-                for name in PI05_ONLY_FIELDS
-                if getattr(self, name) != getattr(type(self), name)
-            ]
-            if changed:
-                raise ValueError(
-                    f"{', '.join(changed)}: pi05 settings, which backbone={self.backbone} would ignore (it would "
-                    "train and run without them). Pass --policy.backbone=pi05 to use them, or unset them."
-                )
+        self._refuse_other_backbone_settings()
         if self.pi05_vision_dtype != "float32" and self.pi05_int8_prefix:
             raise ValueError(
                 "pi05_vision_dtype=bfloat16 and pi05_int8_prefix=true both replace the vision tower's float32 "

@@ -26,7 +26,7 @@ from .configuration_cfvla import NOISE_SCALED_METHODS, CFVLAConfig
 from .ema import WeightAverage
 from .methods import ExpertSpec, Method, make_method
 from .methods.base import ExpertFactory
-from .reload import TRAINED_FOR_FIELDS, changed_fields, check_processor_settings, check_structure, describe
+from .reload import changed_fields, check_processor_settings, check_structure, describe, trained_for_fields
 from .teacher import load_teacher, rows_of
 
 logger = logging.getLogger(__name__)
@@ -559,8 +559,9 @@ class CFVLAPolicy(PreTrainedPolicy):
                 f"CF-VLA: {key} frames are {h}x{w}, but this checkpoint was trained on {th}x{tw} frames. Both are "
                 "resized to the network's input; unless the training frames were themselves resized from this size "
                 "(e.g. metaworld_demos --image-size), the images differ from training in scale and sharpness, "
-                f"which can lower success. Render at the training size then (lerobot-eval: e.g. "
-                f"--env.observation_height={th} --env.observation_width={tw} for LIBERO)."
+                "which can lower success. Render at the training size then (lerobot-eval: "
+                f"--env.observation_height={th} --env.observation_width={tw} for LIBERO, --env.image_size={th} for "
+                "metaworld_fast, cfvla_bypass and cfvla_gates)."
             )
 
     @torch.no_grad()
@@ -626,7 +627,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         policy.__dict__["_loaded_from"] = str(pretrained_name_or_path)
         if adapter is not None:
             policy._become_adapter_base(adapter, config.pretrained_revision)
-        changes = changed_fields(saved or {}, policy.config, TRAINED_FOR_FIELDS) if adapter is None else {}
+        trained_for = trained_for_fields(policy.config)
+        changes = changed_fields(saved or {}, policy.config, trained_for) if adapter is None else {}
         if changes:
             logger.warning(
                 f"{pretrained_name_or_path}: loaded with changed training settings {describe(changes)}."

@@ -26,15 +26,18 @@ PREFIX = "model.backbone."  # where the backbone sits in the policy's module tre
 
 
 def adapted_checkpoint(policy: CFVLAPolicy) -> str | None:
-    """Return the checkpoint an adapter of ``policy`` adapts: its ``pretrained_path``, else its pi0.5 weights."""
+    """Return the checkpoint an adapter of ``policy`` adapts: its ``pretrained_path``, else its pi0.5 weights.
+
+    A local directory is made absolute: the adapter records it, and is loaded later from anywhere.
+    """
     from .backbones import BACKBONES
 
     config = policy.config
-    if config.pretrained_path:
-        return str(config.pretrained_path)
     field = BACKBONES[config.backbone].weights_field
-    value = getattr(config, field) if field else None
-    return str(value) if value else None
+    value = config.pretrained_path or (getattr(config, field) if field else None)
+    if not value:
+        return None
+    return str(Path(value).resolve()) if Path(value).is_dir() else str(value)
 
 
 def full_training_modules(policy: CFVLAPolicy) -> list[str]:

@@ -9,7 +9,8 @@ for. Three kinds of field:
 * ``TRAINED_FOR_FIELDS`` change what the trained network's outputs mean to the sampler (the CF times, the
   coarse input, the phase schedule, the shortcut steps learnt, ...). A checkpoint sampled with another value
   samples garbage, so a policy loaded with one refuses to sample until it has been trained with it (fine-tuning
-  with new values is fine).
+  with new values is fine) Only the fields its method and backbone read count
+  (``trained_for_fields``): a flow checkpoint's ``phase1_steps`` means nothing to it.
 * Every other field may change at load: the inference settings (``num_inference_steps``, ``sampling_noise_scale``,
   ``coarse_inference``, ``fine_step_size``, ``refinement``, ``n_action_steps``, ``device``, compilation), and the
   training-only settings (optimiser, loss weights, shortcut targets) that a fine-tuning run may set anew.
@@ -21,9 +22,11 @@ for. Three kinds of field:
 
 from __future__ import annotations
 
+from dataclasses import fields
 from typing import Any
 
-from .configuration_cfvla import PI05_SIZE_FIELDS
+from .configuration_cfvla import BACKBONES, PI05_SIZE_FIELDS
+from .methods import METHODS
 
 STRUCTURAL_FIELDS = (
     "backbone",
@@ -58,6 +61,18 @@ TRAINED_FOR_FIELDS = (
     "pi05_min_period",
     "pi05_max_period",
 )
+
+
+def trained_for_fields(config: Any) -> tuple[str, ...]:
+    """Return the ``TRAINED_FOR_FIELDS`` that ``config``'s method and backbone read (not another one's)."""
+    of_methods = {f.name for _, settings in METHODS.values() for f in fields(settings)}
+    own = {f.name for f in fields(METHODS[config.method][1])}
+    others = set(BACKBONES) - {config.backbone}
+    return tuple(
+        name
+        for name in TRAINED_FOR_FIELDS
+        if (name in own or name not in of_methods) and name.split("_", 1)[0] not in others
+    )
 
 
 # Read by the saved processors (policy_preprocessor.json), which LeRobot reloads as saved: an override of one of
@@ -140,4 +155,5 @@ __all__ = [
     "check_processor_settings",
     "check_structure",
     "describe",
+    "trained_for_fields",
 ]

@@ -172,3 +172,15 @@ def test_imagenet_weights_are_fetched_for_a_fresh_model_only_not_when_a_checkpoi
     assert asked == [torchvision.models.ResNet18_Weights.DEFAULT]  # a fresh run starts from ImageNet
     CFVLAPolicy.from_pretrained(tmp_path)
     assert asked[1:] == [None]  # reloading the checkpoint downloads nothing (offline evaluation works)
+
+
+def test_an_input_feature_the_env_lacks_is_told_apart_from_an_unprocessed_batch():
+    config = tiny_config()
+    backbone = make_backbone(config, action_dim=2, spec=config.expert_spec)
+    pre, _ = make_cfvla_pre_post_processors(config, tiny_stats())
+    batch = pre(raw_batch(2, with_actions=False))
+    batch.pop("observation.state")  # preprocessed, but the source never gave the state
+    with pytest.raises(KeyError, match=r"the env or dataset does not provide it.*--env\.obs_type="):
+        backbone.encode(batch)
+    with pytest.raises(KeyError, match=r"Run the policy's preprocessor"):
+        backbone.encode(raw_batch(2, with_actions=False))

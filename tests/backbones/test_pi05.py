@@ -690,7 +690,9 @@ def test_vision_dtype_may_change_when_reloading_a_checkpoint(pi05_dir, tmp_path)
 def test_vision_dtype_is_validated_with_what_it_cannot_combine_with():
     with pytest.raises(ValueError, match="Unknown pi05_vision_dtype"):
         tiny_pi05_config(pi05_vision_dtype="float16")
-    with pytest.raises(ValueError, match=r"pi05_vision_dtype='bfloat16': pi05 settings, which backbone=lite"):
+    with pytest.raises(
+        ValueError, match=r"pi05_vision_dtype='bfloat16': settings of backbone=pi05, which backbone=lite"
+    ):
         tiny_pi05_config(backbone="lite", pi05_vision_dtype="bfloat16")
     with pytest.raises(ValueError, match="both replace the vision tower's float32"):
         tiny_pi05_config(pi05_vision_dtype="bfloat16", pi05_int8_prefix=True, device="cpu")

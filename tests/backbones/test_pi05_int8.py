@@ -154,7 +154,7 @@ def test_config_refuses_the_switch_where_it_cannot_run(monkeypatch):
     with pytest.raises(ValueError, match=r"runs on a CPU only.*--policy\.device=cpu"):
         tiny_pi05_config(pi05_int8_prefix=True, device="cuda")
     with pytest.raises(
-        ValueError, match=r"pi05_int8_prefix=True: pi05 settings, which backbone=lite would ignore"
+        ValueError, match=r"pi05_int8_prefix=True: settings of backbone=pi05, which backbone=lite"
     ):
         tiny_pi05_config(pi05_int8_prefix=True, backbone="lite")
     assert tiny_pi05_config(pi05_int8_prefix=True, device="cpu").pi05_int8_prefix

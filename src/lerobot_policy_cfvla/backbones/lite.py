@@ -36,19 +36,20 @@ class LiteContext:
 
 
 def _require(batch: dict, key: str) -> Tensor:
-    if key not in batch:
-        source = (
-            f" '{key}' is one of the policy's input features (config.input_features): evaluate it on an env or "
-            "dataset that provides it (for cfvla_gates trained with closed gates, pass --env.closure_prob, and not "
-            "--env.closure_hidden)."
-            if key == OBS_ENV_STATE
-            else ""
-        )
+    if key in batch:
+        return batch[key]
+    if OBS_LANGUAGE_TOKENS not in batch:  # the preprocessor writes the task tokens: it did not run
         raise KeyError(
             f"The batch has no '{key}'. Run the policy's preprocessor (make_pre_post_processors) on raw "
-            f"observations before calling the policy; got keys {sorted(batch)}.{source}"
+            f"observations before calling the policy; got keys {sorted(batch)}."
         )
-    return batch[key]
+    raise KeyError(
+        f"The batch has no '{key}', one of the policy's input features (config.input_features): the env or dataset "
+        f"does not provide it (got {sorted(batch)}). Evaluate on one that does: for a checkpoint trained on "
+        "MetaWorld's state, --env.type=metaworld_fast --env.obs_type=environment_state_agent_pos; for cfvla_gates "
+        "trained with closed gates, --env.closure_prob, and not --env.closure_hidden; or rename a key with "
+        '--rename_map=\'{"<your key>": "<trained key>"}\'.'
+    )
 
 
 class ConvEncoder(nn.Module):

@@ -1,4 +1,4 @@
-"""Record the scripted expert of the bypass or gates task (``cfvla_bypass`` / ``cfvla_gates``) as a dataset.
+r"""Record the scripted expert of the bypass or gates task (``cfvla_bypass`` / ``cfvla_gates``) as a dataset.
 
 Each episode the expert picks a route at random and follows it; the draw keeps the routes' counts equal (one of
 the routes with the fewest kept episodes, uniformly), so that the data's mean action at the branch line points

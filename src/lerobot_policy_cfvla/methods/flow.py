@@ -27,9 +27,13 @@ class RealTimeChunking:
 class FlowSettings:
     """Flow-matching switches (pi0.5 defaults)."""
 
-    num_inference_steps: int = 10
+    num_inference_steps: int | None = None  # N Euler steps; None: 10 (pi0.5's)
     flow_time_beta_alpha: float = 1.5
     flow_time_beta_beta: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.num_inference_steps is None:
+            self.num_inference_steps = 10
 
 
 def flow_matching_loss(predict: Expert, actions: Tensor, noise: Tensor, time: Tensor) -> Tensor:

@@ -35,7 +35,8 @@ SHORTCUT_TARGETS = ("distill", "consistency")
 class ShortcutSettings:
     """Every shortcut switch (the config fields of the same names; see the README)."""
 
-    num_inference_steps: int = 2  # K: Euler steps of size 1/K at sampling (a power of two <= shortcut_grid)
+    # K: Euler steps of size 1/K at sampling (a power of two <= shortcut_grid); None: shortcut_map_nfe, else 2
+    num_inference_steps: int | None = None
     shortcut_targets: str = "distill"  # "distill" (teacher ODE) or "consistency" (two half steps)
     shortcut_map_fraction: float = 0.5  # share of each batch trained on flow-map targets (the rest: flow)
     shortcut_grid: int = 8  # d_min = 1 / grid; flow-map steps d = 2/grid, 4/grid, ..., 1 (powers of two)
@@ -47,6 +48,10 @@ class ShortcutSettings:
     shortcut_ema_targets: bool = False  # own targets (consistency, distill, no teacher) from the EMA
     flow_time_beta_alpha: float = 1.5  # flow-matching part: t = Beta(alpha, beta) * 0.999 + 0.001 (pi0.5)
     flow_time_beta_beta: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.num_inference_steps is None:
+            self.num_inference_steps = self.shortcut_map_nfe or 2
 
 
 def step_sizes(settings: ShortcutSettings) -> list[float]:
