@@ -102,3 +102,25 @@ def test_a_corrupt_preprocessor_file_is_an_error_naming_it(teacher_dir):
     (teacher_dir / "policy_preprocessor.json").write_text("{not json")
     with pytest.raises(ValueError, match=r"policy_preprocessor\.json of the checkpoint .* is unreadable"):
         saved_normaliser(teacher_dir)
+
+
+def test_a_wrong_teacher_is_named_when_lerobot_train_builds_the_policy_before_its_weights(
+    tmp_path, monkeypatch
+):
+    cf_dir = tmp_path / "cf"
+    CFVLAPolicy(tiny_config(method="cf")).save_pretrained(cf_dir)
+    student = {"method": "shortcut", "shortcut_targets": "distill"}
+    monkeypatch.setattr("sys.argv", ["lerobot-train", "--steps=10"])
+    with pytest.raises(
+        FileNotFoundError, match=r"shortcut_teacher_path='.*nope' could not be read.*not a local directory"
+    ):
+        CFVLAPolicy(tiny_config(shortcut_teacher_path=str(tmp_path / "nope"), **student))
+    with pytest.raises(
+        ValueError, match="trained with method=cf; the distillation teacher must be a method=flow"
+    ):
+        CFVLAPolicy(tiny_config(shortcut_teacher_path=str(cf_dir), **student))
+    monkeypatch.setattr("sys.argv", ["lerobot-eval"])  # evaluating a student needs no teacher
+    assert (
+        CFVLAPolicy(tiny_config(shortcut_teacher_path=str(tmp_path / "nope"), **student)).config.method
+        == "shortcut"
+    )

@@ -27,7 +27,7 @@ from .ema import WeightAverage
 from .methods import ExpertSpec, Method, make_method
 from .methods.base import ExpertFactory
 from .reload import changed_fields, check_processor_settings, check_structure, describe, trained_for_fields
-from .teacher import load_teacher, rows_of
+from .teacher import load_teacher, rows_of, teacher_checkpoint
 
 logger = logging.getLogger(__name__)
 
@@ -168,6 +168,10 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.config: CFVLAConfig = config
         self.action_dim = config.output_features[ACTION].shape[0]
         self.method: Method = make_method(config)
+        if self.method.needs_teacher and lerobot_train_run() is not None:
+            teacher_checkpoint(
+                config
+            )  # a wrong teacher is named before the weights load, not at the first step
         self.model = CFVLAModel(config, self.action_dim, self.method.spec)
         # The EMA is identical on every process (updated from the synced weights): DDP need not send it.
         if self.model.ema is not None:

@@ -42,17 +42,12 @@ SHARED_FIELDS = (
 )
 
 
-def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict | None = None) -> CFVLAPolicy:
-    """Build the frozen teacher named by ``config.shortcut_teacher_path`` on ``device``.
+def teacher_checkpoint(config: CFVLAConfig) -> dict:
+    """Return the saved config of ``config.shortcut_teacher_path`` once it is known to be a usable teacher's.
 
-    It must read the student's batch as its own: same features and chunks (compared with its saved config), same
-    normalisation modes, and the same normalisation statistics as ``dataset_stats`` (compared with the
-    statistics saved in its preprocessor, from a local checkpoint directory or the hub).
+    Reads config.json only: the checks that need no weights, so that ``lerobot-train`` can make them before it
+    builds the policy (``load_teacher`` makes them again, then loads it).
     """
-    from lerobot.configs.policies import PreTrainedConfig
-
-    from .modeling_cfvla import CFVLAPolicy
-
     path = config.shortcut_teacher_path
     fix = (
         "point it at a method=flow CF-VLA checkpoint (checkpoints/<step>/pretrained_model) or a pi0.5 "
@@ -68,6 +63,32 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
         if config.backbone != "pi05":
             raise ValueError(f"The teacher {path} is a pi0.5 checkpoint: it needs backbone=pi05.")
         _check_features(config, saved, path)
+    elif saved.get("type") == "cfvla":
+        if saved.get("method") != "flow":
+            raise ValueError(
+                f"The teacher {path} was trained with method={saved.get('method')}; the distillation teacher must "
+                "be a method=flow checkpoint (its velocity field is integrated over each step)."
+            )
+    else:
+        raise ValueError(
+            f"The teacher {path} is a {saved.get('type')!r} checkpoint; use a cfvla or pi05 one."
+        )
+    return saved
+
+
+def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict | None = None) -> CFVLAPolicy:
+    """Build the frozen teacher named by ``config.shortcut_teacher_path`` on ``device``.
+
+    It must read the student's batch as its own: same features and chunks (compared with its saved config), same
+    normalisation modes, and the same normalisation statistics as ``dataset_stats`` (compared with the
+    statistics saved in its preprocessor, from a local checkpoint directory or the hub).
+    """
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from .modeling_cfvla import CFVLAPolicy
+
+    path = config.shortcut_teacher_path
+    if teacher_checkpoint(config).get("type") == "pi05":
         teacher_config = copy.deepcopy(config)
         teacher_config.method = "flow"
         teacher_config.pi05_weights = str(path)
@@ -77,12 +98,7 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
         teacher_config.pi05_vision_dtype = "float32"
         teacher_config.ema_decay = None  # the student's setting: a frozen teacher has nothing to average
         teacher = CFVLAPolicy(teacher_config)
-    elif saved.get("type") == "cfvla":
-        if saved.get("method") != "flow":
-            raise ValueError(
-                f"The teacher {path} was trained with method={saved.get('method')}; the distillation teacher must "
-                "be a method=flow checkpoint (its velocity field is integrated over each step)."
-            )
+    else:
         teacher_config = PreTrainedConfig.from_pretrained(
             str(path),
             cli_overrides=[
@@ -93,10 +109,6 @@ def load_teacher(config: CFVLAConfig, device: torch.device, dataset_stats: dict 
         )
         teacher = CFVLAPolicy.from_pretrained(path, config=teacher_config)
         check_compatible(config, teacher.config, path)
-    else:
-        raise ValueError(
-            f"The teacher {path} is a {saved.get('type')!r} checkpoint; use a cfvla or pi05 one."
-        )
     check_statistics(config, dataset_stats, path)
     teacher.to(device).eval()
     teacher.model.keep_only_average()  # a teacher trained with an EMA teaches with it, as it is evaluated
