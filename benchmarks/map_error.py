@@ -15,7 +15,8 @@ scored by its mean squared error to it, in the policy's normalised action space:
     python benchmarks/map_error.py --bypass-seed 0 --rows shortcut_ft2,shortcut_ftnfeall2   # the bypass tier's
     python benchmarks/map_error.py --task gates --bypass-seed 0 --rows shortcut_ft2          # the gates tier's
 
-A checkpoint without ``@NFE`` samples at its saved ``num_inference_steps``. With ``--bypass-seed`` the teacher is
+A checkpoint without ``@NFE`` samples at its saved step count (``num_inference_steps``, or its method's default).
+With ``--bypass-seed`` the teacher is
 the bypass tier's ``flow10`` checkpoint of that training seed, each row its cached checkpoint of that seed sampled
 as the row samples, and the data the tier's demos (every checkpoint must be on disk: the tier retrains lost ones);
 ``--task gates`` reads the same tier on the gates task (``benchmarks/results/gates_full``); ``--task gates_closed``
@@ -240,7 +241,7 @@ def main(argv: list[str] | None = None) -> None:
     teacher_targets = [(None, str(args.teacher), {"num_inference_steps": n}) for n in TEACHER_NFES]
     for row, path, overrides in teacher_targets + targets:
         policy, _, _ = load_policy(path, overrides, None, dataset.meta)  # the method is built at load
-        nfe = policy.config.inference_steps
+        nfe = int(policy.method.num_evaluations(policy.trained_steps))
         entry = {"checkpoint": path, "label": f"{policy.config.method} NFE {nfe}", "nfe": nfe, "row": row}
         result["samplers"].append(entry | scores(endpoints(policy, batch, noise), reference))
     result["seconds"] = round(time.perf_counter() - start, 1)

@@ -855,3 +855,25 @@ def test_a_kept_average_survives_a_later_load(make_policy):
     policy.model.keep_only_average()
     policy.load_state_dict(state)  # the load hooks have no average to move any more
     assert policy.model.ema is None
+
+
+def test_a_checkpoint_saved_with_another_backbones_sizes_loads_once_they_are_reset(tmp_path):
+    """Older versions saved lite sizes in a pi05 config.json (unused): refused, then loadable with the named reset."""
+    import json
+
+    from helpers import tiny_pi05_config
+    from lerobot.configs.policies import PreTrainedConfig
+
+    CFVLAPolicy(tiny_pi05_config()).save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps({**saved, "lite_dim": 32}))
+    with pytest.raises(Exception) as refused:
+        PreTrainedConfig.from_pretrained(tmp_path)
+    message = str(refused.value.__cause__ or refused.value)
+    assert "lite_dim=32: settings of backbone=lite" in message and "--policy.lite_dim=192" in message
+    config = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=["--lite_dim=192"])
+    assert (
+        CFVLAPolicy.from_pretrained(tmp_path, config=config).config.lite_dim == 192
+    )  # not structural for pi05
+    with pytest.raises(ValueError, match=r"other network sizes.*pi05_vlm_depth=1 \(saved: 2\)"):
+        CFVLAPolicy.from_pretrained(tmp_path, config=tiny_pi05_config(pi05_vlm_depth=1))  # its own sizes are

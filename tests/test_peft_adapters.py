@@ -155,3 +155,19 @@ def test_the_adapters_recorded_base_is_absolute_for_a_local_checkpoint(tmp_path,
         config=SimpleNamespace(pretrained_path=None, backbone="pi05", pi05_weights="lerobot/pi05_base")
     )
     assert adapted_checkpoint(hub) == "lerobot/pi05_base"  # a hub id stays as given
+
+
+def test_a_lora_run_on_a_relative_checkpoint_path_records_it_absolute(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from helpers import tiny_config
+
+    monkeypatch.chdir(tmp_path)
+    CFVLAPolicy(tiny_config(method="flow")).save_pretrained(tmp_path / "outputs" / "flow")
+    config = tiny_config(method="flow")
+    config.pretrained_path = Path("outputs/flow")  # as lerobot-train sets --policy.path
+    policy = CFVLAPolicy.from_pretrained("outputs/flow", config=config)
+    wrapped = policy.wrap_with_peft(peft_cli_overrides={"method_type": "lora", "r": 4})
+    wrapped.save_pretrained(tmp_path / "adapter")
+    saved = json.loads((tmp_path / "adapter" / "adapter_config.json").read_text())
+    assert saved["base_model_name_or_path"] == str(tmp_path / "outputs" / "flow")

@@ -111,6 +111,11 @@ OPTIMIZER_DEFAULTS = {
 }
 
 
+def _flag(value: object) -> str:
+    """``value`` as a draccus command-line value (null, true/false, the number or string)."""
+    return "null" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
+
+
 def _choice(name: str, value: object, choices: tuple) -> None:
     if value not in choices:
         raise ValueError(f"Unknown {name} {value!r}. Choose one of {list(choices)}: --policy.{name}=<value>.")
@@ -416,7 +421,8 @@ class CFVLAConfig(PreTrainedConfig):
         """Log the settings only other methods read that are set away from their defaults: they have no effect.
 
         A warning, not an error: a checkpoint loaded with another method (``--policy.method=...``) keeps its old
-        method's values in its config.json. ``num_inference_steps`` is warned about on its own.
+        method's values in its config.json. ``num_inference_steps`` is warned about on its own, and the shortcut
+        teacher, EMA-target and map-NFE fields are refused in ``_validate_shortcut``.
         """
         readers: dict[str, list[str]] = {"recipe": ["cf"]}  # the methods that read each field
         for method, (_, settings_class) in METHOD_REGISTRY.items():
@@ -441,21 +447,24 @@ class CFVLAConfig(PreTrainedConfig):
             )
             logger.warning(
                 f"{listed}: settings of other methods, which have no effect with method={self.method} (a "
-                "checkpoint loaded with another method keeps its old one's values, unused); unset them if they "
-                "were meant for this run."
+                "checkpoint loaded with another method keeps its old one's values, unused). Unset them, or pass "
+                "the method that reads them if they were meant for this run."
             )
 
     def _refuse_other_backbone_settings(self) -> None:
         """Refuse a ``<backbone>_*`` field of another backbone set away from its default: it would be ignored."""
-        changed: dict[str, list[str]] = {}
+        changed: dict[str, list] = {}
         for f in fields(self):
             owner = f.name.split("_", 1)[0]
             if owner in BACKBONES and owner != self.backbone and getattr(self, f.name) != f.default:
-                changed.setdefault(owner, []).append(f"{f.name}={getattr(self, f.name)!r}")
-        for owner, names in changed.items():
+                changed.setdefault(owner, []).append(f)
+        for owner, unused in changed.items():
+            resets = " ".join(f"--policy.{f.name}={_flag(f.default)}" for f in unused)
             raise ValueError(
-                f"{', '.join(names)}: settings of backbone={owner}, which backbone={self.backbone} would ignore (it "
-                f"would train and run without them). Pass --policy.backbone={owner} to use them, or unset them."
+                f"{', '.join(f'{f.name}={getattr(self, f.name)!r}' for f in unused)}: settings of backbone={owner}, "
+                f"which backbone={self.backbone} would ignore (it would train and run without them). Pass "
+                f"--policy.backbone={owner} to use them, or unset them (for a checkpoint whose config.json holds "
+                f"them: {resets}; a checkpoint's own backbone cannot change)."
             )
 
     def _validate_noise_scale(self) -> None:

@@ -324,8 +324,12 @@ class CFVLAPolicy(PreTrainedPolicy):
                 f"ema_decay={self.config.ema_decay} cannot train with --peft: an adapter checkpoint holds no EMA "
                 "of the weights. Unset ema_decay (--policy.ema_decay=null) for a LoRA run."
             )
-        self.name_or_path = adapted_checkpoint(self)  # PEFT's base_model_name_or_path
-        return super().wrap_with_peft(peft_config=peft_config, peft_cli_overrides=peft_cli_overrides)
+        base = adapted_checkpoint(self)
+        self.name_or_path = base  # PEFT's base_model_name_or_path (LeRobot's wrapping may reset it)
+        wrapped = super().wrap_with_peft(peft_config=peft_config, peft_cli_overrides=peft_cli_overrides)
+        for adapter_config in wrapped.peft_config.values():  # LeRobot records pretrained_path as given
+            adapter_config.base_model_name_or_path = base
+        return wrapped
 
     def _get_default_peft_targets(self) -> dict[str, Any] | None:
         from .peft_adapters import default_peft_targets

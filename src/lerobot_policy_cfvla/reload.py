@@ -10,7 +10,7 @@ for. Three kinds of field:
   coarse input, the phase schedule, the shortcut steps learnt, ...). A checkpoint sampled with another value
   samples garbage, so a policy loaded with one refuses to sample until it has been trained with it (fine-tuning
   with new values is fine) Only the fields its method and backbone read count
-  (``trained_for_fields``): a flow checkpoint's ``phase1_steps`` means nothing to it.
+  (``trained_for_fields``). A flow checkpoint's ``phase1_steps`` means nothing to it.
 * Every other field may change at load: the inference settings (``num_inference_steps``, ``sampling_noise_scale``,
   ``coarse_inference``, ``fine_step_size``, ``refinement``, ``n_action_steps``, ``device``, compilation), and the
   training-only settings (optimiser, loss weights, shortcut targets) that a fine-tuning run may set anew.
@@ -67,12 +67,8 @@ def trained_for_fields(config: Any) -> tuple[str, ...]:
     """Return the ``TRAINED_FOR_FIELDS`` that ``config``'s method and backbone read (not another one's)."""
     of_methods = {f.name for _, settings in METHODS.values() for f in fields(settings)}
     own = {f.name for f in fields(METHODS[config.method][1])}
-    others = set(BACKBONES) - {config.backbone}
-    return tuple(
-        name
-        for name in TRAINED_FOR_FIELDS
-        if (name in own or name not in of_methods) and name.split("_", 1)[0] not in others
-    )
+    of_method = tuple(name for name in TRAINED_FOR_FIELDS if name in own or name not in of_methods)
+    return _of_backbone(of_method, config.backbone)
 
 
 # Read by the saved processors (policy_preprocessor.json), which LeRobot reloads as saved: an override of one of
@@ -108,9 +104,20 @@ def describe(changes: dict[str, tuple[Any, Any]]) -> str:
     return ", ".join(f"{name}={now!r} (saved: {was!r})" for name, (was, now) in changes.items())
 
 
+def _of_backbone(names: tuple[str, ...], backbone: str) -> tuple[str, ...]:
+    """Return the ``names`` that are not another backbone's fields (``<backbone>_*``)."""
+    others = set(BACKBONES) - {backbone}
+    return tuple(name for name in names if name.split("_", 1)[0] not in others)
+
+
 def check_structure(saved: dict[str, Any], config: Any, path: str) -> None:
-    """Refuse a change of a field that shapes the network (the saved weights could not load), or of ``recipe``."""
-    changes = changed_fields(saved, config, STRUCTURAL_FIELDS)
+    """Refuse a change of a field that shapes the network (the saved weights could not load), or of ``recipe``.
+
+    Another backbone's sizes shape nothing, so they may change (back to their defaults, say).
+    """
+    changes = changed_fields(
+        saved, config, _of_backbone(STRUCTURAL_FIELDS, saved.get("backbone", config.backbone))
+    )
     if changes:
         raise ValueError(
             f"The checkpoint {path} was saved with other network sizes than this config asks for: "
