@@ -31,6 +31,32 @@ COARSE_INFERENCE = ("sample", "mean")
 RECIPES = ("paper", "release")
 # the methods whose sampler starts from the drawn noise, so that sampling_noise_scale means something
 NOISE_SCALED_METHODS = ("flow", "shortcut")
+
+
+def _method_fields() -> tuple[dict[str, tuple[str, ...]], dict[str, object]]:
+    """``({field: the methods that read it}, {field: its default})`` from the methods' settings dataclasses.
+
+    ``recipe`` counts as a CF field: it fills CF's coarse and fine settings.
+    """
+    readers: dict[str, tuple[str, ...]] = {"recipe": ("cf",)}
+    defaults: dict[str, object] = {"recipe": "paper"}
+    for method, (_, settings_class) in METHOD_REGISTRY.items():
+        settings = settings_class()
+        for f in fields(settings_class):
+            readers[f.name] = (*readers.get(f.name, ()), method)
+            defaults.setdefault(f.name, getattr(settings, f.name))
+    return readers, defaults
+
+
+METHOD_FIELD_READERS, METHOD_FIELD_DEFAULTS = _method_fields()
+
+
+def backbone_of(name: str) -> str | None:
+    """Return the backbone whose setting the config field ``name`` is (``<backbone>_*``), or None if shared."""
+    owner = name.split("_", 1)[0]
+    return owner if owner in BACKBONES else None
+
+
 EMPTY_CAMERA_TAG = (
     "empty_camera"  # pi05_empty_cameras adds observation.images.empty_camera_<i> (always padding)
 )
@@ -424,20 +450,12 @@ class CFVLAConfig(PreTrainedConfig):
         method's values in its config.json. ``num_inference_steps`` is warned about on its own, and the shortcut
         teacher, EMA-target and map-NFE fields are refused in ``_validate_shortcut``.
         """
-        readers: dict[str, list[str]] = {"recipe": ["cf"]}  # the methods that read each field
-        for method, (_, settings_class) in METHOD_REGISTRY.items():
-            for f in fields(settings_class):
-                readers.setdefault(f.name, []).append(method)
-        defaults = {name: getattr(CFVLAConfig, name, None) for name in readers}
-        defaults.update(
-            {f.name: getattr(s(), f.name) for _, s in METHOD_REGISTRY.values() for f in fields(s)}
-        )
         unread = {
             name: ", ".join(methods)
-            for name, methods in readers.items()
+            for name, methods in METHOD_FIELD_READERS.items()
             if self.method not in methods
             and name != "num_inference_steps"
-            and getattr(self, name) != defaults[name]
+            and getattr(self, name) != METHOD_FIELD_DEFAULTS[name]
         }
         if unread:
             listed = "; ".join(
@@ -455,8 +473,8 @@ class CFVLAConfig(PreTrainedConfig):
         """Refuse a ``<backbone>_*`` field of another backbone set away from its default: it would be ignored."""
         changed: dict[str, list] = {}
         for f in fields(self):
-            owner = f.name.split("_", 1)[0]
-            if owner in BACKBONES and owner != self.backbone and getattr(self, f.name) != f.default:
+            owner = backbone_of(f.name)
+            if owner not in (None, self.backbone) and getattr(self, f.name) != f.default:
                 changed.setdefault(owner, []).append(f)
         for owner, unused in changed.items():
             resets = " ".join(f"--policy.{f.name}={_flag(f.default)}" for f in unused)

@@ -169,9 +169,8 @@ class CFVLAPolicy(PreTrainedPolicy):
         self.action_dim = config.output_features[ACTION].shape[0]
         self.method: Method = make_method(config)
         if self.method.needs_teacher and lerobot_train_run() is not None:
-            teacher_checkpoint(
-                config
-            )  # a wrong teacher is named before the weights load, not at the first step
+            # a wrong teacher is named before the weights load, not at the first step
+            teacher_checkpoint(config)
         self.model = CFVLAModel(config, self.action_dim, self.method.spec)
         # The EMA is identical on every process (updated from the synced weights): DDP need not send it.
         if self.model.ema is not None:

@@ -9,7 +9,7 @@ for. Three kinds of field:
 * ``TRAINED_FOR_FIELDS`` change what the trained network's outputs mean to the sampler (the CF times, the
   coarse input, the phase schedule, the shortcut steps learnt, ...). A checkpoint sampled with another value
   samples garbage, so a policy loaded with one refuses to sample until it has been trained with it (fine-tuning
-  with new values is fine) Only the fields its method and backbone read count
+  with new values is fine). Only the fields its method and backbone read count
   (``trained_for_fields``). A flow checkpoint's ``phase1_steps`` means nothing to it.
 * Every other field may change at load: the inference settings (``num_inference_steps``, ``sampling_noise_scale``,
   ``coarse_inference``, ``fine_step_size``, ``refinement``, ``n_action_steps``, ``device``, compilation), and the
@@ -22,11 +22,9 @@ for. Three kinds of field:
 
 from __future__ import annotations
 
-from dataclasses import fields
 from typing import Any
 
-from .configuration_cfvla import BACKBONES, PI05_SIZE_FIELDS
-from .methods import METHODS
+from .configuration_cfvla import METHOD_FIELD_READERS, PI05_SIZE_FIELDS, backbone_of
 
 STRUCTURAL_FIELDS = (
     "backbone",
@@ -65,9 +63,11 @@ TRAINED_FOR_FIELDS = (
 
 def trained_for_fields(config: Any) -> tuple[str, ...]:
     """Return the ``TRAINED_FOR_FIELDS`` that ``config``'s method and backbone read (not another one's)."""
-    of_methods = {f.name for _, settings in METHODS.values() for f in fields(settings)}
-    own = {f.name for f in fields(METHODS[config.method][1])}
-    of_method = tuple(name for name in TRAINED_FOR_FIELDS if name in own or name not in of_methods)
+    of_method = tuple(
+        name
+        for name in TRAINED_FOR_FIELDS
+        if config.method in METHOD_FIELD_READERS.get(name, (config.method,))
+    )
     return _of_backbone(of_method, config.backbone)
 
 
@@ -106,8 +106,7 @@ def describe(changes: dict[str, tuple[Any, Any]]) -> str:
 
 def _of_backbone(names: tuple[str, ...], backbone: str) -> tuple[str, ...]:
     """Return the ``names`` that are not another backbone's fields (``<backbone>_*``)."""
-    others = set(BACKBONES) - {backbone}
-    return tuple(name for name in names if name.split("_", 1)[0] not in others)
+    return tuple(name for name in names if backbone_of(name) in (None, backbone))
 
 
 def check_structure(saved: dict[str, Any], config: Any, path: str) -> None:

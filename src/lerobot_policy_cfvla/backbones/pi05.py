@@ -41,9 +41,8 @@ from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TO
 from torch import Tensor, nn
 from transformers.cache_utils import DynamicCache
 
-from ..configuration_cfvla import EMPTY_CAMERA_TAG, CFVLAConfig
+from ..configuration_cfvla import EMPTY_CAMERA_TAG, FLOW, CFVLAConfig
 from ..methods.base import ExpertSpec, Prediction
-from ..methods.flow import FlowSettings
 from .base import Backbone, camera_images
 from .pi05_checkpoint import load_pi05_weights
 from .pi05_fast_paths import (
@@ -96,7 +95,7 @@ def pi05_config(config: CFVLAConfig) -> PI05Config:
         n_action_steps=config.n_action_steps,
         max_action_dim=config.max_action_dim,
         max_state_dim=config.pi05_max_state_dim,
-        num_inference_steps=config.inference_steps or FlowSettings().num_inference_steps,
+        num_inference_steps=config.inference_steps or FLOW.num_inference_steps,
         time_sampling_beta_alpha=config.flow_time_beta_alpha,
         time_sampling_beta_beta=config.flow_time_beta_beta,
         min_period=config.pi05_min_period,
