@@ -234,7 +234,19 @@ def synthetic_batch(
 
 def synchronize(device: str) -> None:
     if device.startswith("cuda"):
-        torch.cuda.synchronize()
+        torch.cuda.synchronize(torch.device(device))
+
+
+# The highest CUDA allocation seen so far (MB): transient_memory_mb resets the allocator's own peak per call.
+_CUDA_PEAK_MB = [0.0]
+
+
+def peak_cuda_mb(device: str) -> float | None:
+    """Peak memory the torch allocator held on ``device`` over the run (weights included); None off CUDA."""
+    if not device.startswith("cuda"):
+        return None
+    _CUDA_PEAK_MB[0] = max(_CUDA_PEAK_MB[0], torch.cuda.max_memory_allocated(torch.device(device)) / 2**20)
+    return _CUDA_PEAK_MB[0]
 
 
 def timed(fns: dict, args: argparse.Namespace, on_repeat, memory: dict) -> dict:
@@ -288,7 +300,7 @@ def environment(args: argparse.Namespace) -> dict[str, str | int]:
     if args.device.startswith("cuda"):
         device_name = torch.cuda.get_device_name(torch.device(args.device))
     else:
-        device_name = platform.processor() or platform.machine()
+        device_name = cpu_model() or platform.processor() or platform.machine()
     import lerobot
 
     return {
@@ -301,6 +313,15 @@ def environment(args: argparse.Namespace) -> dict[str, str | int]:
         "cpu_count": len(__import__("os").sched_getaffinity(0)),
         "torch_threads": torch.get_num_threads(),
     }
+
+
+def cpu_model() -> str:
+    """The CPU's model name from ``/proc/cpuinfo`` (Linux), or "" (``platform.processor()`` is often empty)."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            return next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), "")
+    except OSError:
+        return ""
 
 
 def lerobot_pi05_policy(policy: CFVLAPolicy):
@@ -353,11 +374,14 @@ def transient_memory_mb(fn, device: str) -> float:
 
     if device.startswith("cuda"):
         synchronize(device)
-        before = torch.cuda.memory_allocated()
-        torch.cuda.reset_peak_memory_stats()
+        peak_cuda_mb(device)  # keep the run's peak before the allocator's is reset
+        cuda = torch.device(device)
+        before = torch.cuda.memory_allocated(cuda)
+        torch.cuda.reset_peak_memory_stats(cuda)
         fn()
         synchronize(device)
-        return (torch.cuda.max_memory_allocated() - before) / 2**20
+        peak_cuda_mb(device)
+        return (torch.cuda.max_memory_allocated(cuda) - before) / 2**20
     before, peak, done = current_rss_mb(), [0.0], threading.Event()
 
     def sample() -> None:
@@ -559,6 +583,7 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
         by_row = {r["row"]: r for r in results if r["batch_size"] == batch_size}
         report["ratios"][str(batch_size)] = ratios_of(by_row)
         report["peak_rss_mb"] = peak_rss_mb()
+        report["peak_cuda_mb"] = peak_cuda_mb(args.device)
         write(report)
 
     timed(fns, args, on_repeat, memory)
@@ -627,6 +652,7 @@ def run(args: argparse.Namespace, write=None) -> dict:
     if converted_rows:
         measure_converted(policy, rows_of, converted_rows, report, write)
     report["peak_rss_mb"] = peak_rss_mb()
+    report["peak_cuda_mb"] = peak_cuda_mb(args.device)
     report["complete"] = True
     write(report)
     return report
@@ -739,6 +765,7 @@ def dtype_diff(args: argparse.Namespace) -> dict:
         "dtype_diff": diffs,
         "prefix_cache_relative_l2": cache_difference(fp32_cache, rows.context.past_key_values),
         "peak_rss_mb": peak_rss_mb(),
+        "peak_cuda_mb": peak_cuda_mb(args.device),
         "complete": True,
     }
 
@@ -799,9 +826,11 @@ def table(report: dict) -> str:
                 f"mean abs {mean_abs:.2e}, relative L2 {diff['cf2_relative_l2']:.2e} "
                 f"(action std {diff['cf2_action_std']:.2f})"
             )
+    cuda = report.get("peak_cuda_mb")
     lines.append(
-        f"peak RSS {report.get('peak_rss_mb', 0):.0f} MB (one process, one copy of the weights for every row); "
-        + ("complete" if report["complete"] else "PARTIAL: the run stopped early")
+        (f"peak GPU memory {cuda:.0f} MB (torch's allocator, weights included); " if cuda is not None else "")
+        + f"peak host RSS {report.get('peak_rss_mb', 0):.0f} MB (one process, one copy of the weights for every "
+        "row); " + ("complete" if report["complete"] else "PARTIAL: the run stopped early")
     )
     return "\n".join(lines)
 

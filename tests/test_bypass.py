@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 import torch
-from route_demos import closed_loop, demo_chunks
 
+from benchmarks.common.route_demos import closed_loop, demo_chunks
 from lerobot_policy_cfvla.bypass import BYPASS, TASK, BypassEnv, BypassEnvConfig, expert_action
 
 

@@ -6,8 +6,8 @@ from functools import partial
 
 import numpy as np
 import pytest
-from route_demos import closed_loop, demo_chunks
 
+from benchmarks.common.route_demos import closed_loop, demo_chunks
 from lerobot_policy_cfvla.gates import (
     CLOSED_PAIRS,
     GATES,
@@ -76,8 +76,8 @@ def test_a_mean_policy_collides_and_one_neighbours_chunk_passes():
     demo states) hits a post; one of those neighbours' chunks (a sampler that keeps the modes) passes.
 
     A partial blend of two neighbours' chunks is not compared with the bypass task here: a 3:1 blend collided in
-    10 against 5 of 40 episodes when this test was first written, but over 200 episodes (2026-12-24, on a machine
-    whose float rounding gave 5 against 6 of the first 40) it collided in 33 here and 35 there: no difference."""
+    10 against 5 of 40 episodes when this test was first written, but over 200 episodes it collided in 33 here and
+    29 there (benchmarks/blend_probe.py, results/blend_probe.json): no difference."""
     states, chunks = demo_chunks(GatesEnv, 200)
 
     def neighbours(position):

@@ -525,6 +525,9 @@ class CFVLAPolicy(PreTrainedPolicy):
         if not self.__dict__.get("_image_sizes_checked"):
             self._warn_on_other_image_sizes(batch)
         guidance = self._rtc_guidance(kwargs)
+        # sampled as trained: with the phase of the last step taken (a run of exactly phase1_steps is Phase I);
+        # read before the prefix pass, so that on a GPU this host read waits for nothing queued
+        step = max(self.trained_steps - 1, 0)
         context = self.model.backbone.encode(batch)
         noise = kwargs.get("noise")  # (B, H, A) or (B, H, chunk_dim); missing dims are zero
         dim = self.model.backbone.chunk_dim
@@ -541,8 +544,6 @@ class CFVLAPolicy(PreTrainedPolicy):
                     )
                 noise = noise * scale
         noise = F.pad(noise, (0, dim - noise.shape[-1]))
-        # sampled as trained: with the phase of the last step taken (a run of exactly phase1_steps is Phase I)
-        step = max(self.trained_steps - 1, 0)
         expert = self.model.backbone.expert(context)
         if guidance is None:
             chunk = self.method.sample(expert, noise, step)

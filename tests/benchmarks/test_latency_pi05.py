@@ -54,6 +54,10 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
     assert "| lerobot PI05Policy | 10 | 1 |" in text and "| shortcut | 2 | 2 |" in text
     assert "| cf, int8 prefix | 2 | 2 |" in text and "batch 2 int8 vs float cf chunk" in text
     assert "target sampling_cf2_over_lerobot_pi05 <= 0.2" in text and "PARTIAL" not in text
+    # on a CPU no GPU peak is reported, and the machine is named by its CPU model where Linux gives one
+    assert report["peak_cuda_mb"] is None and "peak GPU memory" not in text and "peak host RSS" in text
+    model = latency_pi05.cpu_model()
+    assert report["environment"]["device_name"] == (model or report["environment"]["device_name"])
     assert "PARTIAL" in latency_pi05.table(partial[0])
     latency_pi05.plot(report, tmp_path / "latency.png")
     assert (tmp_path / "latency.png").stat().st_size > 10_000

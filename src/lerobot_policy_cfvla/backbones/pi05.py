@@ -153,7 +153,7 @@ def warn_if_bf16_is_emulated(device: torch.device) -> None:
     """Warn when bf16 weights run on a CPU without bf16 matrix instructions.
 
     There torch's bf16 matrix products are far slower than float32 ones (benchmarks/results/latency_full_cpu_*:
-    ~4x at full size on an AVX2 EPYC).
+    4-6x for action sampling at full size on an AVX2 EPYC).
     """
     if device.type == "cpu" and cpu_has_bf16_matmul() is False:
         logger.warning(

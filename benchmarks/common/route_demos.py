@@ -1,4 +1,4 @@
-"""Noisy expert demos and a closed-loop runner for the route tasks (bypass, gates), shared by their tests."""
+"""Noisy expert demos and a closed-loop runner for the route tasks (bypass, gates): their tests and the blend probe."""
 
 from collections import Counter
 from collections.abc import Callable
