@@ -9,6 +9,8 @@ PNG. Rows marked "LeRobot's pass" run the plugin's sampler with the exact shortc
 before/after of those switches. The prompt is ``--prompt-tokens`` real tokens right-padded to the tokenizer's 200,
 as pi0.5's tokenizer pads every prompt; rows with the shortcuts on drop the padding from their prefix pass, while
 ``PI05Policy`` and the "LeRobot's pass" rows run all 200 positions (at 200 real tokens there is nothing to drop). Rows
+marked "sdpa" run the cached Gemma passes on torch's scaled-dot-product attention (``pi05_attention=sdpa``, same
+numbers up to float rounding) instead of the eager kernel LeRobot forces: cf, and ``PI05Policy`` on it alike. Rows
 marked "int8 prefix" (``pi05_int8_prefix``, approximate, CPU) or "vision bf16" (``pi05_vision_dtype=bfloat16``,
 approximate) run last: converting the prefix in place cannot be undone, so every float row is timed first, then
 the prefix is converted and those rows are timed on the same process and inputs; their actions are compared with
@@ -52,6 +54,9 @@ LEROBOT_LABEL = "lerobot PI05Policy"
 PLAIN = ", LeRobot's pass"  # label suffix of the rows with the pi05_fast_paths shortcuts off
 INT8 = ", int8 prefix"  # label suffix of the rows with pi05_int8_prefix on
 VISION_BF16 = ", vision bf16"  # label suffix of the rows with pi05_vision_dtype=bfloat16
+SDPA = (
+    ", sdpa"  # label suffix of the rows with pi05_attention=sdpa (LeRobot's row: its pass on the sdpa kernel)
+)
 # How a row's prefix is computed: as built, or converted in place after every "float" row ran (one conversion per run)
 PHASES = ("float", "vision_bf16", "int8")
 
@@ -62,6 +67,7 @@ class Row(NamedTuple):
     nfe: int
     fast: bool  # the pi05_fast_paths shortcuts on
     phase: str = "float"  # one of PHASES
+    attention: str = "eager"  # pi05_attention of the row's cached Gemma passes
 
     @property
     def int8(self) -> bool:
@@ -76,6 +82,8 @@ ROWS = {
     "cf2_plain": Row("cf" + PLAIN, "cf", 2, False),
     "flow10_plain": Row("flow" + PLAIN, "flow", 10, False),
     "lerobot10": Row(LEROBOT_LABEL, None, 10, False),
+    "cf2_sdpa": Row("cf" + SDPA, "cf", 2, True, attention="sdpa"),
+    "lerobot10_sdpa": Row(LEROBOT_LABEL + SDPA, None, 10, False, attention="sdpa"),  # like for like
     "cf2_int8": Row("cf" + INT8, "cf", 2, True, phase="int8"),
     "shortcut2_int8": Row("shortcut" + INT8, "shortcut", 2, True, phase="int8"),
     "lerobot10_int8": Row(
@@ -435,6 +443,7 @@ class Rows:
         )  # only cf has a variance head
         self.backbone.read_only_prefix_cache = self.backbone.reuse_time_conditioning = spec.fast
         self.backbone.drop_prefix_padding = spec.fast  # compiled sampling keeps the padding (the backbone)
+        self.backbone.attention = spec.attention
 
     @property
     def context(self):
@@ -498,6 +507,9 @@ def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
         "flow10_over_lerobot_pi05": ("flow10", "lerobot10"),
         "cf2_over_flow10": ("cf2", "flow10"),
         "cf2_fast_over_plain": ("cf2", "cf2_plain"),
+        "cf2_sdpa_over_cf2": ("cf2_sdpa", "cf2"),
+        "cf2_sdpa_over_lerobot_pi05": ("cf2_sdpa", "lerobot10"),
+        "lerobot_pi05_sdpa_over_lerobot_pi05": ("lerobot10_sdpa", "lerobot10"),
         "flow10_fast_over_plain": ("flow10", "flow10_plain"),
         "cf2_int8_over_lerobot_pi05": ("cf2_int8", "lerobot10"),
         "shortcut2_int8_over_lerobot_pi05": ("shortcut2_int8", "lerobot10"),
@@ -575,6 +587,7 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
                     "fast_paths": ROWS[row].fast,
                     "int8_prefix": ROWS[row].int8,
                     "prefix": ROWS[row].phase,
+                    "attention": ROWS[row].attention,
                     "batch_size": batch_size,
                     **{f"{kind}_ms": summary(times[(kind, row)]) for kind in args.kinds},
                 }
@@ -595,6 +608,8 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
         agreement["flow10_vs_lerobot_max_abs_diff"] = rows.max_diff("flow10", "lerobot10")
     if {"cf2", "cf2_plain"} <= set(names):
         agreement["cf2_fast_vs_plain_max_abs_diff"] = rows.max_diff("cf2", "cf2_plain")
+    if {"cf2", "cf2_sdpa"} <= set(names):
+        agreement["cf2_sdpa_vs_eager_max_abs_diff"] = rows.max_diff("cf2", "cf2_sdpa")
     rows.use(names[0])
     write(report)
 
@@ -622,6 +637,7 @@ def run(args: argparse.Namespace, write=None) -> dict:
                     "fast_paths": ROWS[row].fast,
                     "int8_prefix": ROWS[row].int8,
                     "prefix": ROWS[row].phase,
+                    "attention": ROWS[row].attention,
                 }
                 for row in args.rows
             },

@@ -80,6 +80,8 @@ PI05_SIZE_FIELDS = (
     "pi05_max_state_dim",
 )
 PI05_COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+# Attention kernels of the Gemma passes that read or build a KV cache (transformers' names)
+PI05_ATTENTION_KERNELS = ("eager", "sdpa")
 
 # Values the paper's public release uses where the paper leaves a choice open (see README, "Paper vs release").
 RELEASE_RECIPE = {"coarse_input": "zeros", "coarse_inference": "mean", "fine_step_size": "fine_time"}
@@ -274,6 +276,8 @@ class CFVLAConfig(PreTrainedConfig):
     )
     # the prefix pass skips prompt positions (and padding cameras) that are padding in every row of the batch
     pi05_drop_prefix_padding: bool = True
+    # the attention kernel of the cached Gemma passes (prefix, expert sampling): LeRobot's "eager" or "sdpa"
+    pi05_attention: str = "eager"
     # Approximate, CPU inference only (README, Every config field): prefix linear layers in dynamic int8
     pi05_int8_prefix: bool = False
     # --- end pi05 backbone ------------------------------------------------------------------------
@@ -588,6 +592,7 @@ class CFVLAConfig(PreTrainedConfig):
                 "use_amp. For bf16 set --policy.pi05_dtype=bfloat16."
             )
         _choice("pi05_compile_mode", self.pi05_compile_mode, PI05_COMPILE_MODES)
+        _choice("pi05_attention", self.pi05_attention, PI05_ATTENTION_KERNELS)
         for name in (*PI05_SIZE_FIELDS, "pi05_tokenizer_max_length"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}.")

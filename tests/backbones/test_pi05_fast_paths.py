@@ -317,3 +317,33 @@ def test_a_compiled_sampler_keeps_the_prompt_padded_and_the_switch_turns_it_off(
     off = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), pi05_drop_prefix_padding=False)).eval()
     with torch.no_grad():
         assert prefix_length(off, batch) == trained + 4
+
+
+@pytest.mark.parametrize(("method", "nfe"), [("cf", 2), ("flow", 10)])
+def test_the_sdpa_kernel_gives_the_eager_actions_up_to_rounding(pi05_dir, method, nfe):
+    """pi05_attention=sdpa: the cached Gemma passes (prefix and expert) run torch's SDPA on the same masks."""
+    eager = policy_with_live_conditioning(pi05_dir, method=method, num_inference_steps=nfe)
+    sdpa = policy_with_live_conditioning(
+        pi05_dir, method=method, num_inference_steps=nfe, pi05_attention="sdpa"
+    )
+    pwe = sdpa.model.backbone.pi05.paligemma_with_expert
+    assert eager.model.backbone.attention == "eager" and sdpa.model.backbone.attention == "sdpa"
+    assert pwe.paligemma.model.language_model.config._attn_implementation == "sdpa"
+    batch, noise = pi05_batch(with_actions=False), torch.randn(3, CHUNK, 32)  # padded prompts: masks matter
+    reference = eager.predict_action_chunk(batch, noise=noise)
+    actions = sdpa.predict_action_chunk(batch, noise=noise)
+    torch.testing.assert_close(actions, reference, rtol=0, atol=1e-5)
+    assert not torch.equal(actions, eager.predict_action_chunk(batch, noise=torch.randn(3, CHUNK, 32)))
+    # the switch is a plain attribute: flipping it back gives eager's kernel again
+    sdpa.model.backbone.attention = "eager"
+    assert pwe.gemma_expert.model.config._attn_implementation == "eager"
+    torch.testing.assert_close(sdpa.predict_action_chunk(batch, noise=noise), reference, rtol=0, atol=1e-5)
+
+
+def test_an_unknown_attention_kernel_and_the_lite_backbone_are_refused():
+    with pytest.raises(ValueError, match=r"Unknown pi05_attention 'flash'.*--policy.pi05_attention="):
+        tiny_pi05_config(pi05_attention="flash")
+    from helpers import tiny_config
+
+    with pytest.raises(ValueError, match=r"pi05_attention='sdpa': settings of backbone=pi05"):
+        tiny_config(pi05_attention="sdpa")

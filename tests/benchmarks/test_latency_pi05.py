@@ -27,10 +27,15 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
         and "cf2_vbf16" not in args.rows
     )
     # LeRobot's PI05Policy sampled the plugin's own module: flow NFE 10 is the same chunk, and the shortcuts of
-    # pi05_fast_paths change no action (dropping the prompt's padding changes the float rounding at most)
+    # pi05_fast_paths change no action (dropping the prompt's padding changes the float rounding at most), nor
+    # does the sdpa kernel (the float rounding at most)
     for b in ("1", "2"):
         agreement = report["agreement"][b]
-        assert set(agreement) == {"flow10_vs_lerobot_max_abs_diff", "cf2_fast_vs_plain_max_abs_diff"}
+        assert set(agreement) == {
+            "flow10_vs_lerobot_max_abs_diff",
+            "cf2_fast_vs_plain_max_abs_diff",
+            "cf2_sdpa_vs_eager_max_abs_diff",
+        }
         assert all(0 <= difference <= 1e-5 for difference in agreement.values())
         assert report["ratios"][b]["sampling_cf2_over_lerobot_pi05"] > 0
         assert set(report["memory_mb"][b]) == {
@@ -52,6 +57,8 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
     assert {r["sampling_ms"]["n"] for r in partial[0]["results"]} == {1}
     text = latency_pi05.table(report)
     assert "| lerobot PI05Policy | 10 | 1 |" in text and "| shortcut | 2 | 2 |" in text
+    assert "| cf, sdpa | 2 | 1 |" in text and "| lerobot PI05Policy, sdpa | 10 | 2 |" in text
+    assert report["ratios"]["1"]["chunk_lerobot_pi05_sdpa_over_lerobot_pi05"] > 0
     assert "| cf, int8 prefix | 2 | 2 |" in text and "batch 2 int8 vs float cf chunk" in text
     assert "target sampling_cf2_over_lerobot_pi05 <= 0.2" in text and "PARTIAL" not in text
     # on a CPU no GPU peak is reported, and the machine is named by its CPU model where Linux gives one

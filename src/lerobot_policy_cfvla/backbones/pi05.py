@@ -216,6 +216,7 @@ class Pi05Backbone(Backbone):
         self.read_only_prefix_cache = config.pi05_read_only_prefix_cache
         self.reuse_time_conditioning = config.pi05_reuse_time_conditioning
         self.drop_prefix_padding = config.pi05_drop_prefix_padding
+        self.attention = config.pi05_attention
         self._conditioning_linears = install_conditioning_linears(
             self.pi05.paligemma_with_expert.gemma_expert
         )
@@ -231,6 +232,21 @@ class Pi05Backbone(Backbone):
             self._compiled_expert_pass = torch.compile(
                 self._cached_expert_pass, mode=config.pi05_compile_mode, dynamic=False
             )
+
+    @property
+    def attention(self) -> str:
+        """The attention kernel of the cached Gemma passes (``pi05_attention``): "eager" (LeRobot's) or "sdpa".
+
+        Those passes (the prefix prefill and each expert pass on its cache) go through transformers' attention
+        dispatch; the joint training pass calls LeRobot's eager attention itself, whatever this says.
+        """
+        return self.pi05.paligemma_with_expert.gemma_expert.model.config._attn_implementation
+
+    @attention.setter
+    def attention(self, kernel: str) -> None:
+        pwe = self.pi05.paligemma_with_expert
+        for model in (pwe.paligemma.model.language_model, pwe.gemma_expert.model):
+            model.config._attn_implementation = kernel
 
     @classmethod
     def method_specific_prefixes(cls) -> tuple[str, ...]:
