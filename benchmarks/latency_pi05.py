@@ -10,7 +10,8 @@ before/after of those switches. The prompt is ``--prompt-tokens`` real tokens ri
 as pi0.5's tokenizer pads every prompt; rows with the shortcuts on drop the padding from their prefix pass, while
 ``PI05Policy`` and the "LeRobot's pass" rows run all 200 positions (at 200 real tokens there is nothing to drop). Rows
 marked "sdpa" run the cached Gemma passes on torch's scaled-dot-product attention (``pi05_attention=sdpa``, same
-numbers up to float rounding) instead of the eager kernel LeRobot forces: cf, and ``PI05Policy`` on it alike. Rows
+numbers up to float rounding) instead of the eager kernel LeRobot forces (``PI05Policy`` sets eager again on every
+call, so it has no such row). Rows
 marked "int8 prefix" (``pi05_int8_prefix``, approximate, CPU) or "vision bf16" (``pi05_vision_dtype=bfloat16``,
 approximate) run last: converting the prefix in place cannot be undone, so every float row is timed first, then
 the prefix is converted and those rows are timed on the same process and inputs; their actions are compared with
@@ -54,9 +55,9 @@ LEROBOT_LABEL = "lerobot PI05Policy"
 PLAIN = ", LeRobot's pass"  # label suffix of the rows with the pi05_fast_paths shortcuts off
 INT8 = ", int8 prefix"  # label suffix of the rows with pi05_int8_prefix on
 VISION_BF16 = ", vision bf16"  # label suffix of the rows with pi05_vision_dtype=bfloat16
-SDPA = (
-    ", sdpa"  # label suffix of the rows with pi05_attention=sdpa (LeRobot's row: its pass on the sdpa kernel)
-)
+# label suffix of the rows with pi05_attention=sdpa; PI05Policy has no such row: its sample_actions and denoise_step
+# set the eager kernel again on every call
+SDPA = ", sdpa"
 # How a row's prefix is computed: as built, or converted in place after every "float" row ran (one conversion per run)
 PHASES = ("float", "vision_bf16", "int8")
 
@@ -83,7 +84,6 @@ ROWS = {
     "flow10_plain": Row("flow" + PLAIN, "flow", 10, False),
     "lerobot10": Row(LEROBOT_LABEL, None, 10, False),
     "cf2_sdpa": Row("cf" + SDPA, "cf", 2, True, attention="sdpa"),
-    "lerobot10_sdpa": Row(LEROBOT_LABEL + SDPA, None, 10, False, attention="sdpa"),  # like for like
     "cf2_int8": Row("cf" + INT8, "cf", 2, True, phase="int8"),
     "shortcut2_int8": Row("shortcut" + INT8, "shortcut", 2, True, phase="int8"),
     "lerobot10_int8": Row(
@@ -509,7 +509,6 @@ def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
         "cf2_fast_over_plain": ("cf2", "cf2_plain"),
         "cf2_sdpa_over_cf2": ("cf2_sdpa", "cf2"),
         "cf2_sdpa_over_lerobot_pi05": ("cf2_sdpa", "lerobot10"),
-        "lerobot_pi05_sdpa_over_lerobot_pi05": ("lerobot10_sdpa", "lerobot10"),
         "flow10_fast_over_plain": ("flow10", "flow10_plain"),
         "cf2_int8_over_lerobot_pi05": ("cf2_int8", "lerobot10"),
         "shortcut2_int8_over_lerobot_pi05": ("shortcut2_int8", "lerobot10"),

@@ -319,25 +319,50 @@ def test_a_compiled_sampler_keeps_the_prompt_padded_and_the_switch_turns_it_off(
         assert prefix_length(off, batch) == trained + 4
 
 
+def spy_on_sdpa(monkeypatch) -> list[tuple[torch.dtype, torch.dtype | None]]:
+    """Record (query dtype, mask dtype) of the torch SDPA calls with a mask: the Gemma passes (SigLIP's attention,
+    sdpa in transformers' default, has none); transformers' sdpa path calls the function by name."""
+    calls, original = [], torch.nn.functional.scaled_dot_product_attention
+
+    def spy(query, key, value, attn_mask=None, *args, **kwargs):
+        if attn_mask is not None:
+            calls.append((query.dtype, attn_mask.dtype))
+        return original(query, key, value, attn_mask, *args, **kwargs)
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", spy)
+    return calls
+
+
 @pytest.mark.parametrize(("method", "nfe"), [("cf", 2), ("flow", 10)])
-def test_the_sdpa_kernel_gives_the_eager_actions_up_to_rounding(pi05_dir, method, nfe):
+def test_the_sdpa_kernel_gives_the_eager_actions_up_to_rounding(pi05_dir, monkeypatch, method, nfe):
     """pi05_attention=sdpa: the cached Gemma passes (prefix and expert) run torch's SDPA on the same masks."""
     eager = policy_with_live_conditioning(pi05_dir, method=method, num_inference_steps=nfe)
     sdpa = policy_with_live_conditioning(
         pi05_dir, method=method, num_inference_steps=nfe, pi05_attention="sdpa"
     )
-    pwe = sdpa.model.backbone.pi05.paligemma_with_expert
     assert eager.model.backbone.attention == "eager" and sdpa.model.backbone.attention == "sdpa"
-    assert pwe.paligemma.model.language_model.config._attn_implementation == "sdpa"
     batch, noise = pi05_batch(with_actions=False), torch.randn(3, CHUNK, 32)  # padded prompts: masks matter
+    calls = spy_on_sdpa(monkeypatch)
     reference = eager.predict_action_chunk(batch, noise=noise)
+    assert not calls  # eager Gemma passes never reach torch's kernel
     actions = sdpa.predict_action_chunk(batch, noise=noise)
+    layers = 2  # tiny Gemma and expert: 2 layers each
+    assert len(calls) == layers * (1 + nfe) and all(mask == torch.float32 for _, mask in calls)
     torch.testing.assert_close(actions, reference, rtol=0, atol=1e-5)
-    assert not torch.equal(actions, eager.predict_action_chunk(batch, noise=torch.randn(3, CHUNK, 32)))
     # the switch is a plain attribute: flipping it back gives eager's kernel again
+    calls.clear()
     sdpa.model.backbone.attention = "eager"
-    assert pwe.gemma_expert.model.config._attn_implementation == "eager"
     torch.testing.assert_close(sdpa.predict_action_chunk(batch, noise=noise), reference, rtol=0, atol=1e-5)
+    assert not calls
+
+
+def test_the_sdpa_mask_takes_the_bf16_query_dtype(pi05_dir, monkeypatch):
+    """Torch's fused GPU kernels refuse a float32 mask on bf16 queries: in bf16 the mask is bf16 too."""
+    policy = policy_with_live_conditioning(pi05_dir, pi05_attention="sdpa", pi05_dtype="bfloat16")
+    calls = spy_on_sdpa(monkeypatch)
+    actions = policy.predict_action_chunk(pi05_batch(with_actions=False), noise=torch.randn(3, CHUNK, 32))
+    assert calls and all(query == mask == torch.bfloat16 for query, mask in calls)
+    assert torch.isfinite(actions).all()
 
 
 def test_an_unknown_attention_kernel_and_the_lite_backbone_are_refused():

@@ -57,8 +57,7 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
     assert {r["sampling_ms"]["n"] for r in partial[0]["results"]} == {1}
     text = latency_pi05.table(report)
     assert "| lerobot PI05Policy | 10 | 1 |" in text and "| shortcut | 2 | 2 |" in text
-    assert "| cf, sdpa | 2 | 1 |" in text and "| lerobot PI05Policy, sdpa | 10 | 2 |" in text
-    assert report["ratios"]["1"]["chunk_lerobot_pi05_sdpa_over_lerobot_pi05"] > 0
+    assert "| cf, sdpa | 2 | 1 |" in text and report["ratios"]["2"]["chunk_cf2_sdpa_over_cf2"] > 0
     assert "| cf, int8 prefix | 2 | 2 |" in text and "batch 2 int8 vs float cf chunk" in text
     assert "target sampling_cf2_over_lerobot_pi05 <= 0.2" in text and "PARTIAL" not in text
     # on a CPU no GPU peak is reported, and the machine is named by its CPU model where Linux gives one

@@ -248,6 +248,15 @@ class Pi05Backbone(Backbone):
         for model in (pwe.paligemma.model.language_model, pwe.gemma_expert.model):
             model.config._attn_implementation = kernel
 
+    def _cached_pass_mask(self, att_2d: Tensor) -> Tensor:
+        """LeRobot's additive 4-d mask for a cached pass; with sdpa in the Gemma layers' dtype.
+
+        Eager adds the float32 mask to its scores as LeRobot does; torch's fused SDPA kernels on a GPU want the mask
+        in the query's dtype (bf16 with ``pi05_dtype=bfloat16``), where the openpi constant stays finite.
+        """
+        bf16 = self.attention == "sdpa" and self.pi05.uses_bfloat16
+        return prepare_attention_masks_4d(att_2d, dtype=torch.bfloat16 if bf16 else None)
+
     @classmethod
     def method_specific_prefixes(cls) -> tuple[str, ...]:
         return ("log_var_head.", "step_mlp_in.", "step_mlp_out.")
@@ -414,7 +423,7 @@ class Pi05Backbone(Backbone):
 
     def _prefix_cache(self, embs: Tensor, pad_masks: Tensor, att_masks: Tensor) -> Pi05Context:
         """One VLM prefix pass over the prefix embeddings; the context keeps its KV cache."""
-        att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
+        att_4d = self._cached_pass_mask(make_att_2d_masks(pad_masks, att_masks))
         # LeRobot's Gemma drops the cache whenever it checkpoints in training; a no-grad pass checkpoints nothing,
         # so it may keep its cache: the language model's own training flag is lowered for that pass only.
         language_model = self.pi05.paligemma_with_expert.paligemma.model.language_model
@@ -474,7 +483,7 @@ class Pi05Backbone(Backbone):
         )
         with reuse_conditioning(self._conditioning_linears, adarms_cond) if reuse else nullcontext():
             (_, suffix_out), _ = self.pi05.paligemma_with_expert.forward(
-                attention_mask=prepare_attention_masks_4d(att_2d),
+                attention_mask=self._cached_pass_mask(att_2d),
                 position_ids=position_ids,
                 past_key_values=cache,
                 inputs_embeds=[None, suffix_embs],
