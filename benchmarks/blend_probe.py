@@ -1,6 +1,7 @@
 """Does a partial blend of two routes fail on the route tasks? Nearest-neighbour policies on the noisy expert demos.
 
-Each policy looks up the 100 demo states nearest to the agent (``benchmarks.common.route_demos.features``) and returns
+Each policy (``benchmarks.common.route_demos.neighbour_policies``) looks up the 100 demo states nearest to the agent
+(``features``) and returns
 a 16-step chunk, of which 8 actions are executed (the tiers' chunking):
 
 - ``mean``: the average of the 100 neighbours' chunks (the conditional mean, what an averaging sampler returns);
@@ -22,35 +23,13 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.common.route_demos import closed_loop, demo_chunks  # noqa: E402
+from benchmarks.common.route_demos import closed_loop, demo_chunks, neighbour_policies  # noqa: E402
 from benchmarks.common.stats import success_cell  # noqa: E402
 
 NEIGHBOURS = 100
-
-
-def policies(states: np.ndarray, chunks: np.ndarray, weights: list[float]) -> dict:
-    """The nearest-neighbour policies ``policy(features, rng) -> chunk`` by name."""
-
-    def nearest(position: np.ndarray) -> np.ndarray:
-        return np.argsort(np.linalg.norm(states - position, axis=1))[:NEIGHBOURS]
-
-    def blend(weight: float):
-        def policy(position, rng):
-            first, second = rng.choice(nearest(position), size=2, replace=False)
-            return weight * chunks[first] + (1 - weight) * chunks[second]
-
-        return policy
-
-    named = {
-        "mean": lambda p, rng: chunks[nearest(p)].mean(0),
-        "one": lambda p, rng: chunks[rng.choice(nearest(p))],
-    }
-    return named | {f"blend_{w:g}": blend(w) for w in weights}
 
 
 def probe(task: str, demos: int, episodes: int, weights: list[float]) -> dict:
@@ -61,7 +40,7 @@ def probe(task: str, demos: int, episodes: int, weights: list[float]) -> dict:
     env_class = {"bypass": BypassEnv, "gates": GatesEnv}[task]
     states, chunks = demo_chunks(env_class, demos)
     results = {}
-    for name, policy in policies(states, chunks, weights).items():
+    for name, policy in neighbour_policies(states, chunks, NEIGHBOURS, tuple(weights)).items():
         outcomes = Counter(closed_loop(env_class, policy, episodes=episodes))
         results[name] = {
             "outcomes": dict(outcomes),

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.common.route_demos import closed_loop, demo_chunks
+from benchmarks.common.route_demos import closed_loop, demo_chunks, neighbour_policies
 from lerobot_policy_cfvla.bypass import BYPASS, TASK, BypassEnv, BypassEnvConfig, expert_action
 
 
@@ -104,10 +104,8 @@ def test_a_mean_of_the_demos_policy_collides_in_closed_loop_while_one_that_keeps
     """
     states, chunks = demo_chunks(BypassEnv, 100)
 
-    def neighbours(position):
-        return np.argsort(np.linalg.norm(states - position, axis=1))[:100]
-
-    mean = closed_loop(BypassEnv, lambda p, rng: chunks[neighbours(p)].mean(0))
-    one = closed_loop(BypassEnv, lambda p, rng: chunks[rng.choice(neighbours(p))])
+    policies = neighbour_policies(states, chunks, 100)
+    mean = closed_loop(BypassEnv, policies["mean"])
+    one = closed_loop(BypassEnv, policies["one"])
     assert mean.count("success") <= 0.25 * len(mean) and mean.count("collision") >= 0.75 * len(mean)
     assert one.count("success") >= 0.85 * len(one)

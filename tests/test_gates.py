@@ -7,7 +7,7 @@ from functools import partial
 import numpy as np
 import pytest
 
-from benchmarks.common.route_demos import closed_loop, demo_chunks
+from benchmarks.common.route_demos import closed_loop, demo_chunks, neighbour_policies
 from lerobot_policy_cfvla.gates import (
     CLOSED_PAIRS,
     GATES,
@@ -80,11 +80,9 @@ def test_a_mean_policy_collides_and_one_neighbours_chunk_passes():
     29 there (benchmarks/blend_probe.py, results/blend_probe.json): no difference."""
     states, chunks = demo_chunks(GatesEnv, 200)
 
-    def neighbours(position):
-        return np.argsort(np.linalg.norm(states - position, axis=1))[:100]
-
-    mean = closed_loop(GatesEnv, lambda p, rng: chunks[neighbours(p)].mean(0))
-    one = closed_loop(GatesEnv, lambda p, rng: chunks[rng.choice(neighbours(p))])
+    policies = neighbour_policies(states, chunks, 100)
+    mean = closed_loop(GatesEnv, policies["mean"])
+    one = closed_loop(GatesEnv, policies["one"])
     assert mean.count("collision") >= 0.75 * len(mean)
     assert one.count("success") >= 0.9 * len(one)
 
@@ -191,11 +189,9 @@ def test_with_closed_gates_a_mean_policy_collides_and_one_that_keeps_the_modes_s
     apart."""
     states, chunks = demo_chunks(closing(), 240)
 
-    def neighbours(state):
-        return np.argsort(np.linalg.norm(states - state, axis=1))[:60]
-
-    mean = closed_loop(closing(), lambda s, rng: chunks[neighbours(s)].mean(0))
-    one = closed_loop(closing(), lambda s, rng: chunks[rng.choice(neighbours(s))])
+    policies = neighbour_policies(states, chunks, 60)
+    mean = closed_loop(closing(), policies["mean"])
+    one = closed_loop(closing(), policies["one"])
     assert mean.count("collision") >= 0.75 * len(mean)
     assert one.count("success") >= 0.9 * len(one)
 

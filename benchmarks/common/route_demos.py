@@ -55,3 +55,27 @@ def closed_loop(
                 break
         outcomes.append("success" if info["is_success"] else "collision" if info["collided"] else "timeout")
     return outcomes
+
+
+def neighbour_policies(
+    states: np.ndarray, chunks: np.ndarray, neighbours: int = 100, blend_weights: tuple[float, ...] = ()
+) -> dict[str, Callable]:
+    """Nearest-neighbour policies ``policy(features, rng) -> chunk`` on demo ``chunks``, by name: ``mean`` (the
+    average of the ``neighbours`` nearest demo states' chunks, what an averaging sampler returns), ``one`` (one of
+    them: a sampler that keeps the modes) and ``blend_<w>`` (w x one + (1 - w) x another, drawn anew per chunk)."""
+
+    def nearest(position: np.ndarray) -> np.ndarray:
+        return np.argsort(np.linalg.norm(states - position, axis=1))[:neighbours]
+
+    def blend(weight: float) -> Callable:
+        def policy(position, rng):
+            first, second = rng.choice(nearest(position), size=2, replace=False)
+            return weight * chunks[first] + (1 - weight) * chunks[second]
+
+        return policy
+
+    named = {
+        "mean": lambda p, rng: chunks[nearest(p)].mean(0),
+        "one": lambda p, rng: chunks[rng.choice(nearest(p))],
+    }
+    return named | {f"blend_{w:g}": blend(w) for w in blend_weights}
