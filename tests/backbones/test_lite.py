@@ -184,3 +184,57 @@ def test_an_input_feature_the_env_lacks_is_told_apart_from_an_unprocessed_batch(
         backbone.encode(batch)
     with pytest.raises(KeyError, match=r"Run the policy's preprocessor"):
         backbone.encode(raw_batch(2, with_actions=False))
+
+
+def test_cached_cross_attention_equals_multihead_attention_in_values_and_gradients():
+    """The cached keys/values reproduce ``cross_attn(h, context, context, key_padding_mask)`` exactly."""
+    config = tiny_config()
+    backbone = make_backbone(config, action_dim=2, spec=config.expert_spec)
+    block = backbone.blocks[0]
+    for p in block.parameters():  # the modulation starts at zero; make every weight matter
+        torch.nn.init.normal_(p, std=0.2)
+    tokens = torch.randn(3, 7, 32, requires_grad=True)
+    padding = torch.zeros(3, 7, dtype=torch.bool)
+    padding[0, 4:] = True
+    padding[2, 1:3] = True
+    h = torch.randn(3, 5, 32)
+
+    ours = block._cross_attention(h, block.context_kv(tokens), padding)
+    reference = block.cross_attn(h, tokens, tokens, key_padding_mask=padding, need_weights=False)[0]
+    torch.testing.assert_close(ours, reference, atol=1e-5, rtol=1e-5)
+
+    weights = [block.cross_attn.in_proj_weight, block.cross_attn.out_proj.weight, tokens]
+    grads_ours = torch.autograd.grad(ours.square().sum(), weights)
+    grads_ref = torch.autograd.grad(reference.square().sum(), weights)
+    for a, b in zip(grads_ours, grads_ref, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    # a padded key changes nothing: garbage under the mask leaves row 0's output as it was
+    garbage = tokens.detach().clone()
+    garbage[0, 4:] = 1e3
+    torch.testing.assert_close(
+        block._cross_attention(h, block.context_kv(garbage), padding)[0], ours[0].detach()
+    )
+
+
+def test_the_context_is_projected_once_per_encoding_not_once_per_expert_pass(monkeypatch):
+    """A training step of cf runs two expert passes and a flow NFE 10 chunk ten; each block projects once."""
+    from lerobot_policy_cfvla import CFVLAPolicy
+    from lerobot_policy_cfvla.backbones.lite import ExpertBlock
+
+    calls = []
+    original = ExpertBlock.context_kv
+    monkeypatch.setattr(
+        ExpertBlock, "context_kv", lambda self, tokens: calls.append(1) or original(self, tokens)
+    )
+    for method, run in (("cf", "train"), ("flow", "sample")):
+        config = tiny_config(method=method, num_inference_steps=10)
+        policy = CFVLAPolicy(config)
+        pre, _ = make_cfvla_pre_post_processors(config, tiny_stats())
+        calls.clear()
+        if run == "train":
+            policy.train()
+            policy.forward(pre(raw_batch(2)))
+        else:
+            policy.eval()
+            policy.predict_action_chunk(pre(raw_batch(2, with_actions=False)))
+        assert len(calls) == config.lite_expert_layers, (method, len(calls))

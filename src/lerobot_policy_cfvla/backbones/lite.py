@@ -29,10 +29,11 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 @dataclass
 class LiteContext:
-    """Cached observation encoding."""
+    """Cached observation encoding, with each expert block's cross-attention keys and values of it."""
 
     tokens: Tensor  # (B, N, D)
     padding: Tensor  # (B, N) True where a token is padding
+    cross_kv: tuple[tuple[Tensor, Tensor], ...]  # per expert block: keys, values (B, heads, N, D / heads)
 
 
 def _require(batch: dict, key: str) -> Tensor:
@@ -136,17 +137,41 @@ class ExpertBlock(nn.Module):
         nn.init.zeros_(self.modulation.weight)
         nn.init.zeros_(self.modulation.bias)
 
-    def forward(self, x: Tensor, cond: Tensor, context: LiteContext) -> Tensor:
+    def _heads(self, x: Tensor) -> Tensor:
+        """(B, L, D) -> (B, heads, L, D / heads)."""
+        return x.unflatten(-1, (self.cross_attn.num_heads, -1)).transpose(1, 2)
+
+    def context_kv(self, tokens: Tensor) -> tuple[Tensor, Tensor]:
+        """Project the context to the cross-attention's keys and values, once per observation encoding.
+
+        They are ``cross_attn``'s own key/value projections (its ``in_proj`` rows D:2D and 2D:3D), so the
+        weights and checkpoints are those of ``nn.MultiheadAttention``; every NFE (and, in training, every
+        pass of the method's loss) reuses them instead of projecting the context again.
+        """
+        dim = tokens.shape[-1]
+        weight, bias = self.cross_attn.in_proj_weight, self.cross_attn.in_proj_bias
+        keys = nn.functional.linear(tokens, weight[dim : 2 * dim], bias[dim : 2 * dim])
+        values = nn.functional.linear(tokens, weight[2 * dim :], bias[2 * dim :])
+        return self._heads(keys), self._heads(values)
+
+    def _cross_attention(self, h: Tensor, kv: tuple[Tensor, Tensor], padding: Tensor) -> Tensor:
+        """``cross_attn(h, context, context, key_padding_mask=padding)`` on the cached keys and values."""
+        dim = h.shape[-1]
+        attn = self.cross_attn
+        query = self._heads(nn.functional.linear(h, attn.in_proj_weight[:dim], attn.in_proj_bias[:dim]))
+        out = nn.functional.scaled_dot_product_attention(
+            query,
+            *kv,
+            attn_mask=~padding[:, None, None, :],  # True = attend
+            dropout_p=attn.dropout if self.training else 0.0,
+        )
+        return attn.out_proj(out.transpose(1, 2).flatten(2))
+
+    def forward(self, x: Tensor, cond: Tensor, kv: tuple[Tensor, Tensor], padding: Tensor) -> Tensor:
         shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(cond)[:, None].chunk(6, dim=-1)
         h = self.norm1(x) * (1 + scale1) + shift1
         x = x + (1 + gate1) * self.self_attn(h, h, h, need_weights=False)[0]
-        h = self.norm2(x)
-        x = (
-            x
-            + self.cross_attn(
-                h, context.tokens, context.tokens, key_padding_mask=context.padding, need_weights=False
-            )[0]
-        )
+        x = x + self._cross_attention(self.norm2(x), kv, padding)
         h = self.norm3(x) * (1 + scale2) + shift2
         return x + (1 + gate2) * self.mlp(h)
 
@@ -274,10 +299,15 @@ class LiteBackbone(Backbone):
         obs_pad = torch.zeros(batch_size, num_obs, dtype=torch.bool, device=tokens.device)
         padding = torch.cat([obs_pad, ~token_mask], dim=1)
         tokens = self.encoder_norm(self.encoder(tokens, src_key_padding_mask=padding))
-        return LiteContext(tokens=tokens, padding=padding)
+        cross_kv = tuple(block.context_kv(tokens) for block in self.blocks)
+        return LiteContext(tokens=tokens, padding=padding, cross_kv=cross_kv)
 
     def select(self, context: LiteContext, index: Tensor) -> LiteContext:
-        return LiteContext(tokens=context.tokens[index], padding=context.padding[index])
+        return LiteContext(
+            tokens=context.tokens[index],
+            padding=context.padding[index],
+            cross_kv=tuple((keys[index], values[index]) for keys, values in context.cross_kv),
+        )
 
     def predict(self, context: LiteContext, x: Tensor, t: Tensor, d: Tensor | None = None) -> Prediction:
         """Run the action expert at (context, x (B, H, A), t (B,)[, step size d (B,)])."""
@@ -287,8 +317,8 @@ class LiteBackbone(Backbone):
         if d is not None:
             cond = cond + self.step_mlp(time_embedding(d, dim).to(x.dtype))
         h = self.action_in(x) + self.action_pos[: x.shape[1]] + cond[:, None]
-        for block in self.blocks:
-            h = block(h, cond, context)
+        for block, kv in zip(self.blocks, context.cross_kv, strict=True):
+            h = block(h, cond, kv, context.padding)
         h = self.out_norm(h)
         log_var = self.log_var_head(h) if self.log_var_head is not None else None
         return Prediction(velocity=self.velocity_head(h), log_var=log_var)
