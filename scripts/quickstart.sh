@@ -6,6 +6,9 @@
 # of the 20 action rows it reads per sample when frames are stored as PNG (2x the data-loading time here);
 # --num_workers=0 because on 2 cores loader workers compete with the training step (measured: 0.39 s/step
 # with 0 workers, 0.42 with 1, 0.8 with 2).
+# 700 training steps: a 700-step run of this recipe succeeded in 50/50 evaluation episodes (seeds 1000-1049; its
+# checkpoints at 500 and 600 steps: 48/50 and 49/50), 2026-12-25; 1000 steps took the run past 12 minutes on a slower
+# 2-core machine.
 # Knobs (environment variables): QUICKSTART_TASK, QUICKSTART_EPISODES, QUICKSTART_STEPS, QUICKSTART_EVAL_EPISODES,
 # QUICKSTART_OUT (output folder; a finished stage is skipped when its output exists and was made with the same
 # settings), CFVLA_VENV.
@@ -14,7 +17,7 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${CFVLA_VENV:-$ROOT/.venv}"
 TASK="${QUICKSTART_TASK:-button-press-topdown-v3}"
 EPISODES="${QUICKSTART_EPISODES:-20}"
-STEPS="${QUICKSTART_STEPS:-1000}"
+STEPS="${QUICKSTART_STEPS:-700}"
 EVAL_EPISODES="${QUICKSTART_EVAL_EPISODES:-10}"
 OUT="${QUICKSTART_OUT:-$ROOT/outputs/quickstart}"
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled MUJOCO_GL="${MUJOCO_GL:-egl}"
