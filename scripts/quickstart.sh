@@ -10,8 +10,8 @@
 # checkpoints at 500 and 600 steps: 48/50 and 49/50), 2026-12-25; 1000 steps took the run past 12 minutes on a slower
 # 2-core machine.
 # Knobs (environment variables): QUICKSTART_TASK, QUICKSTART_EPISODES, QUICKSTART_STEPS, QUICKSTART_EVAL_EPISODES,
-# QUICKSTART_OUT (output folder; a finished stage is skipped when its output exists and was made with the same
-# settings), CFVLA_VENV.
+# QUICKSTART_SAVE_FREQ (checkpoint every N steps; default: only the last), QUICKSTART_OUT (output folder; a finished
+# stage is skipped when its output exists and was made with the same settings), CFVLA_VENV.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${CFVLA_VENV:-$ROOT/.venv}"
@@ -19,6 +19,7 @@ TASK="${QUICKSTART_TASK:-button-press-topdown-v3}"
 EPISODES="${QUICKSTART_EPISODES:-20}"
 STEPS="${QUICKSTART_STEPS:-700}"
 EVAL_EPISODES="${QUICKSTART_EVAL_EPISODES:-10}"
+SAVE_FREQ="${QUICKSTART_SAVE_FREQ:-$STEPS}"
 OUT="${QUICKSTART_OUT:-$ROOT/outputs/quickstart}"
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled MUJOCO_GL="${MUJOCO_GL:-egl}"
 
@@ -28,7 +29,7 @@ mkdir -p "$OUT"
 
 # A finished stage is skipped only if it ran with the same settings (a stamp file next to its output).
 DATA_STAMP="task=$TASK episodes=$EPISODES render=fast96 storage=video"
-TRAIN_STAMP="$DATA_STAMP steps=$STEPS chunk=20 batch=32 seed=0"
+TRAIN_STAMP="$DATA_STAMP steps=$STEPS chunk=20 batch=32 seed=0 save_freq=$SAVE_FREQ"
 stale() {  # stale <output file> <stamp file> <settings>: the output is missing or made with other settings
     [ ! -f "$1" ] || [ "$(cat "$2" 2>/dev/null)" != "$3" ]
 }
@@ -50,7 +51,7 @@ if stale "$CKPT/model.safetensors" "$OUT/train.stamp" "$TRAIN_STAMP"; then
         --policy.push_to_hub=false --policy.chunk_size=20 --policy.n_action_steps=10 \
         --policy.phase1_steps=$((STEPS / 3)) \
         --dataset.repo_id=local/cfvla_quickstart --dataset.root="$OUT/dataset" \
-        --output_dir="$OUT/train" --steps="$STEPS" --save_freq="$STEPS" --log_freq=100 \
+        --output_dir="$OUT/train" --steps="$STEPS" --save_freq="$SAVE_FREQ" --log_freq=100 \
         --batch_size=32 --num_workers=0 --seed=0
     echo "$TRAIN_STAMP" > "$OUT/train.stamp"
 fi
