@@ -171,3 +171,40 @@ def test_a_lora_run_on_a_relative_checkpoint_path_records_it_absolute(tmp_path, 
     wrapped.save_pretrained(tmp_path / "adapter")
     saved = json.loads((tmp_path / "adapter" / "adapter_config.json").read_text())
     assert saved["base_model_name_or_path"] == str(tmp_path / "outputs" / "flow")
+
+
+def test_lite_adapter_targets_that_would_never_run_are_refused_and_the_others_adapt(tmp_path):
+    """The expert reads cross_attn's in_proj itself and MultiheadAttention reads out_proj's weight: refused."""
+    from helpers import raw_batch, tiny_config, tiny_stats
+
+    from lerobot_policy_cfvla import make_cfvla_pre_post_processors
+
+    CFVLAPolicy(tiny_config()).save_pretrained(tmp_path)
+
+    def lite(targets):
+        policy = CFVLAPolicy.from_pretrained(tmp_path)
+        policy.config.pretrained_path = tmp_path  # as LeRobot's make_policy sets it for --policy.path
+        overrides = {"method_type": "lora", "r": 4} | ({"target_modules": targets} if targets else {})
+        return policy.wrap_with_peft(peft_cli_overrides=overrides)
+
+    with pytest.raises(ValueError, match=r"model\.backbone\.blocks\.0\.cross_attn'.*in_proj weight itself"):
+        lite(["cross_attn"])
+    with pytest.raises(
+        ValueError, match=r"blocks\.0\.self_attn\.out_proj.*encoder\.layers\.0\.self_attn\.out_proj"
+    ):
+        lite(["out_proj"])
+    with pytest.raises(ValueError, match="reads its out_proj weight directly"):
+        lite(r".*self_attn\.out_proj")
+    assert any("lora_" in n for n, _ in lite(None).named_parameters())  # the defaults pass
+
+    # the cross-attention's out_proj is called as a module: an adapter on it changes the actions
+    config = tiny_config()
+    pre, _ = make_cfvla_pre_post_processors(config, tiny_stats())
+    batch = pre(raw_batch(2, with_actions=False))
+    wrapped = lite(["cross_attn.out_proj"]).eval()
+    noise = torch.randn(2, config.chunk_size, 2)
+    before = wrapped.predict_action_chunk(batch, noise=noise)
+    for name, param in wrapped.named_parameters():
+        if "lora_B" in name:
+            torch.nn.init.normal_(param, std=0.5)
+    assert not torch.allclose(before, wrapped.predict_action_chunk(batch, noise=noise))

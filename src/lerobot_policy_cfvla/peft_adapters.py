@@ -66,6 +66,7 @@ def validate_peft_config(policy: CFVLAPolicy, peft_config: Any) -> None:
             "one: --policy.pretrained_path=<pi0.5 checkpoint> (with --policy.backbone=pi05) or --policy.path=<CF-VLA "
             "checkpoint>."
         )
+    _refuse_ineffective_targets(policy, peft_config)
     if not policy.__dict__.get("_fresh_modules"):
         return  # the method's modules come from the base checkpoint: adapting them is the user's choice
     left_out = [m for m in full_training_modules(policy) if not _saved(m, peft_config.modules_to_save)]
@@ -77,6 +78,29 @@ def validate_peft_config(policy: CFVLAPolicy, peft_config: Any) -> None:
             f"to {adapted_checkpoint(policy)} (they start freshly initialised, so they must train in full and be "
             f"saved with the adapter). Add them, e.g. --peft.full_training_modules='{fix}', or "
             "leave the option unset for the defaults."
+        )
+
+
+def _refuse_ineffective_targets(policy: CFVLAPolicy, peft_config: Any) -> None:
+    """Refuse target modules that an adapter would wrap without ever changing an output (its LoRA would not train)."""
+    if getattr(peft_config, "target_modules", None) is None:
+        return
+    from peft.tuners.tuners_utils import check_target_module_exists
+
+    ineffective = policy.model.backbone.peft_ineffective_targets()
+    hits = {
+        name: why
+        for name, why in ineffective.items()
+        if check_target_module_exists(peft_config, PREFIX + name)
+    }
+    if hits:
+        first = next(iter(hits))
+        defaults = default_peft_targets(policy)
+        unset = f" for the defaults ({defaults['target_modules']!r})" if defaults else ""
+        raise ValueError(
+            f"--peft.target_modules={peft_config.target_modules!r} selects {sorted(PREFIX + n for n in hits)}, "
+            f"which an adapter would wrap to no effect ({PREFIX + first}: {hits[first]}). Leave them out, or "
+            f"leave --peft.target_modules unset{unset}."
         )
 
 

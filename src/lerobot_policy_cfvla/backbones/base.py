@@ -104,6 +104,18 @@ class Backbone(nn.Module, ABC):
         """Regex over this module's submodule names of the layers LoRA adapts by default (None: no default)."""
         return None
 
+    def peft_ineffective_targets(self) -> dict[str, str]:
+        """Submodules a PEFT adapter would wrap to no effect, because their weights are read without calling them.
+
+        Maps each name (in this module) to the reason. Here: every ``nn.MultiheadAttention``'s ``out_proj``, whose
+        weight the attention's forward reads directly, so a LoRA wrapper on it never runs.
+        """
+        return {
+            f"{name}.out_proj": "nn.MultiheadAttention reads its out_proj weight directly instead of calling it"
+            for name, module in self.named_modules()
+            if isinstance(module, nn.MultiheadAttention)
+        }
+
     def inference_only(self) -> str | None:
         """Why this backbone can no longer train or be saved (None: it can); the policy checks it before either."""
         return None

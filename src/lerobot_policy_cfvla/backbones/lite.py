@@ -249,6 +249,16 @@ class LiteBackbone(Backbone):
         # the action expert's Linear layers: its blocks' MLPs and modulations, the action/time projections
         return r"(blocks\.\d+\.(mlp\.(0|3)|modulation)|action_in|time_mlp\.(0|2)|velocity_head)"
 
+    def peft_ineffective_targets(self) -> dict[str, str]:
+        names = super().peft_ineffective_targets()
+        for i in range(len(self.blocks)):
+            names.pop(f"blocks.{i}.cross_attn.out_proj")  # ExpertBlock._cross_attention calls it as a module
+            names[f"blocks.{i}.cross_attn"] = (
+                "the expert reads this attention's in_proj weight itself (its keys and values are computed once per "
+                "observation encoding, LiteContext.cross_kv), so an adapter wrapping the attention module never runs"
+            )
+        return names
+
     def spec_parameters(self) -> dict[str, str]:
         names: dict[str, str] = {}
         if self.log_var_head is not None:
