@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # How many training steps the quickstart needs: scripts/quickstart.sh run for each of STEPS with a checkpoint every
 # 100 steps, then the checkpoints from FROM steps on each evaluated with lerobot-eval on EPISODES episodes (seeds
-# from 1000, so the quickstart's own 10 come first); summary in <out>/quickstart_steps.json.
+# from 1000, so the quickstart's own 10 come first); summary of these STEPS and FROM in <out>/quickstart_steps.json.
+# Each step count records its own copy of the quickstart's dataset (deterministic) under <out>/steps<N>/dataset.
 #   bash benchmarks/quickstart_steps.sh <out dir>
 # Knobs: STEPS ("700"), FROM (500), EPISODES (50), QUICKSTART_TASK, CFVLA_VENV. Resumable: finished stages are kept.
 set -euo pipefail
@@ -13,26 +14,30 @@ export HF_HUB_OFFLINE=1 WANDB_MODE=disabled MUJOCO_GL="${MUJOCO_GL:-egl}"
 for S in ${STEPS:-700}; do
     RUN="$OUT/steps$S"
     QUICKSTART_OUT="$RUN" QUICKSTART_STEPS="$S" QUICKSTART_SAVE_FREQ=100 QUICKSTART_TASK="$TASK" \
-        bash "$ROOT/scripts/quickstart.sh" > "$RUN.log" 2>&1
+        bash "$ROOT/scripts/quickstart.sh" > "$RUN.log" 2>&1 || { tail -20 "$RUN.log"; exit 1; }
     for C in $(ls "$RUN/train/checkpoints" | grep -v last); do
         [ $((10#$C)) -lt "${FROM:-500}" ] && continue
         [ -f "$RUN/eval_$C/eval_info.json" ] && continue
         rm -rf "$RUN/eval_$C"
         "$BIN/lerobot-eval" --policy.path="$RUN/train/checkpoints/$C/pretrained_model" --policy.device=cpu \
             --env.type=metaworld_fast --env.task="$TASK" --eval.n_episodes="${EPISODES:-50}" --eval.batch_size=1 \
-            --eval.use_async_envs=false --output_dir="$RUN/eval_$C" --seed=1000 > "$RUN/eval_$C.log" 2>&1
+            --eval.use_async_envs=false --output_dir="$RUN/eval_$C" --seed=1000 > "$RUN/eval_$C.log" 2>&1 \
+            || { tail -20 "$RUN/eval_$C.log"; exit 1; }
     done
 done
-"$BIN/python" - "$OUT" "$ROOT" <<'PY'
+"$BIN/python" - "$OUT" "$ROOT" "${STEPS:-700}" "${FROM:-500}" <<'PY'
 import json, subprocess, sys
 from pathlib import Path
-out, root = Path(sys.argv[1]), sys.argv[2]
+out, root, steps, start = Path(sys.argv[1]), sys.argv[2], [int(s) for s in sys.argv[3].split()], int(sys.argv[4])
 rows = []
-for info in sorted(out.glob("steps*/eval_*/eval_info.json")):
-    overall = json.loads(info.read_text())["overall"]
-    successes = round(overall["pc_success"] * overall["n_episodes"] / 100)
-    rows.append({"run_steps": int(info.parts[-3][5:]), "checkpoint": int(info.parts[-2][5:]),
-                 "successes": successes, "episodes": overall["n_episodes"]})
+for run_steps in steps:
+    for info in sorted((out / f"steps{run_steps}").glob("eval_*/eval_info.json"), key=lambda p: int(p.parent.name[5:])):
+        if int(info.parent.name[5:]) < start:
+            continue
+        overall = json.loads(info.read_text())["overall"]
+        successes = round(overall["pc_success"] * overall["n_episodes"] / 100)
+        rows.append({"run_steps": run_steps, "checkpoint": int(info.parent.name[5:]),
+                     "successes": successes, "episodes": overall["n_episodes"]})
 commit = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
 (out / "quickstart_steps.json").write_text(json.dumps({"git_commit": commit, "rows": rows}, indent=2) + "\n")
 for r in rows:
