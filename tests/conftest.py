@@ -1,21 +1,14 @@
 """Shared fixtures (helpers live in helpers.py, importable because pytest puts tests/ on the path).
 
-The repository root goes on the path too, for the ``benchmarks`` package (not part of the installed plugin), which
-the benchmark tests and the route tasks' tests import.
+The repository root goes on the path too (pyproject's ``pythonpath``), for the ``benchmarks`` package (not part of
+the installed plugin), which helpers.py, the benchmark tests and the route tasks' tests import.
 """
-
-import sys
-from pathlib import Path
 
 import pytest
 import torch
 from helpers import tiny_config, tiny_stats
 
 from lerobot_policy_cfvla import CFVLAPolicy, make_cfvla_pre_post_processors
-
-ROOT = str(Path(__file__).resolve().parents[1])
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
 
 
 @pytest.fixture

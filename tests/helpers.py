@@ -13,6 +13,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from safetensors.torch import load_file
 
+from benchmarks.common.tiny_pi05 import lerobot_pi05_at_tiny_sizes
 from lerobot_policy_cfvla import CFVLAConfig
 from lerobot_policy_cfvla.methods import Prediction
 
@@ -202,32 +203,6 @@ def same_noise_chunks(policies, batch: dict, seed: int = 1) -> list[torch.Tensor
         torch.manual_seed(seed)
         chunks.append(policy.predict_action_chunk(batch, noise=noise))
     return chunks
-
-
-def lerobot_pi05_at_tiny_sizes():
-    """Patch LeRobot's pi05 modules (test-only) so that ``PI05Policy`` builds at ``TINY_SIZES``.
-
-    LeRobot 0.6.1 knows only the full Gemma variants and a full-size SigLIP; the patch swaps in the plugin's
-    size-configurable ``PaliGemmaWithExpertModel`` subclass, so LeRobot's own ``PI05Pytorch`` / ``PI05Policy``
-    code (prefix/suffix embedding, denoise step, sampler, loss, loading) runs unchanged on a tiny network.
-    """
-    from contextlib import ExitStack
-    from unittest import mock
-
-    from lerobot.policies.pi05 import modeling_pi05
-
-    from lerobot_policy_cfvla.backbones.pi05_network import TINY_SIZES, SizedPaliGemmaWithExpert
-
-    def sized(vlm, expert, use_adarms=None, precision="float32", image_size=224, **flags):
-        return SizedPaliGemmaWithExpert(TINY_SIZES, precision, **flags)
-
-    def gemma(variant: str):
-        return TINY_SIZES.gemma("vlm" if variant == "gemma_2b" else "expert")
-
-    stack = ExitStack()
-    stack.enter_context(mock.patch.object(modeling_pi05, "get_gemma_config", gemma))
-    stack.enter_context(mock.patch.object(modeling_pi05, "PaliGemmaWithExpertModel", sized))
-    return stack
 
 
 def save_tiny_lerobot_pi05(path: Path, seed: int = 0, **config_overrides) -> Path:

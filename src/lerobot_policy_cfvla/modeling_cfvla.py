@@ -17,10 +17,11 @@ import torch
 import torch.nn.functional as F
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
-from safetensors.torch import load_model
+from safetensors.torch import load_file, load_model
 from torch import Tensor, nn
 
 from .backbones import Backbone, adopt_initialisation_checkpoint, loading_checkpoint, make_backbone
+from .backbones.deferred_weights import assign_weights, meta_tensors
 from .backbones.pi05_checkpoint import checkpoint_config
 from .configuration_cfvla import NOISE_SCALED_METHODS, CFVLAConfig
 from .ema import WeightAverage
@@ -680,7 +681,13 @@ class CFVLAPolicy(PreTrainedPolicy):
                 f"No weights file at {model_file}. A CF-VLA checkpoint directory holds config.json and "
                 "model.safetensors (as written by lerobot-train under checkpoints/<step>/pretrained_model)."
             )
-        missing, unexpected = load_model(model, model_file, strict=False, device=load_device(map_location))
+        if meta_tensors(model):  # a pi05 network built without initialising what this file replaces
+            state = load_file(model_file, device=load_device(map_location))
+            missing, unexpected = assign_weights(model, state)
+        else:
+            missing, unexpected = load_model(
+                model, model_file, strict=False, device=load_device(map_location)
+            )
         missing, unexpected = model._check_average(missing, unexpected, model_file)
         saved_method = _ADOPTING_METHOD.get()
         if saved_method is not None:
@@ -690,6 +697,10 @@ class CFVLAPolicy(PreTrainedPolicy):
                 f"{model_file} does not match this CF-VLA config: missing keys {sorted(missing)[:8]}, unexpected "
                 f"keys {sorted(unexpected)[:8]}. Was it saved with other backbone sizes? Load it with "
                 "--policy.path=<checkpoint dir>, which reuses the sizes saved in its config.json."
+            )
+        if unloaded := meta_tensors(model):
+            raise RuntimeError(
+                f"{model_file} left {len(unloaded)} weights without values, e.g. {unloaded[:3]}."
             )
         return model
 

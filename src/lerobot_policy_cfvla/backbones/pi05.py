@@ -44,6 +44,7 @@ from transformers.cache_utils import DynamicCache
 from ..configuration_cfvla import EMPTY_CAMERA_TAG, FLOW, CFVLAConfig
 from ..methods.base import ExpertSpec, Prediction
 from .base import Backbone, camera_images
+from .deferred_weights import parameters_on_meta
 from .pi05_checkpoint import load_pi05_weights
 from .pi05_fast_paths import (
     ReadOnlyPrefixCache,
@@ -183,7 +184,12 @@ class Pi05Backbone(Backbone):
         self.chunk_size = config.chunk_size
         self.image_size = config.pi05_image_size
         self.image_keys = list(config.image_features)  # pi0.5's camera order: the order of input_features
-        self.pi05 = SizedPI05(pi05_config(config), pi05_sizes(config))
+        # Weights a checkpoint replaces are not initialised first (deferred_weights): the pi0.5 checkpoint now,
+        # or the CF-VLA checkpoint that from_pretrained loads next (not with an EMA, whose averages are copies of
+        # the built weights).
+        from_checkpoint = config.pi05_weights if load_initial_weights else config.ema_decay is None
+        with parameters_on_meta() if from_checkpoint else nullcontext():
+            self.pi05 = SizedPI05(pi05_config(config), pi05_sizes(config))
         if config.pi05_gradient_checkpointing:
             self.pi05.gradient_checkpointing_enable()
 

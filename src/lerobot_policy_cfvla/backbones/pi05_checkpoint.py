@@ -17,6 +17,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file
 from torch import Tensor, nn
 
+from .deferred_weights import assign_weights
+
 logger = logging.getLogger(__name__)
 
 WEIGHTS_FILE = "model.safetensors"
@@ -138,9 +140,10 @@ def load_pi05_weights(pi05: nn.Module, source: str | os.PathLike, fresh: dict[st
             f"{missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}, {len(mismatched)} shape "
             f"mismatches {mismatched[:3]}. Set the pi05_* size fields (and max_action_dim) to the checkpoint's."
         )
-    pi05.load_state_dict(state, strict=True)
+    loaded = len(state)
+    assign_weights(pi05, state)  # checked above: strict; consumes state
     logger.info(
-        f"pi05 backbone initialised from the pi0.5 checkpoint {source}: all {len(state)} tensors loaded. "
+        f"pi05 backbone initialised from the pi0.5 checkpoint {source}: all {loaded} tensors loaded. "
         f"Parameters the method adds, initialised here (not in pi0.5): "
         + (", ".join(f"{name} ({how})" for name, how in fresh.items()) or "none")
     )

@@ -1,0 +1,77 @@
+"""Build a network whose weights a checkpoint replaces, without initialising those weights first.
+
+At pi0.5's full size a random initialisation costs ~18 GB of float32 (before pi0.5's bf16 cast) and minutes of CPU
+time, and loading a checkpoint into it holds a second copy of the weights beside the first. Parameters registered
+inside ``parameters_on_meta()`` get a shape, a dtype and ``requires_grad`` but no storage, so their initialisation
+costs nothing; buffers (rotary frequencies, position ids: values transformers computes in ``__init__`` and no
+checkpoint holds) are built as usual. ``assign_weights`` then makes each checkpoint tensor the parameter it names,
+cast to the dtype that parameter was built with. The result equals building, initialising and loading with
+``load_state_dict`` (which copies into the built dtypes), while one copy of the weights is in memory.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from torch import Tensor, nn
+
+
+@contextmanager
+def parameters_on_meta() -> Iterator[None]:
+    """Register every parameter created in the block on the meta device (buffers stay where they are built)."""
+    register = nn.Module.register_parameter
+
+    def register_on_meta(module: nn.Module, name: str, param: nn.Parameter | None) -> None:
+        if param is not None and not param.is_meta:
+            param = nn.Parameter(param.to("meta"), requires_grad=param.requires_grad)
+        register(module, name, param)
+
+    nn.Module.register_parameter = register_on_meta
+    try:
+        yield
+    finally:
+        nn.Module.register_parameter = register
+
+
+def meta_tensors(module: nn.Module) -> list[str]:
+    """Names of ``module``'s parameters and buffers that have no storage yet (on the meta device)."""
+    return [name for name, tensor in module.state_dict(keep_vars=True).items() if tensor.is_meta]
+
+
+def assign_weights(module: nn.Module, state: dict[str, Tensor]) -> tuple[list[str], list[str]]:
+    """Load ``state`` into ``module``, consuming it; return its (missing, unexpected) keys, as non-strict loading.
+
+    A tensor on the meta device becomes the checkpoint's tensor, cast to the tensor's built dtype (no copy when the
+    dtypes agree), and parameters that share one tensor (tied weights) share it again afterwards; one saved key of
+    such a group fills the others. Every other tensor is copied into, as ``load_state_dict`` does. Keys ``state``
+    lacks leave their tensors as they are: on the meta device when they were there (``meta_tensors`` names them).
+    """
+    own = module.state_dict(keep_vars=True)
+    missing = [key for key in own if key not in state]
+    unexpected = [key for key in state if key not in own]
+    tied: dict[int, list[str]] = defaultdict(list)
+    for key, tensor in own.items():
+        if tensor.is_meta and isinstance(tensor, nn.Parameter):
+            tied[id(tensor)].append(key)
+    groups = [keys for keys in tied.values() if len(keys) > 1]
+    for group in groups:  # the group's first key carries the tensor; the others are tied to it below
+        saved = [key for key in group if key in state]
+        if saved:
+            state[group[0]] = state[saved[0]]
+            for key in group[1:]:
+                state.pop(key, None)
+            missing = [key for key in missing if key not in group]
+    assigned = {
+        key: state.pop(key).to(own[key].dtype) for key in list(state) if key in own and own[key].is_meta
+    }
+    module.load_state_dict(assigned, strict=False, assign=True)
+    del assigned
+    module.load_state_dict({key: state.pop(key) for key in list(state) if key in own}, strict=False)
+    for first, *others in groups:
+        shared = module.get_parameter(first)
+        for key in others:
+            owner, _, name = key.rpartition(".")
+            module.get_submodule(owner)._parameters[name] = shared
+    return missing, unexpected
