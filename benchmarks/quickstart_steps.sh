@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # How many training steps the quickstart needs: scripts/quickstart.sh run for each of STEPS with a checkpoint every
-# 100 steps, then the checkpoints from FROM steps on each evaluated with lerobot-eval on EPISODES episodes (seeds
-# from 1000, so the quickstart's own 10 come first); summary of these STEPS and FROM in <out>/quickstart_steps.json.
+# 100 steps (trained once), and its evaluation of each checkpoint from FROM steps on (QUICKSTART_EVAL_CHECKPOINT) on
+# EPISODES episodes (seeds from 1000, so the quickstart's own 10 come first); summary of these STEPS and FROM in
+# <out>/quickstart_steps.json.
 # Each step count records its own copy of the quickstart's dataset (deterministic) under <out>/steps<N>/dataset.
 #   bash benchmarks/quickstart_steps.sh <out dir>
 # Knobs: STEPS ("700"), FROM (500), EPISODES (50), QUICKSTART_TASK, CFVLA_VENV. Resumable: finished stages are kept.
@@ -13,16 +14,12 @@ TASK="${QUICKSTART_TASK:-button-press-topdown-v3}"
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled MUJOCO_GL="${MUJOCO_GL:-egl}"
 for S in ${STEPS:-700}; do
     RUN="$OUT/steps$S"
-    QUICKSTART_OUT="$RUN" QUICKSTART_STEPS="$S" QUICKSTART_SAVE_FREQ=100 QUICKSTART_TASK="$TASK" \
-        bash "$ROOT/scripts/quickstart.sh" > "$RUN.log" 2>&1 || { tail -20 "$RUN.log"; exit 1; }
-    for C in $(ls "$RUN/train/checkpoints" | grep -v last); do
-        [ $((10#$C)) -lt "${FROM:-500}" ] && continue
+    for N in $(seq "${FROM:-500}" 100 "$S"); do
+        C=$(printf "%06d" "$N")  # lerobot-train's checkpoint names
         [ -f "$RUN/eval_$C/eval_info.json" ] && continue
-        rm -rf "$RUN/eval_$C"
-        "$BIN/lerobot-eval" --policy.path="$RUN/train/checkpoints/$C/pretrained_model" --policy.device=cpu \
-            --env.type=metaworld_fast --env.task="$TASK" --eval.n_episodes="${EPISODES:-50}" --eval.batch_size=1 \
-            --eval.use_async_envs=false --output_dir="$RUN/eval_$C" --seed=1000 > "$RUN/eval_$C.log" 2>&1 \
-            || { tail -20 "$RUN/eval_$C.log"; exit 1; }
+        QUICKSTART_OUT="$RUN" QUICKSTART_STEPS="$S" QUICKSTART_SAVE_FREQ=100 QUICKSTART_TASK="$TASK" \
+            QUICKSTART_EVAL_CHECKPOINT="$C" QUICKSTART_EVAL_EPISODES="${EPISODES:-50}" \
+            bash "$ROOT/scripts/quickstart.sh" > "$RUN.$C.log" 2>&1 || { tail -20 "$RUN.$C.log"; exit 1; }
     done
 done
 "$BIN/python" - "$OUT" "$ROOT" "${STEPS:-700}" "${FROM:-500}" <<'PY'

@@ -10,8 +10,10 @@
 # checkpoints at 500 and 600 steps: 48/50 and 49/50), 2026-12-25; 1000 steps took the run past 12 minutes on a slower
 # 2-core machine.
 # Knobs (environment variables): QUICKSTART_TASK, QUICKSTART_EPISODES, QUICKSTART_STEPS, QUICKSTART_EVAL_EPISODES,
-# QUICKSTART_SAVE_FREQ (checkpoint every N steps; default: only the last), QUICKSTART_OUT (output folder; a finished
-# stage is skipped when its output exists and was made with the same settings), CFVLA_VENV.
+# QUICKSTART_SAVE_FREQ (checkpoint every N steps; default: only the last), QUICKSTART_EVAL_CHECKPOINT (which of
+# them to evaluate, e.g. 000500; default: last), QUICKSTART_OUT (output folder; a finished stage is skipped when its
+# output exists and was made with the same settings; the evaluation goes to eval/, or eval_<checkpoint>/),
+# CFVLA_VENV.
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${CFVLA_VENV:-$ROOT/.venv}"
@@ -20,6 +22,7 @@ EPISODES="${QUICKSTART_EPISODES:-20}"
 STEPS="${QUICKSTART_STEPS:-700}"
 EVAL_EPISODES="${QUICKSTART_EVAL_EPISODES:-10}"
 SAVE_FREQ="${QUICKSTART_SAVE_FREQ:-$STEPS}"
+EVAL_CHECKPOINT="${QUICKSTART_EVAL_CHECKPOINT:-last}"
 OUT="${QUICKSTART_OUT:-$ROOT/outputs/quickstart}"
 export HF_HUB_OFFLINE=1 WANDB_MODE=disabled MUJOCO_GL="${MUJOCO_GL:-egl}"
 
@@ -56,13 +59,19 @@ if stale "$CKPT/model.safetensors" "$OUT/train.stamp" "$TRAIN_STAMP"; then
     echo "$TRAIN_STAMP" > "$OUT/train.stamp"
 fi
 
-echo "[quickstart] 3/3 evaluating on $EVAL_EPISODES MetaWorld episodes"
-rm -rf "$OUT/eval"
+EVAL="$OUT/eval" EVAL_STEPS="$STEPS"
+if [ "$EVAL_CHECKPOINT" != last ]; then
+    EVAL="$OUT/eval_$EVAL_CHECKPOINT" EVAL_STEPS=$((10#$EVAL_CHECKPOINT))
+    CKPT="$OUT/train/checkpoints/$EVAL_CHECKPOINT/pretrained_model"
+    [ -d "$CKPT" ] || { echo "[quickstart] no checkpoint $CKPT (QUICKSTART_SAVE_FREQ=$SAVE_FREQ)" >&2; exit 1; }
+fi
+echo "[quickstart] 3/3 evaluating the $EVAL_CHECKPOINT checkpoint on $EVAL_EPISODES MetaWorld episodes"
+rm -rf "$EVAL"
 "$BIN/lerobot-eval" --policy.path="$CKPT" --policy.device=cpu --env.type=metaworld_fast --env.task="$TASK" \
     --eval.n_episodes="$EVAL_EPISODES" --eval.batch_size=1 --eval.use_async_envs=false \
-    --output_dir="$OUT/eval" --seed=1000
+    --output_dir="$EVAL" --seed=1000
 
-"$BIN/python" - "$OUT/eval/eval_info.json" "$TASK" "$STEPS" <<'PY'
+"$BIN/python" - "$EVAL/eval_info.json" "$TASK" "$EVAL_STEPS" <<'PY'
 import json, sys
 info = json.load(open(sys.argv[1]))["overall"]
 print(f"\n[quickstart] cfvla (lite, NFE 2) on {sys.argv[2]} after {sys.argv[3]} steps: "

@@ -17,11 +17,11 @@ import torch
 import torch.nn.functional as F
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION
-from safetensors.torch import load_file, load_model
+from safetensors.torch import load_model
 from torch import Tensor, nn
 
 from .backbones import Backbone, adopt_initialisation_checkpoint, loading_checkpoint, make_backbone
-from .backbones.deferred_weights import assign_weights, meta_tensors
+from .backbones.deferred_weights import assign_weights, meta_tensors, stored_tensors
 from .backbones.pi05_checkpoint import checkpoint_config
 from .configuration_cfvla import NOISE_SCALED_METHODS, CFVLAConfig
 from .ema import WeightAverage
@@ -682,8 +682,7 @@ class CFVLAPolicy(PreTrainedPolicy):
                 "model.safetensors (as written by lerobot-train under checkpoints/<step>/pretrained_model)."
             )
         if meta_tensors(model):  # a pi05 network built without initialising what this file replaces
-            state = load_file(model_file, device=load_device(map_location))
-            missing, unexpected = assign_weights(model, state)
+            missing, unexpected = assign_weights(model, stored_tensors(model_file, load_device(map_location)))
         else:
             missing, unexpected = load_model(
                 model, model_file, strict=False, device=load_device(map_location)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 from helpers import pi05_batch, same_noise_chunks, save_tiny_lerobot_pi05, tiny_pi05_config
@@ -14,8 +16,17 @@ from lerobot_policy_cfvla.backbones.deferred_weights import (
     assign_weights,
     meta_tensors,
     parameters_on_meta,
+    stored_tensors,
 )
-from lerobot_policy_cfvla.backbones.pi05_checkpoint import read_pi05_state_dict
+
+
+def eager_pi05_state(pi05_dir, pi05: nn.Module) -> dict[str, torch.Tensor]:
+    """The checkpoint the way LeRobot's PI05Policy.from_pretrained reads it: every tensor, then its key fixes."""
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+    state = load_file(pi05_dir / "model.safetensors")
+    state = PI05Policy._fix_pytorch_state_dict_keys(SimpleNamespace(model=pi05), state, None)
+    return {key.removeprefix("model."): value for key, value in state.items()}
 
 
 class Tied(nn.Module):
@@ -74,6 +85,21 @@ def test_assign_weights_reports_keys_and_copies_into_built_tensors():
     assert meta_tensors(model) == ["frozen.weight", "frozen.bias"]  # what the caller must refuse
 
 
+def test_stored_tensors_are_read_into_memory_of_their_own(tmp_path):
+    """safetensors maps the file: a loaded weight must not be the file's pages (a later write would change it)."""
+    path = tmp_path / "weights.safetensors"
+    save_file({"w": torch.arange(6.0).reshape(2, 3)}, path)
+    stored = stored_tensors(str(path))
+    assert stored["w"].shape == (2, 3)
+    with parameters_on_meta():
+        model = nn.Linear(3, 2, bias=False)
+    assign_weights(model, {"weight": stored["w"]})
+    with open(path, "r+b") as file:  # zero the stored values in place
+        file.seek(-6 * 4, 2)
+        file.write(bytes(6 * 4))
+    assert torch.equal(model.weight, torch.arange(6.0).reshape(2, 3))
+
+
 @pytest.fixture(scope="module")
 def pi05_dir(tmp_path_factory):
     return save_tiny_lerobot_pi05(tmp_path_factory.mktemp("pi05") / "checkpoint")
@@ -86,7 +112,7 @@ def test_pi05_from_pi05_weights_equals_initialise_then_load(pi05_dir):
     assert meta_tensors(probe)
     deferred = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), force_phase=2))
     eager = CFVLAPolicy(tiny_pi05_config(force_phase=2))
-    eager.model.backbone.pi05.load_state_dict(read_pi05_state_dict(pi05_dir, eager.model.backbone.pi05))
+    eager.model.backbone.pi05.load_state_dict(eager_pi05_state(pi05_dir, eager.model.backbone.pi05))
     assert not meta_tensors(deferred)
     ours, theirs = deferred.state_dict(), eager.state_dict()
     assert ours.keys() == theirs.keys()
@@ -102,7 +128,7 @@ def test_pi05_bfloat16_weights_keep_pi05_dtypes(pi05_dir):
     """A float32 checkpoint into ``pi05_dtype=bfloat16``: every tensor ends in the dtype the built network chose."""
     deferred = CFVLAPolicy(tiny_pi05_config(pi05_weights=str(pi05_dir), pi05_dtype="bfloat16"))
     eager = CFVLAPolicy(tiny_pi05_config(pi05_dtype="bfloat16"))
-    eager.model.backbone.pi05.load_state_dict(read_pi05_state_dict(pi05_dir, eager.model.backbone.pi05))
+    eager.model.backbone.pi05.load_state_dict(eager_pi05_state(pi05_dir, eager.model.backbone.pi05))
     dtypes = {k: v.dtype for k, v in eager.state_dict().items()}
     assert {k: v.dtype for k, v in deferred.state_dict().items()} == dtypes
     assert {torch.bfloat16, torch.float32} <= set(

@@ -14,8 +14,33 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
+import torch
+from safetensors import safe_open
 from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class StoredTensor:
+    """One tensor of a safetensors file, read when called: ``stored(dtype)`` is a copy of it in ``dtype``."""
+
+    path: str
+    key: str
+    shape: torch.Size
+    device: str = "cpu"
+
+    def __call__(self, dtype: torch.dtype | None = None) -> Tensor:
+        with safe_open(self.path, framework="pt", device=self.device) as file:
+            tensor = file.get_tensor(self.key)
+        return tensor.to(dtype or tensor.dtype, copy=True)
+
+
+def stored_tensors(path: str, device: str = "cpu") -> dict[str, StoredTensor]:
+    """Every tensor of the safetensors file ``path`` by key, unread (the header only is read here)."""
+    with safe_open(str(path), framework="pt") as file:
+        shapes = {key: torch.Size(file.get_slice(key).get_shape()) for key in file.keys()}  # noqa: SIM118 (safe_open is not iterable)
+    return {key: StoredTensor(str(path), key, shape, device) for key, shape in shapes.items()}
 
 
 @contextmanager
@@ -40,13 +65,15 @@ def meta_tensors(module: nn.Module) -> list[str]:
     return [name for name, tensor in module.state_dict(keep_vars=True).items() if tensor.is_meta]
 
 
-def assign_weights(module: nn.Module, state: dict[str, Tensor]) -> tuple[list[str], list[str]]:
+def assign_weights(module: nn.Module, state: dict[str, Tensor | StoredTensor]) -> tuple[list[str], list[str]]:
     """Load ``state`` into ``module``, consuming it; return its (missing, unexpected) keys, as non-strict loading.
 
-    A tensor on the meta device becomes the checkpoint's tensor, cast to the tensor's built dtype (no copy when the
-    dtypes agree), and parameters that share one tensor (tied weights) share it again afterwards; one saved key of
-    such a group fills the others. Every other tensor is copied into, as ``load_state_dict`` does. Keys ``state``
-    lacks leave their tensors as they are: on the meta device when they were there (``meta_tensors`` names them).
+    A tensor on the meta device becomes a copy of the checkpoint's tensor in the tensor's built dtype, read one at a
+    time, and parameters that share one tensor (tied weights) share it again afterwards; one saved key of such a
+    group fills the others. Every other tensor is copied into, as ``load_state_dict`` does. Keys ``state`` lacks
+    leave their tensors as they are: on the meta device when they were there (``meta_tensors`` names them).
+    The assigned tensors bypass ``load_state_dict``'s hooks, so a module that needs them (the EMA's) is built with
+    storage instead.
     """
     own = module.state_dict(keep_vars=True)
     missing = [key for key in own if key not in state]
@@ -63,12 +90,23 @@ def assign_weights(module: nn.Module, state: dict[str, Tensor]) -> tuple[list[st
             for key in group[1:]:
                 state.pop(key, None)
             missing = [key for key in missing if key not in group]
-    assigned = {
-        key: state.pop(key).to(own[key].dtype) for key in list(state) if key in own and own[key].is_meta
-    }
-    module.load_state_dict(assigned, strict=False, assign=True)
-    del assigned
-    module.load_state_dict({key: state.pop(key) for key in list(state) if key in own}, strict=False)
+    for key in [key for key in state if key in own and own[key].is_meta]:
+        built, value = own[key], state.pop(key)
+        tensor = value(built.dtype) if isinstance(value, StoredTensor) else value.to(built.dtype, copy=True)
+        if tensor.shape != built.shape:
+            raise RuntimeError(
+                f"{key}: the checkpoint's shape {tuple(tensor.shape)} is not the model's {tuple(built.shape)}"
+            )
+        owner, _, name = key.rpartition(".")
+        holder = module.get_submodule(owner)
+        if isinstance(built, nn.Parameter):
+            holder._parameters[name] = nn.Parameter(tensor, requires_grad=built.requires_grad)
+        else:
+            holder._buffers[name] = tensor
+    rest = {key: state.pop(key) for key in list(state) if key in own}
+    module.load_state_dict(
+        {k: v() if isinstance(v, StoredTensor) else v for k, v in rest.items()}, strict=False
+    )
     for first, *others in groups:
         shared = module.get_parameter(first)
         for key in others:

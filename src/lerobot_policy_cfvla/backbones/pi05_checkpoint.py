@@ -13,11 +13,11 @@ import os
 from pathlib import Path
 from types import SimpleNamespace
 
+import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file
-from torch import Tensor, nn
+from torch import nn
 
-from .deferred_weights import assign_weights
+from .deferred_weights import StoredTensor, assign_weights, stored_tensors
 
 logger = logging.getLogger(__name__)
 
@@ -101,22 +101,25 @@ def checkpoint_type(source: str | os.PathLike, revision: str | None = None) -> s
     return None if config is None else config.get("type")
 
 
-def read_pi05_state_dict(source: str | os.PathLike, pi05: nn.Module) -> dict[str, Tensor]:
-    """Read the tensors of a pi0.5 checkpoint's model.safetensors, keyed like ``PI05Pytorch.state_dict()``.
+def read_pi05_state_dict(source: str | os.PathLike, pi05: nn.Module) -> dict[str, StoredTensor]:
+    """Return the tensors of a pi0.5 checkpoint's model.safetensors, unread, keyed like ``PI05Pytorch.state_dict()``.
 
     LeRobot's own key fixes for older pi0.5 exports (openpi names, the lm_head / embedding tie) run first, on
     the keys as stored; they only read ``self.model.paligemma_with_expert``, so a stand-in holding ``pi05`` (a
-    ``SizedPI05``) is enough. Then LeRobot's ``model.`` prefix is dropped.
+    ``SizedPI05``) is enough. They run on one index tensor per key (their copies keep the index), so no weight is
+    read here. Then LeRobot's ``model.`` prefix is dropped.
     """
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
     file = fetch_file(source, WEIGHTS_FILE)
     try:
-        state = load_file(str(file))
+        stored = stored_tensors(str(file))
     except (SafetensorError, OSError, ValueError) as e:
         raise RuntimeError(f"Could not read the pi0.5 weights {file}: {e}") from e
-    state = PI05Policy._fix_pytorch_state_dict_keys(SimpleNamespace(model=pi05), state, None)
-    return {key.removeprefix("model."): value for key, value in state.items()}
+    keys = list(stored)
+    indices = {key: torch.tensor(i) for i, key in enumerate(keys)}
+    fixed = PI05Policy._fix_pytorch_state_dict_keys(SimpleNamespace(model=pi05), indices, None)
+    return {key.removeprefix("model."): stored[keys[int(index)]] for key, index in fixed.items()}
 
 
 def load_pi05_weights(pi05: nn.Module, source: str | os.PathLike, fresh: dict[str, str]) -> None:
