@@ -226,7 +226,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     base = workdir(args)
     report = {
-        "environment": {**latency_pi05.environment(latency_args(args, None)), "command": " ".join(sys.argv)},
+        "environment": latency_pi05.environment(latency_args(args, None)),
         "settings": vars(args) | {"workdir": str(base)},
         "results": {},
     }
