@@ -61,6 +61,10 @@ fi
 
 EVAL="$OUT/eval" EVAL_STEPS="$STEPS"
 if [ "$EVAL_CHECKPOINT" != last ]; then
+    [[ "$EVAL_CHECKPOINT" =~ ^[0-9]+$ ]] || {
+        echo "[quickstart] QUICKSTART_EVAL_CHECKPOINT=$EVAL_CHECKPOINT: give last or a checkpoint's name (000500)" >&2
+        exit 1
+    }
     EVAL="$OUT/eval_$EVAL_CHECKPOINT" EVAL_STEPS=$((10#$EVAL_CHECKPOINT))
     CKPT="$OUT/train/checkpoints/$EVAL_CHECKPOINT/pretrained_model"
     [ -d "$CKPT" ] || { echo "[quickstart] no checkpoint $CKPT (QUICKSTART_SAVE_FREQ=$SAVE_FREQ)" >&2; exit 1; }

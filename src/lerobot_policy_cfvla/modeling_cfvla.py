@@ -682,7 +682,15 @@ class CFVLAPolicy(PreTrainedPolicy):
                 "model.safetensors (as written by lerobot-train under checkpoints/<step>/pretrained_model)."
             )
         if meta_tensors(model):  # a pi05 network built without initialising what this file replaces
-            missing, unexpected = assign_weights(model, stored_tensors(model_file, load_device(map_location)))
+            try:
+                missing, unexpected = assign_weights(
+                    model, stored_tensors(model_file, load_device(map_location))
+                )
+            except RuntimeError as e:
+                raise RuntimeError(
+                    f"{model_file} does not match this CF-VLA config: {e}. Was it saved with other backbone sizes? "
+                    "Load it with --policy.path=<checkpoint dir>, which reuses the sizes saved in its config.json."
+                ) from e
         else:
             missing, unexpected = load_model(
                 model, model_file, strict=False, device=load_device(map_location)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import threading
 from types import SimpleNamespace
+from unittest import mock
 
 import pytest
 import torch
@@ -13,6 +15,7 @@ from torch import nn
 from lerobot_policy_cfvla import CFVLAPolicy
 from lerobot_policy_cfvla.backbones import loading_checkpoint
 from lerobot_policy_cfvla.backbones.deferred_weights import (
+    StoredTensor,
     assign_weights,
     meta_tensors,
     parameters_on_meta,
@@ -48,6 +51,36 @@ def test_parameters_on_meta_skips_parameters_only():
     assert torch.equal(model.freq, torch.arange(3.0) + 0.5)  # buffers no checkpoint holds keep their values
     assert model.frozen.weight.dtype == torch.bfloat16 and not model.frozen.weight.requires_grad
     assert not meta_tensors(nn.Linear(2, 2))  # the patch ends with the block
+
+
+def test_parameters_on_meta_is_per_thread_and_nests():
+    built = {}
+    with parameters_on_meta():
+        other = threading.Thread(target=lambda: built.setdefault("linear", nn.Linear(2, 2)))
+        other.start()
+        other.join()
+        with parameters_on_meta():
+            inner = nn.Linear(2, 2)
+        after_inner = nn.Linear(2, 2)
+    assert not meta_tensors(built["linear"])  # another thread's module is built as usual
+    assert meta_tensors(inner) and meta_tensors(after_inner)
+    assert not meta_tensors(nn.Linear(2, 2))
+
+
+def test_shapes_are_checked_before_reading_and_weights_can_train(tmp_path):
+    path = tmp_path / "weights.safetensors"
+    save_file({"weight": torch.ones(3, 3)}, path)
+    with parameters_on_meta():
+        model = nn.Linear(3, 2, bias=False)
+    never_read = mock.patch.object(StoredTensor, "__call__", side_effect=AssertionError("read"))
+    with never_read, pytest.raises(RuntimeError, match=r"weight: checkpoint \(3, 3\) vs model \(2, 3\)"):
+        assign_weights(model, stored_tensors(str(path)))
+    save_file({"weight": torch.ones(2, 3)}, path)
+    with torch.inference_mode():  # no inference tensors: load_state_dict's copies could train, so must these
+        assign_weights(model, stored_tensors(str(path)))
+    assert not model.weight.is_inference() and model.weight.requires_grad
+    model(torch.ones(1, 3)).sum().backward()
+    assert torch.equal(model.weight.grad, torch.ones(2, 3))
 
 
 def test_assign_weights_equals_load_state_dict():
@@ -158,3 +191,23 @@ def test_pi05_checkpoint_missing_a_weight_is_an_error(tmp_path, pi05_dir):
     save_file(state, tmp_path / "model.safetensors")
     with pytest.raises(RuntimeError, match=f"missing keys.*{key}"):
         CFVLAPolicy.from_pretrained(tmp_path)
+    state[key] = torch.zeros(3, 3)  # another size: refused with the size advice, before any weight is read
+    save_file(state, tmp_path / "model.safetensors")
+    with pytest.raises(RuntimeError, match=f"{key}: checkpoint \\(3, 3\\).*other backbone sizes"):
+        CFVLAPolicy.from_pretrained(tmp_path)
+
+
+def test_a_lerobot_key_fix_that_changes_values_is_refused(pi05_dir):
+    """The key fixes run on index tensors; a fix that edits a value (not only its key) would be lost, so it stops."""
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+    from lerobot_policy_cfvla.backbones.pi05_checkpoint import read_pi05_state_dict
+
+    def scales(self, state, config):
+        return {key: value * 1.0 for key, value in state.items()}
+
+    pi05 = CFVLAPolicy(tiny_pi05_config()).model.backbone.pi05
+    assert read_pi05_state_dict(pi05_dir, pi05)  # the real fixes pass
+    fixes = mock.patch.object(PI05Policy, "_fix_pytorch_state_dict_keys", scales)
+    with fixes, pytest.raises(RuntimeError, match="changed the values"):
+        read_pi05_state_dict(pi05_dir, pi05)

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
 
 import torch
@@ -31,9 +32,9 @@ class StoredTensor:
     device: str = "cpu"
 
     def __call__(self, dtype: torch.dtype | None = None) -> Tensor:
-        with safe_open(self.path, framework="pt", device=self.device) as file:
+        with torch.inference_mode(False), safe_open(self.path, framework="pt", device=self.device) as file:
             tensor = file.get_tensor(self.key)
-        return tensor.to(dtype or tensor.dtype, copy=True)
+            return tensor.to(dtype or tensor.dtype, copy=True)
 
 
 def stored_tensors(path: str, device: str = "cpu") -> dict[str, StoredTensor]:
@@ -43,21 +44,31 @@ def stored_tensors(path: str, device: str = "cpu") -> dict[str, StoredTensor]:
     return {key: StoredTensor(str(path), key, shape, device) for key, shape in shapes.items()}
 
 
+_ON_META: ContextVar[bool] = ContextVar("cfvla_parameters_on_meta", default=False)
+_REGISTER_PARAMETER = nn.Module.register_parameter  # torch's own, before the wrapper below is installed
+
+
+def _register_parameter(module: nn.Module, name: str, param: nn.Parameter | None) -> None:
+    """``nn.Module.register_parameter``, which inside ``parameters_on_meta`` (in this thread) registers on meta."""
+    if _ON_META.get() and param is not None and not param.is_meta:
+        param = nn.Parameter(param.to("meta"), requires_grad=param.requires_grad)
+    _REGISTER_PARAMETER(module, name, param)
+
+
 @contextmanager
 def parameters_on_meta() -> Iterator[None]:
-    """Register every parameter created in the block on the meta device (buffers stay where they are built)."""
-    register = nn.Module.register_parameter
+    """Register every parameter created in the block on the meta device (buffers stay where they are built).
 
-    def register_on_meta(module: nn.Module, name: str, param: nn.Parameter | None) -> None:
-        if param is not None and not param.is_meta:
-            param = nn.Parameter(param.to("meta"), requires_grad=param.requires_grad)
-        register(module, name, param)
-
-    nn.Module.register_parameter = register_on_meta
+    The switch is per thread and per context (a ``ContextVar``): modules other threads build meanwhile are not
+    affected, and blocks may nest. The wrapper stays installed; outside a block it is torch's own function.
+    """
+    if nn.Module.register_parameter is not _register_parameter:
+        nn.Module.register_parameter = _register_parameter
+    token = _ON_META.set(True)
     try:
         yield
     finally:
-        nn.Module.register_parameter = register
+        _ON_META.reset(token)
 
 
 def meta_tensors(module: nn.Module) -> list[str]:
@@ -78,6 +89,13 @@ def assign_weights(module: nn.Module, state: dict[str, Tensor | StoredTensor]) -
     own = module.state_dict(keep_vars=True)
     missing = [key for key in own if key not in state]
     unexpected = [key for key in state if key not in own]
+    mismatched = [
+        f"{key}: checkpoint {tuple(state[key].shape)} vs model {tuple(own[key].shape)}"
+        for key in state
+        if key in own and tuple(state[key].shape) != tuple(own[key].shape)
+    ]
+    if mismatched:  # before any tensor is read
+        raise RuntimeError(f"{len(mismatched)} shape mismatches, e.g. {mismatched[:3]}")
     tied: dict[int, list[str]] = defaultdict(list)
     for key, tensor in own.items():
         if tensor.is_meta and isinstance(tensor, nn.Parameter):
@@ -92,10 +110,9 @@ def assign_weights(module: nn.Module, state: dict[str, Tensor | StoredTensor]) -
             missing = [key for key in missing if key not in group]
     for key in [key for key in state if key in own and own[key].is_meta]:
         built, value = own[key], state.pop(key)
-        tensor = value(built.dtype) if isinstance(value, StoredTensor) else value.to(built.dtype, copy=True)
-        if tensor.shape != built.shape:
-            raise RuntimeError(
-                f"{key}: the checkpoint's shape {tuple(tensor.shape)} is not the model's {tuple(built.shape)}"
+        with torch.inference_mode(False):  # weights that can train, as load_state_dict's copies are
+            tensor = (
+                value(built.dtype) if isinstance(value, StoredTensor) else value.to(built.dtype, copy=True)
             )
         owner, _, name = key.rpartition(".")
         holder = module.get_submodule(owner)

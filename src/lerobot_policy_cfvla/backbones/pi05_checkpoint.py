@@ -15,7 +15,7 @@ from types import SimpleNamespace
 
 import torch
 from safetensors import SafetensorError
-from torch import nn
+from torch import Tensor, nn
 
 from .deferred_weights import StoredTensor, assign_weights, stored_tensors
 
@@ -106,8 +106,9 @@ def read_pi05_state_dict(source: str | os.PathLike, pi05: nn.Module) -> dict[str
 
     LeRobot's own key fixes for older pi0.5 exports (openpi names, the lm_head / embedding tie) run first, on
     the keys as stored; they only read ``self.model.paligemma_with_expert``, so a stand-in holding ``pi05`` (a
-    ``SizedPI05``) is enough. They run on one index tensor per key (their copies keep the index), so no weight is
-    read here. Then LeRobot's ``model.`` prefix is dropped.
+    ``SizedPI05``) is enough. They run on one index tensor per key, so no weight is read here: in LeRobot 0.6.1
+    they rename, drop or copy (``.clone()``) values, and a copy keeps its index; a fix that changed a value is
+    refused. Then LeRobot's ``model.`` prefix is dropped.
     """
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
@@ -119,6 +120,17 @@ def read_pi05_state_dict(source: str | os.PathLike, pi05: nn.Module) -> dict[str
     keys = list(stored)
     indices = {key: torch.tensor(i) for i, key in enumerate(keys)}
     fixed = PI05Policy._fix_pytorch_state_dict_keys(SimpleNamespace(model=pi05), indices, None)
+    changed = [
+        key
+        for key, index in fixed.items()
+        if not (isinstance(index, Tensor) and index.dtype == torch.int64 and index.ndim == 0)
+        or not 0 <= int(index) < len(keys)
+    ]
+    if changed:
+        raise RuntimeError(
+            f"LeRobot's pi0.5 key fixes changed the values of {changed[:3]}, not only their keys: this plugin reads "
+            "each weight itself after those fixes and does not know this LeRobot version's. Use lerobot 0.6.1."
+        )
     return {key.removeprefix("model."): stored[keys[int(index)]] for key, index in fixed.items()}
 
 
