@@ -76,11 +76,17 @@ def test_shapes_are_checked_before_reading_and_weights_can_train(tmp_path):
     with never_read, pytest.raises(RuntimeError, match=r"weight: checkpoint \(3, 3\) vs model \(2, 3\)"):
         assign_weights(model, stored_tensors(str(path)))
     save_file({"weight": torch.ones(2, 3)}, path)
-    with torch.inference_mode():  # no inference tensors: load_state_dict's copies could train, so must these
+    with (
+        torch.inference_mode()
+    ):  # built outside it: load_state_dict's copy would stay trainable, so does this
         assign_weights(model, stored_tensors(str(path)))
     assert not model.weight.is_inference() and model.weight.requires_grad
     model(torch.ones(1, 3)).sum().backward()
     assert torch.equal(model.weight.grad, torch.ones(2, 3))
+    with torch.inference_mode(), parameters_on_meta():  # built inside it: inference tensors, as before
+        model = nn.Linear(3, 2, bias=False)
+        assign_weights(model, stored_tensors(str(path)))
+    assert model.weight.is_inference()
 
 
 def test_assign_weights_equals_load_state_dict():

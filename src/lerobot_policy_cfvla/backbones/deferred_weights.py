@@ -32,7 +32,7 @@ class StoredTensor:
     device: str = "cpu"
 
     def __call__(self, dtype: torch.dtype | None = None) -> Tensor:
-        with torch.inference_mode(False), safe_open(self.path, framework="pt", device=self.device) as file:
+        with safe_open(self.path, framework="pt", device=self.device) as file:
             tensor = file.get_tensor(self.key)
             return tensor.to(dtype or tensor.dtype, copy=True)
 
@@ -110,7 +110,8 @@ def assign_weights(module: nn.Module, state: dict[str, Tensor | StoredTensor]) -
             missing = [key for key in missing if key not in group]
     for key in [key for key in state if key in own and own[key].is_meta]:
         built, value = own[key], state.pop(key)
-        with torch.inference_mode(False):  # weights that can train, as load_state_dict's copies are
+        # an inference tensor exactly when the built one is, as load_state_dict's copy into it would be
+        with torch.inference_mode(built.is_inference()):
             tensor = (
                 value(built.dtype) if isinstance(value, StoredTensor) else value.to(built.dtype, copy=True)
             )
