@@ -21,7 +21,7 @@ from safetensors.torch import load_model
 from torch import Tensor, nn
 
 from .backbones import Backbone, adopt_initialisation_checkpoint, loading_checkpoint, make_backbone
-from .backbones.deferred_weights import assign_weights, meta_tensors, stored_tensors
+from .backbones.deferred_weights import ShapeMismatchError, assign_weights, meta_tensors, stored_tensors
 from .backbones.pi05_checkpoint import checkpoint_config
 from .configuration_cfvla import NOISE_SCALED_METHODS, CFVLAConfig
 from .ema import WeightAverage
@@ -686,7 +686,7 @@ class CFVLAPolicy(PreTrainedPolicy):
                 missing, unexpected = assign_weights(
                     model, stored_tensors(model_file, load_device(map_location))
                 )
-            except RuntimeError as e:
+            except ShapeMismatchError as e:
                 raise RuntimeError(
                     f"{model_file} does not match this CF-VLA config: {e}. Was it saved with other backbone sizes? "
                     "Load it with --policy.path=<checkpoint dir>, which reuses the sizes saved in its config.json."

@@ -7,6 +7,11 @@ costs nothing; buffers (rotary frequencies, position ids: values transformers co
 checkpoint holds) are built as usual. ``assign_weights`` then makes each checkpoint tensor the parameter it names,
 cast to the dtype that parameter was built with. The result equals building, initialising and loading with
 ``load_state_dict`` (which copies into the built dtypes), while one copy of the weights is in memory.
+
+Each tensor is read by ``StoredTensor`` into memory of its own: safetensors maps the file, so a tensor it returns is
+the file's pages (a later write to the file would change the weights, and every page read stays resident until the
+last tensor of the mapping is freed); a ``safe_open`` per tensor and a copy keep the weights apart from the file and
+the resident set at the weights plus one tensor.
 """
 
 from __future__ import annotations
@@ -42,6 +47,10 @@ def stored_tensors(path: str, device: str = "cpu") -> dict[str, StoredTensor]:
     with safe_open(str(path), framework="pt") as file:
         shapes = {key: torch.Size(file.get_slice(key).get_shape()) for key in file.keys()}  # noqa: SIM118 (safe_open is not iterable)
     return {key: StoredTensor(str(path), key, shape, device) for key, shape in shapes.items()}
+
+
+class ShapeMismatchError(RuntimeError):
+    """A checkpoint tensor's shape is not the model's (raised before any tensor is read)."""
 
 
 _ON_META: ContextVar[bool] = ContextVar("cfvla_parameters_on_meta", default=False)
@@ -95,7 +104,7 @@ def assign_weights(module: nn.Module, state: dict[str, Tensor | StoredTensor]) -
         if key in own and tuple(state[key].shape) != tuple(own[key].shape)
     ]
     if mismatched:  # before any tensor is read
-        raise RuntimeError(f"{len(mismatched)} shape mismatches, e.g. {mismatched[:3]}")
+        raise ShapeMismatchError(f"{len(mismatched)} shape mismatches, e.g. {mismatched[:3]}")
     tied: dict[int, list[str]] = defaultdict(list)
     for key, tensor in own.items():
         if tensor.is_meta and isinstance(tensor, nn.Parameter):
