@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
 import time
@@ -39,6 +38,7 @@ ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT.parent))  # run as a script: the benchmarks package
 
 from benchmarks import latency_pi05  # noqa: E402
+from benchmarks.common.results import git_commit  # noqa: E402
 from benchmarks.common.tiny_pi05 import lerobot_pi05_at_tiny_sizes  # noqa: E402
 
 ROWS = {
@@ -62,7 +62,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="where the checkpoints are kept (default: ~/.cache/lerobot_policy_cfvla/bench/memory_pi05/<settings>)",
     )
-    parser.add_argument("--out", default=None, help="JSON path (default: results/memory_<size>_cpu.json)")
+    parser.add_argument(
+        "--out",
+        default=None,
+        help="JSON path (default: results/memory_pi05_<size>_<dtype>_<cameras>cam.json)",
+    )
     parser.add_argument("--child", choices=["prepare", *ROWS], default=None, help=argparse.SUPPRESS)
     return parser.parse_args(argv)
 
@@ -84,8 +88,9 @@ def latency_args(args: argparse.Namespace, weights: str | None) -> argparse.Name
     return latency_pi05.parse_args(argv)
 
 
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+def lerobot_sizes(args: argparse.Namespace):
+    """LeRobot's pi0.5 modules at the plugin's tiny sizes for ``--size tiny``; as they ship for ``--size full``."""
+    return lerobot_pi05_at_tiny_sizes() if args.size == "tiny" else nullcontext()
 
 
 def prepare(args: argparse.Namespace, pi05_dir: Path) -> None:
@@ -96,7 +101,7 @@ def prepare(args: argparse.Namespace, pi05_dir: Path) -> None:
 
     config = pi05_config(latency_pi05.build_config(latency_args(args, None)))
     torch.manual_seed(0)
-    with lerobot_pi05_at_tiny_sizes() if args.size == "tiny" else nullcontext():
+    with lerobot_sizes(args):
         PI05Policy(config).save_pretrained(pi05_dir)
 
 
@@ -110,7 +115,7 @@ def run_row(args: argparse.Namespace, row: str, pi05_dir: Path, cfvla_dir: Path)
     if row == "lerobot":
         from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-        with lerobot_pi05_at_tiny_sizes() if args.size == "tiny" else nullcontext():
+        with lerobot_sizes(args):
             policy = PI05Policy.from_pretrained(pi05_dir)
         config = latency_pi05.build_config(latency_args(args, str(pi05_dir)))
     elif row == "cfvla_init":
@@ -121,7 +126,11 @@ def run_row(args: argparse.Namespace, row: str, pi05_dir: Path, cfvla_dir: Path)
         config = policy.config
     policy = policy.eval()
     load_s = time.perf_counter() - start
-    after_load = {"load_s": load_s, "peak_rss_mb": peak_rss_mb(), "rss_mb": latency_pi05.current_rss_mb()}
+    after_load = {
+        "load_s": load_s,
+        "peak_rss_mb": latency_pi05.peak_rss_mb(),
+        "rss_mb": latency_pi05.current_rss_mb(),
+    }
     batch = latency_pi05.synthetic_batch(config, latency_args(args, None), 1)
     noise = torch.randn(
         1, config.chunk_size, config.max_action_dim, generator=torch.Generator().manual_seed(0)
@@ -139,7 +148,7 @@ def run_row(args: argparse.Namespace, row: str, pi05_dir: Path, cfvla_dir: Path)
         "chunk_s": time.perf_counter() - start,
         "chunk_shape": list(chunk.shape),
         "chunk_finite": bool(torch.isfinite(chunk).all()),
-        "peak_rss_mb": peak_rss_mb(),
+        "peak_rss_mb": latency_pi05.peak_rss_mb(),
         "rss_mb": latency_pi05.current_rss_mb(),
         "parameters": sum(p.numel() for p in policy.parameters()),
         "plugin": str(plugin),
@@ -151,19 +160,6 @@ def run_row(args: argparse.Namespace, row: str, pi05_dir: Path, cfvla_dir: Path)
     return report
 
 
-def git_commit(path: Path) -> str:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=path, capture_output=True, text=True, check=True
-        )
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain"], cwd=path, capture_output=True, text=True
-        ).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return out.stdout.strip() + ("+dirty" if dirty.strip() else "")
-
-
 def child(args: argparse.Namespace) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -171,7 +167,7 @@ def child(args: argparse.Namespace) -> None:
     pi05_dir, cfvla_dir = base / "pi05", base / "cfvla"
     if args.child == "prepare":
         prepare(args, pi05_dir)
-        print(RESULT + json.dumps({"row": "prepare", "peak_rss_mb": peak_rss_mb()}), flush=True)
+        print(RESULT + json.dumps({"row": "prepare", "peak_rss_mb": latency_pi05.peak_rss_mb()}), flush=True)
         return
     print(RESULT + json.dumps(run_row(args, args.child, pi05_dir, cfvla_dir)), flush=True)
 

@@ -185,12 +185,22 @@ def markdown_table(
     return markdown_grid(header, rows)
 
 
-def _git(*args: str) -> str:
+def _git(*args: str, cwd: str | Path | None = None) -> str:
     try:
-        proc = subprocess.run(["git", *args], capture_output=True, text=True, timeout=10, check=False)
+        proc = subprocess.run(
+            ["git", *args], capture_output=True, text=True, timeout=10, check=False, cwd=cwd
+        )
     except (OSError, subprocess.SubprocessError):
         return ""
     return proc.stdout.strip()
+
+
+def git_commit(path: str | Path) -> str:
+    """The commit of the checkout holding ``path``, with ``+dirty`` when it has local changes; else "unknown"."""
+    commit = _git("rev-parse", "HEAD", cwd=path)
+    if not commit:
+        return "unknown"
+    return commit + ("+dirty" if _git("status", "--porcelain", cwd=path) else "")
 
 
 def cpu_model() -> str:

@@ -74,6 +74,12 @@ def lerobot_train_run(argv: list[str] | None = None) -> dict[str, Any] | None:
     return {"steps": int(steps) if steps else TrainPipelineConfig.steps, "resume": resume}
 
 
+SIZES_ADVICE = (
+    "Was it saved with other backbone sizes? Load it with --policy.path=<checkpoint dir>, which reuses the sizes "
+    "saved in its config.json."
+)
+
+
 def load_device(map_location: str | None) -> str:
     """Where checkpoint tensors are read to: this rank's own GPU for a bare ``cuda`` (LeRobot's resolution).
 
@@ -688,8 +694,7 @@ class CFVLAPolicy(PreTrainedPolicy):
                 )
             except ShapeMismatchError as e:
                 raise RuntimeError(
-                    f"{model_file} does not match this CF-VLA config: {e}. Was it saved with other backbone sizes? "
-                    "Load it with --policy.path=<checkpoint dir>, which reuses the sizes saved in its config.json."
+                    f"{model_file} does not match this CF-VLA config: {e}. {SIZES_ADVICE}"
                 ) from e
         else:
             missing, unexpected = load_model(
@@ -702,8 +707,7 @@ class CFVLAPolicy(PreTrainedPolicy):
         if missing or unexpected:
             raise RuntimeError(
                 f"{model_file} does not match this CF-VLA config: missing keys {sorted(missing)[:8]}, unexpected "
-                f"keys {sorted(unexpected)[:8]}. Was it saved with other backbone sizes? Load it with "
-                "--policy.path=<checkpoint dir>, which reuses the sizes saved in its config.json."
+                f"keys {sorted(unexpected)[:8]}. {SIZES_ADVICE}"
             )
         if unloaded := meta_tensors(model):
             raise RuntimeError(
