@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from benchmarks.common.pairs import PEERS, format_p, pair_verdicts  # noqa: E402
+from benchmarks.common.pairs import PEERS, RULE, format_p, pair_verdicts  # noqa: E402
 from benchmarks.common.results import markdown_grid  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -86,10 +86,6 @@ NAMES = {
     "shortcut_ft4": "shortcut recipe, NFE 4",
     "shortcut_ftnfeall1": "shortcut, NFE-1 map",
 }
-RULE = (
-    "separated (above / below): each row's rate outside the other's Wilson 95% interval and the seed-adjusted "
-    "two-proportion z-test p < 0.05 (benchmarks/common/pairs.py); else cannot say"
-)
 
 
 def tier_verdicts(tier: Tier, root: Path = RESULTS) -> dict[tuple[str, str], dict]:

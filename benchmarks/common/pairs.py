@@ -70,6 +70,10 @@ MAIN_PAIRS: tuple[tuple[str, str], ...] = (
 
 
 ALPHA = 0.05
+RULE = (  # the rule above in one line, for reports
+    "separated (above / below): each row's rate outside the other's Wilson 95% interval and the seed-adjusted "
+    "two-proportion z-test p < 0.05 (benchmarks/common/pairs.py); else cannot say"
+)
 
 
 def overdispersion(per_seed: Sequence[Sequence[int]]) -> float:
