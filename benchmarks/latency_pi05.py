@@ -2,21 +2,22 @@
 against LeRobot's own ``PI05Policy`` (NFE 10) sampling the very same module.
 
 Reports, per row and batch size, the action-sampling time (the expert passes after the prefix KV cache is built:
-what the paper calls "action sampling latency") and the whole ``predict_action_chunk`` time (prefix + sampling),
-as a markdown table, a JSON file (written after every repeat, so a run cut short keeps what it measured) and a
-PNG. Rows marked "LeRobot's pass" run the plugin's sampler with the exact shortcuts of ``pi05_fast_paths`` off
-(``pi05_read_only_prefix_cache``, ``pi05_reuse_time_conditioning``, ``pi05_drop_prefix_padding``): the
-before/after of those switches. The prompt is ``--prompt-tokens`` real tokens right-padded to the tokenizer's 200,
-as pi0.5's tokenizer pads every prompt; rows with the shortcuts on drop the padding from their prefix pass, while
-``PI05Policy`` and the "LeRobot's pass" rows run all 200 positions (at 200 real tokens there is nothing to drop). Rows
-marked "sdpa" run the cached Gemma passes on torch's scaled-dot-product attention (``pi05_attention=sdpa``, same
-numbers up to float rounding) instead of the eager kernel LeRobot forces (``PI05Policy`` sets eager again on every
-call, so it has no such row). Rows
-marked "int8 prefix" (``pi05_int8_prefix``, approximate, CPU) or "vision bf16" (``pi05_vision_dtype=bfloat16``,
-approximate) run last: converting the prefix in place cannot be undone, so every float row is timed first, then
-the prefix is converted and those rows are timed on the same process and inputs; their actions are compared with
-the float cf chunk from the same noise and seed. One run converts one way: the int8 rows by default on a CPU, the
-vision-bf16 rows by default on a GPU (``--rows`` picks others).
+what the paper calls "action sampling latency") and the whole ``predict_action_chunk`` time (prefix + sampling), as
+a markdown table, a JSON file (written after every repeat, so a run cut short keeps what it measured) and a PNG.
+Rows marked "LeRobot's pass" run the plugin's sampler with the exact shortcuts of ``pi05_fast_paths`` off
+(``pi05_read_only_prefix_cache``, ``pi05_reuse_time_conditioning``, ``pi05_drop_prefix_padding``) and the packed
+float32 vision tower (``pi05_packed_vision``, oneDNN on a CPU) off: the before/after of those switches; "vision on
+MKL" / "packed vision" rows switch only the latter. The prompt is ``--prompt-tokens`` real tokens right-padded to
+the tokenizer's 200, as pi0.5's tokenizer pads every prompt; rows with the shortcuts on drop the padding from their
+prefix pass, while ``PI05Policy`` and the "LeRobot's pass" rows run all 200 positions (at 200 real tokens there is
+nothing to drop). Rows marked "sdpa" run the cached Gemma passes on torch's scaled-dot-product attention
+(``pi05_attention=sdpa``, same numbers up to float rounding) instead of the eager kernel LeRobot forces
+(``PI05Policy`` sets eager again on every call, so it has no such row). Rows marked "int8 prefix"
+(``pi05_int8_prefix``, approximate, CPU) or "vision bf16" (``pi05_vision_dtype=bfloat16``, approximate) run last:
+converting the prefix in place cannot be undone, so every float row is timed first, then the prefix is converted and
+those rows are timed on the same process and inputs; their actions are compared with the float cf chunk from the
+same noise and seed. One run converts one way: the int8 rows by default on a CPU, the vision-bf16 rows by default on
+a GPU (``--rows`` picks others).
 
     python benchmarks/latency_pi05.py --size tiny --device cpu                 # what CI-size machines can run
     python benchmarks/latency_pi05.py --size full --dtype bfloat16 --repeats 3 --threads 2 --prompt-tokens 200
@@ -58,6 +59,8 @@ VISION_BF16 = ", vision bf16"  # label suffix of the rows with pi05_vision_dtype
 # label suffix of the rows with pi05_attention=sdpa; PI05Policy has no such row: its sample_actions and denoise_step
 # set the eager kernel again on every call
 SDPA = ", sdpa"
+UNPACKED = ", vision on MKL"  # pi05_packed_vision off: the float32 tower on PyTorch's default CPU matmul
+PACKED = ", packed vision"  # PI05Policy's pass on the module with pi05_packed_vision on
 # How a row's prefix is computed: as built, or converted in place after every "float" row ran (one conversion per run)
 PHASES = ("float", "vision_bf16", "int8")
 
@@ -69,10 +72,29 @@ class Row(NamedTuple):
     fast: bool  # the pi05_fast_paths shortcuts on
     phase: str = "float"  # one of PHASES
     attention: str = "eager"  # pi05_attention of the row's cached Gemma passes
+    packed: bool | None = (
+        None  # pi05_packed_vision (oneDNN for the float32 tower on a CPU); None: as ``fast``
+    )
 
     @property
     def int8(self) -> bool:
         return self.phase == "int8"
+
+    @property
+    def packed_vision(self) -> bool:
+        return self.fast if self.packed is None else self.packed
+
+    def describe(self) -> dict[str, str | int | bool]:
+        """The row's settings, as the report's JSON gives them."""
+        return {
+            "label": self.label,
+            "nfe": self.nfe,
+            "fast_paths": self.fast,
+            "int8_prefix": self.int8,
+            "prefix": self.phase,
+            "attention": self.attention,
+            "packed_vision": self.packed_vision,
+        }
 
 
 ROWS = {
@@ -84,6 +106,10 @@ ROWS = {
     "flow10_plain": Row("flow" + PLAIN, "flow", 10, False),
     "lerobot10": Row(LEROBOT_LABEL, None, 10, False),
     "cf2_sdpa": Row("cf" + SDPA, "cf", 2, True, attention="sdpa"),
+    "cf2_unpacked": Row(
+        "cf" + UNPACKED, "cf", 2, True, packed=False
+    ),  # the packed vision tower's before/after
+    "lerobot10_packed": Row(LEROBOT_LABEL + PACKED, None, 10, False, packed=True),  # like for like with it
     "cf2_int8": Row("cf" + INT8, "cf", 2, True, phase="int8"),
     "shortcut2_int8": Row("shortcut" + INT8, "shortcut", 2, True, phase="int8"),
     "lerobot10_int8": Row(
@@ -99,9 +125,15 @@ ROWS = {
 
 def default_rows(device: str) -> list[str]:
     """Every float row, then the int8 rows on a CPU (PyTorch's int8 kernels are CPU-only), the vision-bf16 ones
-    elsewhere."""
-    converted = "int8" if device.startswith("cpu") else "vision_bf16"
-    return [row for row, spec in ROWS.items() if spec.phase in ("float", converted)]
+    elsewhere; the rows that switch ``pi05_packed_vision`` on a CPU only."""
+    cpu = device.startswith("cpu")
+    converted = "int8" if cpu else "vision_bf16"
+    # the packed tower's before/after rows only differ from cf2 / lerobot10 on a CPU
+    return [
+        row
+        for row, spec in ROWS.items()
+        if spec.phase in ("float", converted) and (cpu or spec.packed is None)
+    ]
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -443,6 +475,7 @@ class Rows:
         )  # only cf has a variance head
         self.backbone.read_only_prefix_cache = self.backbone.reuse_time_conditioning = spec.fast
         self.backbone.drop_prefix_padding = spec.fast  # compiled sampling keeps the padding (the backbone)
+        self.backbone.packed_vision = spec.packed_vision  # oneDNN for the float32 tower on a CPU
         self.backbone.attention = spec.attention
 
     @property
@@ -499,6 +532,16 @@ class Rows:
         self.encode()
 
 
+# Rows whose chunks from the same noise and seed should agree (exact paths: up to float rounding)
+AGREEMENT_PAIRS = {
+    "flow10_vs_lerobot_max_abs_diff": ("flow10", "lerobot10"),
+    "cf2_fast_vs_plain_max_abs_diff": ("cf2", "cf2_plain"),
+    "cf2_sdpa_vs_eager_max_abs_diff": ("cf2", "cf2_sdpa"),
+    "cf2_packed_vs_unpacked_max_abs_diff": ("cf2", "cf2_unpacked"),
+    "lerobot_packed_vs_unpacked_max_abs_diff": ("lerobot10_packed", "lerobot10"),
+}
+
+
 def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
     """Median ratios between the rows present (sampling and whole chunk), and the paper's."""
     pairs = {
@@ -509,6 +552,10 @@ def ratios_of(by_row: dict[str, dict]) -> dict[str, float]:
         "cf2_fast_over_plain": ("cf2", "cf2_plain"),
         "cf2_sdpa_over_cf2": ("cf2_sdpa", "cf2"),
         "cf2_sdpa_over_lerobot_pi05": ("cf2_sdpa", "lerobot10"),
+        "cf2_over_cf2_unpacked": ("cf2", "cf2_unpacked"),
+        "cf2_unpacked_over_lerobot_pi05": ("cf2_unpacked", "lerobot10"),
+        "cf2_over_lerobot_pi05_packed": ("cf2", "lerobot10_packed"),
+        "lerobot_pi05_packed_over_lerobot_pi05": ("lerobot10_packed", "lerobot10"),
         "flow10_fast_over_plain": ("flow10", "flow10_plain"),
         "cf2_int8_over_lerobot_pi05": ("cf2_int8", "lerobot10"),
         "shortcut2_int8_over_lerobot_pi05": ("shortcut2_int8", "lerobot10"),
@@ -582,11 +629,7 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
                 {
                     "row": row,
                     "method": ROWS[row].label,
-                    "nfe": ROWS[row].nfe,
-                    "fast_paths": ROWS[row].fast,
-                    "int8_prefix": ROWS[row].int8,
-                    "prefix": ROWS[row].phase,
-                    "attention": ROWS[row].attention,
+                    **{k: v for k, v in ROWS[row].describe().items() if k != "label"},
                     "batch_size": batch_size,
                     **{f"{kind}_ms": summary(times[(kind, row)]) for kind in args.kinds},
                 }
@@ -603,12 +646,9 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
         {f"{kind}_{row}": mb for (kind, row), mb in memory.items()}
     )
     agreement = report["agreement"].setdefault(str(batch_size), {})
-    if {"flow10", "lerobot10"} <= set(names):
-        agreement["flow10_vs_lerobot_max_abs_diff"] = rows.max_diff("flow10", "lerobot10")
-    if {"cf2", "cf2_plain"} <= set(names):
-        agreement["cf2_fast_vs_plain_max_abs_diff"] = rows.max_diff("cf2", "cf2_plain")
-    if {"cf2", "cf2_sdpa"} <= set(names):
-        agreement["cf2_sdpa_vs_eager_max_abs_diff"] = rows.max_diff("cf2", "cf2_sdpa")
+    for name, (a, b) in AGREEMENT_PAIRS.items():
+        if {a, b} <= set(names):
+            agreement[name] = rows.max_diff(a, b)
     rows.use(names[0])
     write(report)
 
@@ -629,17 +669,7 @@ def run(args: argparse.Namespace, write=None) -> dict:
             **vars(args),
             "parameters": sum(p.numel() for p in policy.parameters()),
             "build_s": build_s,
-            "rows": {
-                row: {
-                    "label": ROWS[row].label,
-                    "nfe": ROWS[row].nfe,
-                    "fast_paths": ROWS[row].fast,
-                    "int8_prefix": ROWS[row].int8,
-                    "prefix": ROWS[row].phase,
-                    "attention": ROWS[row].attention,
-                }
-                for row in args.rows
-            },
+            "rows": {row: ROWS[row].describe() for row in args.rows},
             "lerobot_row": "LeRobot's PI05Policy.predict_action_chunk (sampling: its euler_integrate over "
             "denoise_step) run on the cfvla rows' own PI05Pytorch subclass module, one copy of the weights",
             "note": "rows sample repeatedly from one observation, as a robot does; the fast rows' AdaRMS projections "

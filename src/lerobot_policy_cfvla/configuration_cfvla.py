@@ -276,6 +276,9 @@ class CFVLAConfig(PreTrainedConfig):
     )
     # the prefix pass skips prompt positions (and padding cameras) that are padding in every row of the batch
     pi05_drop_prefix_padding: bool = True
+    # the float32 vision tower and projector's linear layers run oneDNN with packed weights on a CPU when nothing
+    # needs autograd (exact up to float32 rounding; a packed copy of their weights, ~1.7 GB at full size)
+    pi05_packed_vision: bool = True
     # the attention kernel of the cached Gemma passes (prefix, expert sampling): LeRobot's "eager" or "sdpa"
     pi05_attention: str = "eager"
     # Approximate, CPU inference only (README, Every config field): prefix linear layers in dynamic int8

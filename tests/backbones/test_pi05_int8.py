@@ -9,6 +9,7 @@ from torch import nn
 
 from lerobot_policy_cfvla import CFVLAPolicy
 from lerobot_policy_cfvla.backbones.pi05_int8 import Int8Linear, quantize_linears
+from lerobot_policy_cfvla.backbones.pi05_packed_vision import PackedLinear
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +28,9 @@ def prefix_parts(policy: CFVLAPolicy) -> list[nn.Module]:
 
 
 def count(modules: list[nn.Module], kind: type) -> int:
-    return sum(type(m) is kind for part in modules for m in part.modules())
+    """Modules of exactly ``kind``; ``nn.Linear`` counts the vision tower's ``PackedLinear`` too."""
+    kinds = (nn.Linear, PackedLinear) if kind is nn.Linear else (kind,)
+    return sum(type(m) in kinds for part in modules for m in part.modules())
 
 
 def test_int8_linear_is_close_to_the_float_layer_and_keeps_the_callers_dtype():

@@ -55,6 +55,7 @@ from .pi05_fast_paths import (
 )
 from .pi05_int8 import INFERENCE_ONLY, ON_CPU_ONLY, Int8Linear, quantize_linears
 from .pi05_network import Pi05Sizes, SizedPI05
+from .pi05_packed_vision import forget_packed, install_packed_linears, set_packing
 
 logger = logging.getLogger(__name__)
 
@@ -226,6 +227,13 @@ class Pi05Backbone(Backbone):
         self._conditioning_linears = install_conditioning_linears(
             self.pi05.paligemma_with_expert.gemma_expert
         )
+        # pi05_packed_vision (exact): the float32 vision tower and projector's linear layers run oneDNN with
+        # packed weights on a CPU when nothing needs autograd
+        paligemma = self.pi05.paligemma_with_expert.paligemma.model
+        self._packed_linears = install_packed_linears(
+            [paligemma.vision_tower, paligemma.multi_modal_projector]
+        )
+        self.packed_vision = config.pi05_packed_vision
         # pi05_int8_prefix (approximate, inference only): the prefix's linear layers become int8 at eval()
         self.int8_prefix = config.pi05_int8_prefix
         self.prefix_is_int8 = False
@@ -375,8 +383,19 @@ class Pi05Backbone(Backbone):
         return count
 
     def forget_cached(self) -> None:
-        """Drop the AdaRMS projections kept between chunks (``pi05_reuse_time_conditioning``)."""
+        """Drop what is kept between chunks: AdaRMS projections and packed vision weights (remade when needed)."""
         forget_conditioning(self)
+        forget_packed(self)
+
+    @property
+    def packed_vision(self) -> bool:
+        """Whether the vision tower's float32 linear layers take oneDNN's packed path (``pi05_packed_vision``)."""
+        return self._packed_vision
+
+    @packed_vision.setter
+    def packed_vision(self, on: bool) -> None:  # a plain switch, so a benchmark can time both ways
+        self._packed_vision = on
+        set_packing(self._packed_linears, on)
 
     @property
     def _samples_compiled(self) -> bool:

@@ -22,6 +22,8 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from .pi05_packed_vision import PackedLinear
+
 # PyTorch's default for dynamic quantisation on x86: activations in 7 bits, so int8 x uint8 pair sums cannot
 # saturate the 16-bit intermediates of AVX2 kernels.
 REDUCE_RANGE = True
@@ -115,7 +117,7 @@ def quantize_linears(parts: dict[str, nn.Module]) -> int:
         for part in parts.values()
         for parent in part.modules()
         for name, child in parent.named_children()
-        if type(child) is nn.Linear
+        if type(child) in (nn.Linear, PackedLinear)
     ]
     count = len(targets)
     while targets:  # one layer at a time, so each float weight is freed before the next is converted

@@ -1,0 +1,136 @@
+"""oneDNN with packed weights for pi0.5's float32 vision tower on a CPU (``pi05_packed_vision``): exact.
+
+pi0.5 keeps SigLIP and its projector in float32 even in bf16 mode, and at full size on a CPU that tower is a large
+part of a chunk (~2 s of cf's 5.2 s with one camera, bf16, 2 cores). PyTorch runs a float32 ``nn.Linear`` on a CPU
+through MKL's sgemm, which on the AMD EPYC this project measures on reached ~37 GFLOP/s per core; oneDNN's matmul with
+the weight reordered once into its blocked layout (``torch.ops.mkldnn._reorder_linear_weight``, the op Inductor's
+frozen graphs use) ran the same products about 2.2x faster (SigLIP-So400m at 224 px: 5976 against 2741 ms on one
+thread). Both are float32 throughout: only the order of the sums differs (max difference 4.5e-6 on outputs of
+magnitude ~5), like any change of BLAS.
+
+``PackedLinear`` is an ``nn.Linear`` (same parameters, same state-dict keys) that takes this path when nothing needs
+autograd: float32 weights and input on a CPU, no autocast, and no gradient to record (grad mode off, or neither the
+input nor the parameters require one, as in a frozen tower). Otherwise it is ``nn.Linear``. The packed copy is made
+at its first use and kept (about the float weights' size again: ~1.7 GB for SigLIP-So400m and the projector); it is
+dropped and remade when the weight's storage or version counter changes (an optimizer step, ``load_state_dict``,
+``.to()``), and dropped on ``train()`` / ``eval()`` and any ``_apply``. Writes through ``.data`` bypass version
+counters: after editing the weights that way, call ``forget_packed(model)`` (``CFVLAPolicy.reset()`` does).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+from torch import Tensor, nn
+
+logger = logging.getLogger(__name__)
+
+_AVAILABLE: bool | None = None  # whether this PyTorch can pack and run a oneDNN linear (probed once)
+
+
+def packing_available() -> bool:
+    """Whether this PyTorch build runs oneDNN's packed float32 linear on this CPU (probed once, on a tiny layer)."""
+    global _AVAILABLE
+    if _AVAILABLE is None:
+        try:
+            weight, x = torch.ones(4, 8), torch.ones(2, 8)
+            packed = torch.ops.mkldnn._reorder_linear_weight(weight, None)
+            out = torch.ops.mkldnn._linear_pointwise(x, packed, None, "none", [], "")
+            _AVAILABLE = bool(torch.equal(out, x @ weight.T))
+        except (AttributeError, RuntimeError, NotImplementedError) as error:
+            logger.info(
+                "pi05_packed_vision: oneDNN's packed linear is unavailable here (%s); using nn.Linear", error
+            )
+            _AVAILABLE = False
+    return _AVAILABLE
+
+
+class PackedLinear(nn.Linear):
+    """``nn.Linear`` whose float32 CPU forward without autograd runs oneDNN with a packed copy of its weight.
+
+    ``packing`` (default on) switches the path; off, the layer is ``nn.Linear`` exactly.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self._packs(x):
+            packed = self._packed_weight()
+            if packed is not None:
+                bias = None if self.bias is None else self.bias.detach()
+                return torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
+        elif "_packed" in self.__dict__:  # e.g. training, or cast to bf16: the copy would only hold memory
+            self.forget()
+        return super().forward(x)
+
+    def _packed_weight(self) -> Tensor | None:
+        """Return the packed copy of the current weight (made now if it changed); None without a version counter."""
+        weight = self.weight.detach()  # shares the weight's storage and version counter
+        try:
+            key = (weight.data_ptr(), weight._version)
+        except (
+            RuntimeError
+        ):  # a weight made under torch.inference_mode() has no version counter: never keep one
+            return None
+        if self.__dict__.get("_packed_key") != key:
+            self.forget()
+            self.__dict__["_packed"] = torch.ops.mkldnn._reorder_linear_weight(weight, None)
+            # The source stays referenced while its copy is in use, so its address cannot be reused by a new
+            # weight that would then look unchanged.
+            self.__dict__["_packed_source"] = weight
+            self.__dict__["_packed_key"] = key
+        return self.__dict__["_packed"]
+
+    def _packs(self, x: Tensor) -> bool:
+        if not self.__dict__.get("packing", True) or torch.compiler.is_compiling():
+            return False
+        if x.device.type != "cpu" or x.dtype != torch.float32 or self.weight.dtype != torch.float32:
+            return False
+        if x.dim() < 2 or torch.is_autocast_enabled("cpu"):
+            return False
+        if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self.parameters())):
+            return False
+        return packing_available()
+
+    def forget(self) -> None:
+        """Drop the packed copy of the weight."""
+        for name in ("_packed", "_packed_key", "_packed_source"):
+            self.__dict__.pop(name, None)
+
+    def train(self, mode: bool = True):
+        self.forget()
+        return super().train(mode)
+
+    def _apply(self, fn, recurse: bool = True):
+        self.forget()
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:
+        self.forget()
+        super()._load_from_state_dict(*args, **kwargs)
+
+
+def install_packed_linears(parts: list[nn.Module]) -> list[PackedLinear]:
+    """Turn every plain ``nn.Linear`` under ``parts`` into a ``PackedLinear`` (same parameter objects); return them."""
+    installed = []
+    for part in parts:
+        for module in part.modules():
+            if type(module) is nn.Linear:
+                module.__class__ = PackedLinear
+            if isinstance(module, PackedLinear):
+                installed.append(module)
+    return installed
+
+
+def set_packing(layers: list[PackedLinear], on: bool) -> None:
+    """Switch the packed path of ``layers`` on or off (off drops their packed copies)."""
+    for layer in layers:
+        layer.__dict__["packing"] = on
+        if not on:
+            layer.forget()
+
+
+def forget_packed(model: nn.Module) -> None:
+    """Drop every packed weight copy under ``model``."""
+    for module in model.modules():
+        if isinstance(module, PackedLinear):
+            module.forget()
