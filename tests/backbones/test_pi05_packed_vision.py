@@ -85,13 +85,16 @@ def test_changed_weights_are_packed_again():
         torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
 
 
-def test_data_writes_are_forgotten_on_request_and_moves_and_mode_flips_forget():
+def test_data_writes_are_seen_and_moves_and_mode_flips_forget():
     reference, packed = packed_pair()
     x = torch.randn(3, 24)
     with torch.no_grad():
         packed(x)
-        packed.weight.data += 1.0  # bypasses the version counter
+        packed.weight.data += (
+            1.0  # bypasses the version counter (as PEFT's merge does): the probe entries see it
+        )
         reference.weight.data += 1.0
+        torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
         forget_packed(packed)
         assert not holds_copy(packed)
         torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
@@ -157,8 +160,10 @@ def test_the_policy_actions_match_the_switch_off_up_to_rounding(pi05_dir, method
     packed = policy.predict_action_chunk(batch, noise=noise)
     assert all(holds_copy(m) for m in linears)
     torch.testing.assert_close(packed, reference, rtol=1e-5, atol=1e-5)
-    policy.reset()  # every episode start: the copies are made again at the next chunk
-    assert not any(holds_copy(m) for m in linears)
+    policy.model.backbone.packed_vision = False  # switched off: nn.Linear again, the copies kept for later
+    torch.testing.assert_close(policy.predict_action_chunk(batch, noise=noise), reference, rtol=0, atol=0)
+    policy.reset()  # every episode start: nothing to redo, the copies see changes of the weights themselves
+    assert all(holds_copy(m) for m in linears)
 
 
 def test_the_switch_off_keeps_nn_linear_and_the_checkpoint_keys(pi05_dir):

@@ -55,7 +55,7 @@ from .pi05_fast_paths import (
 )
 from .pi05_int8 import INFERENCE_ONLY, ON_CPU_ONLY, Int8Linear, quantize_linears
 from .pi05_network import Pi05Sizes, SizedPI05
-from .pi05_packed_vision import forget_packed, install_packed_linears, set_packing
+from .pi05_packed_vision import install_packed_linears, set_packing
 
 logger = logging.getLogger(__name__)
 
@@ -383,9 +383,11 @@ class Pi05Backbone(Backbone):
         return count
 
     def forget_cached(self) -> None:
-        """Drop what is kept between chunks: AdaRMS projections and packed vision weights (remade when needed)."""
+        """Drop the AdaRMS projections kept between chunks (``pi05_reuse_time_conditioning``).
+
+        The packed vision weights (``pi05_packed_vision``) are kept: they see every change of the weights themselves.
+        """
         forget_conditioning(self)
-        forget_packed(self)
 
     @property
     def packed_vision(self) -> bool:

@@ -75,7 +75,29 @@ class ReadOnlyPrefixCache(DynamicCache):
         return torch.cat([layer.keys, key_states], dim=-2), torch.cat([layer.values, value_states], dim=-2)
 
 
-class ConditioningLinear(nn.Linear):
+class ForgetsOnChange(nn.Module):
+    """A module that keeps what it computed from its weights, and drops it (``forget``) when they could change.
+
+    That is on ``train()`` / ``eval()``, any ``_apply`` (device or dtype moves) and ``load_state_dict``.
+    """
+
+    def forget(self) -> None:
+        raise NotImplementedError
+
+    def train(self, mode: bool = True):
+        self.forget()
+        return super().train(mode)
+
+    def _apply(self, fn, recurse: bool = True):
+        self.forget()
+        return super()._apply(fn, recurse)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:
+        self.forget()
+        super()._load_from_state_dict(*args, **kwargs)
+
+
+class ConditioningLinear(ForgetsOnChange, nn.Linear):
     """``nn.Linear`` that, inside ``reuse_conditioning`` and with no gradient recorded, reuses its output per input.
 
     The kept outputs are dropped whenever they could be stale: when the weights' storage or version counter
@@ -112,18 +134,6 @@ class ConditioningLinear(nn.Linear):
         """Drop the kept outputs."""
         self.__dict__.pop("_memo", None)
         self.__dict__.pop("_memo_weights", None)
-
-    def train(self, mode: bool = True):
-        self.forget()
-        return super().train(mode)
-
-    def _apply(self, fn, recurse: bool = True):
-        self.forget()
-        return super()._apply(fn, recurse)
-
-    def _load_from_state_dict(self, *args, **kwargs) -> None:
-        self.forget()
-        super()._load_from_state_dict(*args, **kwargs)
 
 
 def install_conditioning_linears(model: nn.Module) -> list[tuple[PiGemmaRMSNorm, ConditioningLinear]]:

@@ -1,4 +1,4 @@
-"""oneDNN with packed weights for pi0.5's float32 vision tower on a CPU (``pi05_packed_vision``): exact.
+"""oneDNN with packed weights for pi0.5's float32 vision tower on a CPU (``pi05_packed_vision``).
 
 pi0.5 keeps SigLIP and its projector in float32 even in bf16 mode, and at full size on a CPU that tower is a large
 part of a chunk (~2 s of cf's 5.2 s with one camera, bf16, 2 cores). PyTorch runs a float32 ``nn.Linear`` on a CPU
@@ -12,9 +12,14 @@ magnitude ~5), like any change of BLAS.
 autograd: float32 weights and input on a CPU, no autocast, and no gradient to record (grad mode off, or neither the
 input nor the parameters require one, as in a frozen tower). Otherwise it is ``nn.Linear``. The packed copy is made
 at its first use and kept (about the float weights' size again: ~1.7 GB for SigLIP-So400m and the projector); it is
-dropped and remade when the weight's storage or version counter changes (an optimizer step, ``load_state_dict``,
-``.to()``), and dropped on ``train()`` / ``eval()`` and any ``_apply``. Writes through ``.data`` bypass version
-counters: after editing the weights that way, call ``forget_packed(model)`` (``CFVLAPolicy.reset()`` does).
+remade when the weight changes: its storage or version counter (an optimizer step, ``load_state_dict``, ``.to()``, an
+EMA swap), or one of ``PROBE_ENTRIES`` entries compared on every call (a write through ``.data``, which bypasses the
+version counter). It is dropped on ``train()`` / ``eval()``, any ``_apply``, ``forget_packed(model)``, and when a call
+does not take the path (a training pass, a cast to bf16).
+
+Exact in float32. In ``pi05_dtype=bfloat16`` the tower's float32 features are rounded to bf16 for Gemma, so a change
+in their last float32 bits moves some of those roundings, and the actions move as much as any change of BLAS or thread
+count would move them there (README, ``pi05_packed_vision``).
 """
 
 from __future__ import annotations
@@ -24,8 +29,11 @@ import logging
 import torch
 from torch import Tensor, nn
 
+from .pi05_fast_paths import ForgetsOnChange
+
 logger = logging.getLogger(__name__)
 
+PROBE_ENTRIES = 64  # weight entries compared on every call to see writes that bypass the version counter
 _AVAILABLE: bool | None = None  # whether this PyTorch can pack and run a oneDNN linear (probed once)
 
 
@@ -46,7 +54,7 @@ def packing_available() -> bool:
     return _AVAILABLE
 
 
-class PackedLinear(nn.Linear):
+class PackedLinear(ForgetsOnChange, nn.Linear):
     """``nn.Linear`` whose float32 CPU forward without autograd runs oneDNN with a packed copy of its weight.
 
     ``packing`` (default on) switches the path; off, the layer is ``nn.Linear`` exactly.
@@ -58,8 +66,8 @@ class PackedLinear(nn.Linear):
             if packed is not None:
                 bias = None if self.bias is None else self.bias.detach()
                 return torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
-        elif "_packed" in self.__dict__:  # e.g. training, or cast to bf16: the copy would only hold memory
-            self.forget()
+        elif "_packed" in self.__dict__ and self.__dict__.get("packing", True):
+            self.forget()  # e.g. a training pass, or cast to bf16: the copy would only hold memory
         return super().forward(x)
 
     def _packed_weight(self) -> Tensor | None:
@@ -71,13 +79,17 @@ class PackedLinear(nn.Linear):
             RuntimeError
         ):  # a weight made under torch.inference_mode() has no version counter: never keep one
             return None
-        if self.__dict__.get("_packed_key") != key:
+        # A few entries of the weight, compared on every call: a write through .data (which bypasses the version
+        # counter, as PEFT's merge does) changes them too.
+        probe = weight.reshape(-1)[:: max(1, weight.numel() // PROBE_ENTRIES)]
+        if self.__dict__.get("_packed_key") != key or not torch.equal(self.__dict__["_packed_probe"], probe):
             self.forget()
             self.__dict__["_packed"] = torch.ops.mkldnn._reorder_linear_weight(weight, None)
             # The source stays referenced while its copy is in use, so its address cannot be reused by a new
             # weight that would then look unchanged.
             self.__dict__["_packed_source"] = weight
             self.__dict__["_packed_key"] = key
+            self.__dict__["_packed_probe"] = probe.clone()
         return self.__dict__["_packed"]
 
     def _packs(self, x: Tensor) -> bool:
@@ -93,20 +105,8 @@ class PackedLinear(nn.Linear):
 
     def forget(self) -> None:
         """Drop the packed copy of the weight."""
-        for name in ("_packed", "_packed_key", "_packed_source"):
+        for name in ("_packed", "_packed_key", "_packed_source", "_packed_probe"):
             self.__dict__.pop(name, None)
-
-    def train(self, mode: bool = True):
-        self.forget()
-        return super().train(mode)
-
-    def _apply(self, fn, recurse: bool = True):
-        self.forget()
-        return super()._apply(fn, recurse)
-
-    def _load_from_state_dict(self, *args, **kwargs) -> None:
-        self.forget()
-        super()._load_from_state_dict(*args, **kwargs)
 
 
 def install_packed_linears(parts: list[nn.Module]) -> list[PackedLinear]:
@@ -122,11 +122,9 @@ def install_packed_linears(parts: list[nn.Module]) -> list[PackedLinear]:
 
 
 def set_packing(layers: list[PackedLinear], on: bool) -> None:
-    """Switch the packed path of ``layers`` on or off (off drops their packed copies)."""
+    """Switch the packed path of ``layers`` on or off (their packed copies are kept for when it is on again)."""
     for layer in layers:
         layer.__dict__["packing"] = on
-        if not on:
-            layer.forget()
 
 
 def forget_packed(model: nn.Module) -> None:
