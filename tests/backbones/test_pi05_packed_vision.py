@@ -85,7 +85,7 @@ def test_changed_weights_are_packed_again():
         torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
 
 
-def test_data_writes_are_seen_and_moves_and_mode_flips_forget():
+def test_data_writes_are_seen_moves_and_loads_forget_and_mode_flips_keep():
     reference, packed = packed_pair()
     x = torch.randn(3, 24)
     with torch.no_grad():
@@ -98,11 +98,15 @@ def test_data_writes_are_seen_and_moves_and_mode_flips_forget():
         forget_packed(packed)
         assert not holds_copy(packed)
         torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
-    for change in (lambda: packed.to("cpu"), lambda: packed.train(), lambda: packed.eval()):
+    for change in (lambda: packed.to("cpu"), lambda: packed.load_state_dict(reference.state_dict())):
         with torch.no_grad():
             packed(x)
         change()
         assert not holds_copy(packed)
+    with torch.no_grad():
+        packed(x)
+    packed.train().eval()  # a mode flip changes no weight (LeRobot's predict_action_chunk calls eval() every chunk)
+    assert holds_copy(packed)
 
 
 def test_other_dtypes_autocast_and_inference_tensors_take_nn_linear():

@@ -78,14 +78,18 @@ class ReadOnlyPrefixCache(DynamicCache):
 class ForgetsOnChange(nn.Module):
     """A module that keeps what it computed from its weights, and drops it (``forget``) when they could change.
 
-    That is on ``train()`` / ``eval()``, any ``_apply`` (device or dtype moves) and ``load_state_dict``.
+    That is on any ``_apply`` (device or dtype moves), ``load_state_dict`` and, unless ``FORGETS_ON_MODE_SWITCH`` is
+    False, ``train()`` / ``eval()``.
     """
+
+    FORGETS_ON_MODE_SWITCH = True
 
     def forget(self) -> None:
         raise NotImplementedError
 
     def train(self, mode: bool = True):
-        self.forget()
+        if self.FORGETS_ON_MODE_SWITCH:
+            self.forget()
         return super().train(mode)
 
     def _apply(self, fn, recurse: bool = True):

@@ -14,8 +14,9 @@ input nor the parameters require one, as in a frozen tower). Otherwise it is ``n
 at its first use and kept (about the float weights' size again: ~1.7 GB for SigLIP-So400m and the projector); it is
 remade when the weight changes: its storage or version counter (an optimizer step, ``load_state_dict``, ``.to()``, an
 EMA swap), or one of ``PROBE_ENTRIES`` entries compared on every call (a write through ``.data``, which bypasses the
-version counter). It is dropped on ``train()`` / ``eval()``, any ``_apply``, ``forget_packed(model)``, and when a call
-does not take the path (a training pass, a cast to bf16).
+version counter). It is dropped on any ``_apply``, ``load_state_dict``, ``forget_packed(model)``, and when a call does
+not take the path (a training pass, a cast to bf16); not on ``train()`` / ``eval()``, which change no weight (LeRobot's
+``PI05Policy.predict_action_chunk`` calls ``eval()`` on every chunk).
 
 Exact in float32. In ``pi05_dtype=bfloat16`` the tower's float32 features are rounded to bf16 for Gemma, so a change
 in their last float32 bits moves some of those roundings, and the actions move as much as any change of BLAS or thread
@@ -59,6 +60,9 @@ class PackedLinear(ForgetsOnChange, nn.Linear):
 
     ``packing`` (default on) switches the path; off, the layer is ``nn.Linear`` exactly.
     """
+
+    # LeRobot's PI05Policy.predict_action_chunk calls eval() on every chunk; the copy sees weight changes itself
+    FORGETS_ON_MODE_SWITCH = False
 
     def forward(self, x: Tensor) -> Tensor:
         if self._packs(x):
