@@ -127,7 +127,7 @@ def test_switches_off_are_lerobots_path(pi05_dir, monkeypatch):
     assert counter["computed"] == 4 * len(conditioning_linears(policy))
 
 
-def test_data_writes_are_forgotten_at_reset_and_moves_and_mode_flips_forget(pi05_dir):
+def test_data_writes_are_forgotten_at_reset_and_moves_forget_and_mode_flips_keep(pi05_dir):
     policy = policy_with_live_conditioning(pi05_dir)
     batch, noise = pi05_batch(with_actions=False), torch.randn(3, CHUNK, 32)
     policy.predict_action_chunk(batch, noise=noise)
@@ -141,10 +141,12 @@ def test_data_writes_are_forgotten_at_reset_and_moves_and_mode_flips_forget(pi05
     set_shortcuts(policy, False)
     torch.testing.assert_close(after, policy.predict_action_chunk(batch, noise=noise), rtol=0, atol=0)
     set_shortcuts(policy, True)
-    for change in (lambda: policy.to("cpu"), lambda: policy.train().eval()):
-        policy.predict_action_chunk(batch, noise=noise)
-        change()
-        assert set(kept(policy)) == {0}
+    policy.predict_action_chunk(batch, noise=noise)
+    policy.to("cpu")
+    assert set(kept(policy)) == {0}
+    policy.predict_action_chunk(batch, noise=noise)
+    policy.train().eval()  # changes no weight (LeRobot's predict_action_chunk calls eval() on every chunk)
+    assert set(kept(policy)) == {2}
 
 
 def test_rows_at_different_times_keep_nothing_and_the_memo_is_bounded(pi05_dir, monkeypatch):

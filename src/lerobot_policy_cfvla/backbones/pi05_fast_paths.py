@@ -78,19 +78,13 @@ class ReadOnlyPrefixCache(DynamicCache):
 class ForgetsOnChange(nn.Module):
     """A module that keeps what it computed from its weights, and drops it (``forget``) when they could change.
 
-    That is on any ``_apply`` (device or dtype moves), ``load_state_dict`` and, unless ``FORGETS_ON_MODE_SWITCH`` is
-    False, ``train()`` / ``eval()``.
+    That is on any ``_apply`` (device or dtype moves) and ``load_state_dict``. Not on ``train()`` / ``eval()``, which
+    change no weight (LeRobot's ``PI05Policy.predict_action_chunk`` calls ``eval()`` on every chunk); a subclass
+    checks the weights' storage and version itself before it reuses anything.
     """
-
-    FORGETS_ON_MODE_SWITCH = True
 
     def forget(self) -> None:
         raise NotImplementedError
-
-    def train(self, mode: bool = True):
-        if self.FORGETS_ON_MODE_SWITCH:
-            self.forget()
-        return super().train(mode)
 
     def _apply(self, fn, recurse: bool = True):
         self.forget()
@@ -105,9 +99,9 @@ class ConditioningLinear(ForgetsOnChange, nn.Linear):
     """``nn.Linear`` that, inside ``reuse_conditioning`` and with no gradient recorded, reuses its output per input.
 
     The kept outputs are dropped whenever they could be stale: when the weights' storage or version counter
-    changes (an optimizer step, ``load_state_dict``, ``.to()``), on ``train()`` / ``eval()``, and on any
-    ``_apply`` (device or dtype moves). Writes through ``.data`` bypass version counters: after editing the
-    weights that way, call ``forget_conditioning(model)`` (``CFVLAPolicy.reset()`` does).
+    changes (an optimizer step, ``load_state_dict``, ``.to()``, an EMA swap) and on any ``_apply`` (device or dtype
+    moves); a mode flip keeps them (it changes no weight). Writes through ``.data`` bypass version counters: after
+    editing the weights that way, call ``forget_conditioning(model)`` (``CFVLAPolicy.reset()`` does).
     """
 
     def forward(self, cond: Tensor) -> Tensor:

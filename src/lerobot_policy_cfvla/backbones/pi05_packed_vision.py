@@ -61,9 +61,6 @@ class PackedLinear(ForgetsOnChange, nn.Linear):
     ``packing`` (default on) switches the path; off, the layer is ``nn.Linear`` exactly.
     """
 
-    # LeRobot's PI05Policy.predict_action_chunk calls eval() on every chunk; the copy sees weight changes itself
-    FORGETS_ON_MODE_SWITCH = False
-
     def forward(self, x: Tensor) -> Tensor:
         if self._packs(x):
             packed = self._packed_weight()
