@@ -649,6 +649,19 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
     for name, (a, b) in AGREEMENT_PAIRS.items():
         if {a, b} <= set(names):
             agreement[name] = rows.max_diff(a, b)
+    threads = torch.get_num_threads()
+    for row in ("cf2_unpacked", "lerobot10"):
+        if row in names and threads > 1:
+            # The same path on one thread: how far a change of float32 summation order alone moves the chunk (the
+            # yardstick for the exact switches' differences, which are of that kind)
+            on_all = rows.actions(row)
+            torch.set_num_threads(1)
+            try:
+                agreement[f"{row}_1_vs_{threads}_threads_max_abs_diff"] = float(
+                    (rows.actions(row) - on_all).abs().max()
+                )
+            finally:
+                torch.set_num_threads(threads)
     rows.use(names[0])
     write(report)
 
