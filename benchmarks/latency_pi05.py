@@ -611,6 +611,24 @@ def cache_difference(reference, other) -> dict[str, float]:
     return {name: (diff / norm) ** 0.5 for name, (diff, norm) in sums.items()}
 
 
+def packed_vision_difference(rows: Rows) -> dict[str, float | dict[str, float]]:
+    """What ``pi05_packed_vision`` changes, on against off: cf's chunk (same noise and seed) and its prefix KV cache."""
+    on, off = rows.actions("cf2"), rows.actions("cf2_unpacked")
+    caches = {}
+    for packed in (True, False):
+        rows.use("cf2")
+        rows.backbone.packed_vision = packed
+        caches[packed] = rows.backbone.encode(rows.batch).past_key_values
+    difference = on - off
+    return {
+        "cf2_max_abs": float(difference.abs().max()),
+        "cf2_mean_abs": float(difference.abs().mean()),
+        "cf2_relative_l2": float(difference.norm() / off.norm()),
+        "cf2_action_std": float(off.std()),
+        "prefix_cache_relative_l2": cache_difference(caches[False], caches[True]),
+    }
+
+
 def measure(rows: Rows, names: list[str], report: dict, write) -> None:
     """Time ``names`` (taking turns) at ``rows``' batch size; results, ratios and agreement go into ``report``."""
     args, batch_size = rows.args, int(rows.noise.shape[0])
@@ -649,6 +667,8 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
     for name, (a, b) in AGREEMENT_PAIRS.items():
         if {a, b} <= set(names):
             agreement[name] = rows.max_diff(a, b)
+    if {"cf2", "cf2_unpacked"} <= set(names):
+        report.setdefault("packed_vision", {})[str(batch_size)] = packed_vision_difference(rows)
     threads = torch.get_num_threads()
     for row in ("cf2_unpacked", "lerobot10"):
         if row in names and threads > 1:
@@ -861,6 +881,14 @@ def table(report: dict) -> str:
     for batch_size, agreement in report["agreement"].items():
         parts = [f"{name} {value:.2e}" for name, value in agreement.items()]
         lines.append(f"batch {batch_size} same-chunk agreement: " + ", ".join(parts))
+    for batch_size, diff in report.get("packed_vision", {}).items():
+        cache = diff["prefix_cache_relative_l2"]
+        lines.append(
+            f"batch {batch_size} pi05_packed_vision on vs off: cf chunk max abs {diff['cf2_max_abs']:.2e}, mean abs "
+            f"{diff['cf2_mean_abs']:.2e}, relative L2 {diff['cf2_relative_l2']:.2e} (action std "
+            f"{diff['cf2_action_std']:.2f}); prefix KV cache relative L2 keys {cache['keys']:.2e}, values "
+            f"{cache['values']:.2e}"
+        )
     for phase, (key, _) in CONVERSIONS.items():
         converted = report.get(key)
         if not converted:
