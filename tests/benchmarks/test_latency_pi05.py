@@ -31,12 +31,18 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
     # does the sdpa kernel (the float rounding at most)
     for b in ("1", "2"):
         agreement = report["agreement"][b]
-        assert set(agreement) == {
-            "flow10_vs_lerobot_max_abs_diff",
-            "cf2_fast_vs_plain_max_abs_diff",
-            "cf2_sdpa_vs_eager_max_abs_diff",
+        floor = {
+            f"{row}_1_vs_{torch.get_num_threads()}_threads_max_abs_diff"
+            for row in ("cf2_unpacked", "lerobot10")
         }
+        assert set(agreement) == set(latency_pi05.AGREEMENT_PAIRS) | (
+            floor if torch.get_num_threads() > 1 else set()
+        )
         assert all(0 <= difference <= 1e-5 for difference in agreement.values())
+        # pi05_packed_vision on against off: the same chunk and prefix cache up to float32 rounding
+        packed = report["packed_vision"][b]
+        assert packed["cf2_max_abs"] <= 1e-5 and packed["cf2_action_std"] > 0
+        assert all(0 <= error <= 1e-5 for error in packed["prefix_cache_relative_l2"].values())
         assert report["ratios"][b]["sampling_cf2_over_lerobot_pi05"] > 0
         assert set(report["memory_mb"][b]) == {
             f"{k}_{row}" for k in ("sampling", "chunk") for row in latency_pi05.default_rows("cpu")
@@ -143,7 +149,10 @@ def test_sampling_only_runs_skip_the_chunk_and_compare_sampler_outputs():
     )
     report = latency_pi05.run(args)
     assert all("chunk_ms" not in r and r["sampling_ms"]["n"] == 1 for r in report["results"])
-    assert report["agreement"]["1"] == {"flow10_vs_lerobot_max_abs_diff": 0.0}
+    agreement = report["agreement"]["1"]
+    assert agreement["flow10_vs_lerobot_max_abs_diff"] == 0.0
+    floor = f"lerobot10_1_vs_{torch.get_num_threads()}_threads_max_abs_diff"  # with more than one thread
+    assert set(agreement) - {"flow10_vs_lerobot_max_abs_diff"} <= {floor}
     assert set(report["ratios"]["1"]) >= {"sampling_flow10_over_lerobot_pi05"}
     assert "chunk_flow10_over_lerobot_pi05" not in report["ratios"]["1"]
     assert "| flow | 10 | 1 |" in latency_pi05.table(report) and "| - |" in latency_pi05.table(report)
