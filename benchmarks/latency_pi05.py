@@ -534,7 +534,11 @@ class Rows:
 
 # Rows whose chunks from the same noise and seed should agree (exact paths: up to float rounding)
 AGREEMENT_PAIRS = {
-    "flow10_vs_lerobot_max_abs_diff": ("flow10", "lerobot10"),
+    "flow10_vs_lerobot_max_abs_diff": (
+        "flow10",
+        "lerobot10",
+    ),  # on a CPU: includes the packed tower's rounding
+    "flow10_vs_lerobot_packed_max_abs_diff": ("flow10", "lerobot10_packed"),  # the same tower path on both
     "cf2_fast_vs_plain_max_abs_diff": ("cf2", "cf2_plain"),
     "cf2_sdpa_vs_eager_max_abs_diff": ("cf2", "cf2_sdpa"),
     "cf2_packed_vs_unpacked_max_abs_diff": ("cf2", "cf2_unpacked"),
@@ -620,7 +624,10 @@ def packed_vision_difference(rows: Rows) -> dict[str, float | dict[str, float]]:
         rows.backbone.packed_vision = packed
         caches[packed] = rows.backbone.encode(rows.batch).past_key_values
     difference = on - off
+    layers = rows.backbone._packed_linears
     return {
+        "layers": len(layers),
+        "layers_holding_a_packed_copy": sum("_packed" in layer.__dict__ for layer in layers),
         "cf2_max_abs": float(difference.abs().max()),
         "cf2_mean_abs": float(difference.abs().mean()),
         "cf2_relative_l2": float(difference.norm() / off.norm()),

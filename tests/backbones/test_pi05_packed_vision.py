@@ -23,10 +23,10 @@ def pi05_dir(tmp_path_factory):
     return save_tiny_lerobot_pi05(tmp_path_factory.mktemp("pi05") / "checkpoint")
 
 
-def packed_pair(bias: bool = True) -> tuple[nn.Linear, PackedLinear]:
+def packed_pair(bias: bool = True, sizes: tuple[int, int] = (24, 40)) -> tuple[nn.Linear, PackedLinear]:
     torch.manual_seed(0)
-    reference = nn.Linear(24, 40, bias=bias)
-    packed = nn.Linear(24, 40, bias=bias)
+    reference = nn.Linear(*sizes, bias=bias)
+    packed = nn.Linear(*sizes, bias=bias)
     packed.load_state_dict(reference.state_dict())
     install_packed_linears([packed])
     assert type(packed) is PackedLinear
@@ -181,3 +181,28 @@ def test_the_int8_prefix_still_converts_the_vision_tower(pi05_dir):
     policy = tiny_policy(pi05_dir, pi05_int8_prefix=True)
     assert policy.model.backbone.prefix_is_int8
     assert not vision_linears(policy)  # every vision linear became an Int8Linear
+
+
+def test_a_row_written_through_data_is_seen_on_a_wide_layer():
+    reference, packed = packed_pair(sizes=(1152, 600))
+    x = torch.randn(2, 1152)
+    with torch.no_grad():
+        packed(x)
+        for layer in (packed, reference):
+            layer.weight.data[7] += 1.0  # one output row, far from any strided probe entry
+        torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
+
+
+def test_a_layer_with_a_packed_copy_deep_copies_and_pickles():
+    import copy
+    import pickle
+
+    reference, packed = packed_pair()
+    x = torch.randn(3, 24)
+    with torch.no_grad():
+        packed(x)
+        clone = copy.deepcopy(packed)
+        assert holds_copy(packed) and not holds_copy(clone)
+        torch.testing.assert_close(clone(x), reference(x), rtol=1e-5, atol=1e-5)
+        assert pickle.dumps(packed)  # an MKLDNN tensor in the state would raise here (it has no storage)
+        assert holds_copy(packed)

@@ -42,6 +42,7 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
         # pi05_packed_vision on against off: the same chunk and prefix cache up to float32 rounding
         packed = report["packed_vision"][b]
         assert packed["cf2_max_abs"] <= 1e-5 and packed["cf2_action_std"] > 0
+        assert packed["layers_holding_a_packed_copy"] == packed["layers"] > 0  # the path was taken
         assert all(0 <= error <= 1e-5 for error in packed["prefix_cache_relative_l2"].values())
         assert report["ratios"][b]["sampling_cf2_over_lerobot_pi05"] > 0
         assert set(report["memory_mb"][b]) == {

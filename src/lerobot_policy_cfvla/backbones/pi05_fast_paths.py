@@ -121,6 +121,8 @@ class ConditioningLinear(ForgetsOnChange, nn.Linear):
         if self.__dict__.get("_memo_weights") != weights:
             memo.clear()
             self._memo_weights = weights
+            # the weights stay referenced while the memo is kept, so their addresses cannot be reused by new ones
+            self._memo_source = tuple(p.detach() for p in (self.weight, self.bias) if p is not None)
         out = memo.get(key)
         if out is None:
             if len(memo) >= MAX_REMEMBERED:
@@ -130,8 +132,8 @@ class ConditioningLinear(ForgetsOnChange, nn.Linear):
 
     def forget(self) -> None:
         """Drop the kept outputs."""
-        self.__dict__.pop("_memo", None)
-        self.__dict__.pop("_memo_weights", None)
+        for name in ("_memo", "_memo_weights", "_memo_source"):
+            self.__dict__.pop(name, None)
 
 
 def install_conditioning_linears(model: nn.Module) -> list[tuple[PiGemmaRMSNorm, ConditioningLinear]]:

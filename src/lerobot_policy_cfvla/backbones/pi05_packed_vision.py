@@ -2,25 +2,26 @@
 
 pi0.5 keeps SigLIP and its projector in float32 even in bf16 mode, and at full size on a CPU that tower is a large
 part of a chunk (~2 s of cf's 5.2 s with one camera, bf16, 2 cores). PyTorch runs a float32 ``nn.Linear`` on a CPU
-through MKL's sgemm, which on the AMD EPYC this project measures on reached ~37 GFLOP/s per core; oneDNN's matmul with
-the weight reordered once into its blocked layout (``torch.ops.mkldnn._reorder_linear_weight``, the op Inductor's
-frozen graphs use) ran the same products about 2.2x faster (SigLIP-So400m at 224 px: 5976 against 2741 ms on one
-thread). Both are float32 throughout: only the order of the sums differs (max difference 4.5e-6 on outputs of
-magnitude ~5), like any change of BLAS.
+through MKL's sgemm, which on the AMD EPYC this project measures on reached ~37 GFLOP/s per core; oneDNN's matmul
+with the weight reordered once into its blocked layout (``torch.ops.mkldnn._reorder_linear_weight``, the op
+Inductor's frozen graphs use) ran the same products about 2.2x faster (SigLIP-So400m at 224 px: 5976 against 2741 ms
+on one thread, a side measurement beside other work). Both are float32 throughout: only the order of the sums differs
+(max difference 4.5e-6 on outputs of magnitude ~5), like any change of BLAS.
 
 ``PackedLinear`` is an ``nn.Linear`` (same parameters, same state-dict keys) that takes this path when nothing needs
 autograd: float32 weights and input on a CPU, no autocast, and no gradient to record (grad mode off, or neither the
 input nor the parameters require one, as in a frozen tower). Otherwise it is ``nn.Linear``. The packed copy is made
 at its first use and kept (about the float weights' size again: ~1.7 GB for SigLIP-So400m and the projector); it is
 remade when the weight changes: its storage or version counter (an optimizer step, ``load_state_dict``, ``.to()``, an
-EMA swap), or one of ``PROBE_ENTRIES`` entries compared on every call (a write through ``.data``, which bypasses the
-version counter). It is dropped on any ``_apply``, ``load_state_dict``, ``forget_packed(model)``, and when a call does
-not take the path (a training pass, a cast to bf16); not on ``train()`` / ``eval()``, which change no weight (LeRobot's
-``PI05Policy.predict_action_chunk`` calls ``eval()`` on every chunk).
+EMA swap), or the entries compared on every call (a dense write through ``.data``, which bypasses the version
+counter: one entry per output row and ``PROBE_ENTRIES`` more; after a sparse edit through ``.data``, call
+``forget_packed``). It is dropped on any ``_apply``, ``load_state_dict``, ``forget_packed(model)``, and when a call
+does not take the path (a training pass, a cast to bf16); not on ``train()`` / ``eval()``, which change no weight
+(LeRobot's ``PI05Policy.predict_action_chunk`` calls ``eval()`` on every chunk).
 
 Exact in float32. In ``pi05_dtype=bfloat16`` the tower's float32 features are rounded to bf16 for Gemma, so a change
-in their last float32 bits moves some of those roundings, and the actions move as much as any change of BLAS or thread
-count would move them there (README, ``pi05_packed_vision``).
+in their last float32 bits moves some of those roundings and the actions with them: on a CPU in bf16 the output is not
+LeRobot's bit for bit (measured at full size: README, ``pi05_packed_vision``).
 """
 
 from __future__ import annotations
@@ -80,18 +81,26 @@ class PackedLinear(ForgetsOnChange, nn.Linear):
             RuntimeError
         ):  # a weight made under torch.inference_mode() has no version counter: never keep one
             return None
-        # A few entries of the weight, compared on every call: a write through .data (which bypasses the version
-        # counter, as PEFT's merge does) changes them too.
-        probe = weight.reshape(-1)[:: max(1, weight.numel() // PROBE_ENTRIES)]
-        if self.__dict__.get("_packed_key") != key or not torch.equal(self.__dict__["_packed_probe"], probe):
+        # Entries compared on every call, so that a dense write through .data (which bypasses the version counter,
+        # as PEFT's merge does) is seen: the first column (one entry per output row) and PROBE_ENTRIES spread over
+        # the rest. A sparse edit through .data can miss them: call forget_packed(model) after one.
+        probe = torch.cat([weight[:, 0], weight.reshape(-1)[:: max(1, weight.numel() // PROBE_ENTRIES)]])
+        kept = self.__dict__.get(
+            "_packed"
+        )  # one tuple, replaced whole: another thread never sees half of one
+        if kept is None or kept[0] != key or not torch.equal(kept[1], probe):
             self.forget()
-            self.__dict__["_packed"] = torch.ops.mkldnn._reorder_linear_weight(weight, None)
             # The source stays referenced while its copy is in use, so its address cannot be reused by a new
             # weight that would then look unchanged.
-            self.__dict__["_packed_source"] = weight
-            self.__dict__["_packed_key"] = key
-            self.__dict__["_packed_probe"] = probe.clone()
-        return self.__dict__["_packed"]
+            kept = (key, probe.clone(), weight, torch.ops.mkldnn._reorder_linear_weight(weight, None))
+            self.__dict__["_packed"] = kept
+        return kept[3]
+
+    def __getstate__(self) -> dict:
+        """Pickle and deepcopy without the packed copy (an MKLDNN tensor has no storage to copy); it is remade."""
+        state = super().__getstate__()
+        state.pop("_packed", None)
+        return state
 
     def _packs(self, x: Tensor) -> bool:
         if not self.__dict__.get("packing", True) or torch.compiler.is_compiling():
@@ -106,8 +115,7 @@ class PackedLinear(ForgetsOnChange, nn.Linear):
 
     def forget(self) -> None:
         """Drop the packed copy of the weight."""
-        for name in ("_packed", "_packed_key", "_packed_source", "_packed_probe"):
-            self.__dict__.pop(name, None)
+        self.__dict__.pop("_packed", None)
 
 
 def install_packed_linears(parts: list[nn.Module]) -> list[PackedLinear]:
