@@ -77,17 +77,14 @@ class PackedLinear(ForgetsOnChange, nn.Linear):
         weight = self.weight.detach()  # shares the weight's storage and version counter
         try:
             key = (weight.data_ptr(), weight._version)
-        except (
-            RuntimeError
-        ):  # a weight made under torch.inference_mode() has no version counter: never keep one
+        except RuntimeError:  # made under torch.inference_mode(): no version counter, so never keep a copy
             return None
         # Entries compared on every call, so that a dense write through .data (which bypasses the version counter,
         # as PEFT's merge does) is seen: the first column (one entry per output row) and PROBE_ENTRIES spread over
         # the rest. A sparse edit through .data can miss them: call forget_packed(model) after one.
         probe = torch.cat([weight[:, 0], weight.reshape(-1)[:: max(1, weight.numel() // PROBE_ENTRIES)]])
-        kept = self.__dict__.get(
-            "_packed"
-        )  # one tuple, replaced whole: another thread never sees half of one
+        # one tuple, replaced whole: another thread never sees half of one
+        kept = self.__dict__.get("_packed")
         if kept is None or kept[0] != key or not torch.equal(kept[1], probe):
             self.forget()
             # The source stays referenced while its copy is in use, so its address cannot be reused by a new
