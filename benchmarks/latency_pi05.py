@@ -72,9 +72,8 @@ class Row(NamedTuple):
     fast: bool  # the pi05_fast_paths shortcuts on
     phase: str = "float"  # one of PHASES
     attention: str = "eager"  # pi05_attention of the row's cached Gemma passes
-    packed: bool | None = (
-        None  # pi05_packed_vision (oneDNN for the float32 tower on a CPU); None: as ``fast``
-    )
+    # pi05_packed_vision (oneDNN for the float32 tower on a CPU); None: as ``fast``
+    packed: bool | None = None
 
     @property
     def int8(self) -> bool:
@@ -106,10 +105,9 @@ ROWS = {
     "flow10_plain": Row("flow" + PLAIN, "flow", 10, False),
     "lerobot10": Row(LEROBOT_LABEL, None, 10, False),
     "cf2_sdpa": Row("cf" + SDPA, "cf", 2, True, attention="sdpa"),
-    "cf2_unpacked": Row(
-        "cf" + UNPACKED, "cf", 2, True, packed=False
-    ),  # the packed vision tower's before/after
-    "lerobot10_packed": Row(LEROBOT_LABEL + PACKED, None, 10, False, packed=True),  # like for like with it
+    # the packed vision tower's before/after, and PI05Policy on it (like for like)
+    "cf2_unpacked": Row("cf" + UNPACKED, "cf", 2, True, packed=False),
+    "lerobot10_packed": Row(LEROBOT_LABEL + PACKED, None, 10, False, packed=True),
     "cf2_int8": Row("cf" + INT8, "cf", 2, True, phase="int8"),
     "shortcut2_int8": Row("shortcut" + INT8, "shortcut", 2, True, phase="int8"),
     "lerobot10_int8": Row(
@@ -515,10 +513,6 @@ class Rows:
         torch.manual_seed(0)
         return call(row)[..., : self.args.action_dim].float()
 
-    def max_diff(self, row_a: str, row_b: str) -> float:
-        """Largest action difference between two rows' chunks from the same noise and seed."""
-        return float((self.actions(row_a) - self.actions(row_b)).abs().max())
-
     @property
     def phase(self) -> str:
         """How the prefix computes now (``PHASES``)."""
@@ -534,11 +528,9 @@ class Rows:
 
 # Rows whose chunks from the same noise and seed should agree (exact paths: up to float rounding)
 AGREEMENT_PAIRS = {
-    "flow10_vs_lerobot_max_abs_diff": (
-        "flow10",
-        "lerobot10",
-    ),  # on a CPU: includes the packed tower's rounding
-    "flow10_vs_lerobot_packed_max_abs_diff": ("flow10", "lerobot10_packed"),  # the same tower path on both
+    # on a CPU this one includes the packed tower's rounding; the next compares the same tower path on both
+    "flow10_vs_lerobot_max_abs_diff": ("flow10", "lerobot10"),
+    "flow10_vs_lerobot_packed_max_abs_diff": ("flow10", "lerobot10_packed"),
     "cf2_fast_vs_plain_max_abs_diff": ("cf2", "cf2_plain"),
     "cf2_sdpa_vs_eager_max_abs_diff": ("cf2", "cf2_sdpa"),
     "cf2_packed_vs_unpacked_max_abs_diff": ("cf2", "cf2_unpacked"),
@@ -615,9 +607,11 @@ def cache_difference(reference, other) -> dict[str, float]:
     return {name: (diff / norm) ** 0.5 for name, (diff, norm) in sums.items()}
 
 
-def packed_vision_difference(rows: Rows) -> dict[str, float | dict[str, float]]:
-    """What ``pi05_packed_vision`` changes, on against off: cf's chunk (same noise and seed) and its prefix KV cache."""
-    on, off = rows.actions("cf2"), rows.actions("cf2_unpacked")
+def packed_vision_difference(
+    rows: Rows, on: torch.Tensor, off: torch.Tensor
+) -> dict[str, float | dict[str, float]]:
+    """What ``pi05_packed_vision`` changes, on against off: cf's chunk (``on`` / ``off``, ``rows.actions`` of ``cf2``
+    and ``cf2_unpacked``) and its prefix KV cache."""
     caches = {}
     for packed in (True, False):
         rows.use("cf2")
@@ -671,17 +665,27 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
         {f"{kind}_{row}": mb for (kind, row), mb in memory.items()}
     )
     agreement = report["agreement"].setdefault(str(batch_size), {})
+    chunks: dict[
+        str, torch.Tensor
+    ] = {}  # each row's chunk from the shared noise and seed, computed once here
+
+    def chunk(row: str) -> torch.Tensor:
+        if row not in chunks:
+            chunks[row] = rows.actions(row)
+        return chunks[row]
+
     for name, (a, b) in AGREEMENT_PAIRS.items():
         if {a, b} <= set(names):
-            agreement[name] = rows.max_diff(a, b)
+            agreement[name] = float((chunk(a) - chunk(b)).abs().max())
     if {"cf2", "cf2_unpacked"} <= set(names):
-        report.setdefault("packed_vision", {})[str(batch_size)] = packed_vision_difference(rows)
+        difference = packed_vision_difference(rows, chunk("cf2"), chunk("cf2_unpacked"))
+        report.setdefault("packed_vision", {})[str(batch_size)] = difference
     threads = torch.get_num_threads()
     for row in ("cf2_unpacked", "lerobot10"):
         if row in names and threads > 1:
             # The same path on one thread: how far a change of float32 summation order alone moves the chunk (the
             # yardstick for the exact switches' differences, which are of that kind)
-            on_all = rows.actions(row)
+            on_all = chunk(row)
             torch.set_num_threads(1)
             try:
                 agreement[f"{row}_1_vs_{threads}_threads_max_abs_diff"] = float(

@@ -227,8 +227,8 @@ class Pi05Backbone(Backbone):
         self._conditioning_linears = install_conditioning_linears(
             self.pi05.paligemma_with_expert.gemma_expert
         )
-        # pi05_packed_vision (exact): the float32 vision tower and projector's linear layers run oneDNN with
-        # packed weights on a CPU when nothing needs autograd
+        # pi05_packed_vision (float32 throughout): the vision tower and projector's float32 linear layers run
+        # oneDNN with packed weights on a CPU when nothing needs autograd
         paligemma = self.pi05.paligemma_with_expert.paligemma.model
         self._packed_linears = install_packed_linears(
             [paligemma.vision_tower, paligemma.multi_modal_projector]
