@@ -816,35 +816,102 @@ def to_pi05_bfloat16(module: nn.Module) -> None:
             parameter.data = parameter.data.to(torch.bfloat16)
 
 
+def action_difference(actions: torch.Tensor, reference: torch.Tensor) -> dict[str, float]:
+    """How far ``actions`` lie from ``reference`` (same noise and seed): max and mean absolute, relative L2."""
+    difference = actions - reference
+    return {
+        "max_abs_diff": float(difference.abs().max()),
+        "mean_abs_diff": float(difference.abs().mean()),
+        "relative_l2": float(difference.norm() / reference.norm()),
+    }
+
+
+def dtype_diff_rows(rows: list[str]) -> list[str]:
+    """The rows ``--dtype-diff`` compares: cfvla's fast rows, the float-prefix ones first (with the float twin of
+    every vision-bf16 row), then the vision-bf16 ones (the cast cannot be undone)."""
+    chosen = [row for row in rows if ROWS[row].method is not None and ROWS[row].fast]
+    float_rows = [row for row in chosen if ROWS[row].phase == "float"]
+    float_rows += [
+        twin
+        for row in chosen
+        if ROWS[row].phase == "vision_bf16" and (twin := float_twin(row)) not in float_rows
+    ]
+    return float_rows + [row for row in chosen if ROWS[row].phase == "vision_bf16"]
+
+
+def float_twin(row: str) -> str:
+    """The float-prefix row that ``row`` converts (``cf2_vbf16`` -> ``cf2``); a float row is its own twin."""
+    spec = ROWS[row]
+    if spec.phase == "float":
+        return row
+    return next(
+        name
+        for name, other in ROWS.items()
+        if other.phase == "float" and other._replace(label="", phase="") == spec._replace(label="", phase="")
+    )
+
+
+def dtype_reference_row(row: str, compared: list[str]) -> str | None:
+    """The float32 chunk a bf16 row is also held against: the same sampler's on PyTorch's default kernels (the
+    tower on MKL: ``cf2_unpacked`` for the cf rows) when such a row runs, so that bf16 paths which differ only in
+    float32 summation order (the packed tower) or in the tower's precision (the cast) are weighed from one answer."""
+    spec = ROWS[row]
+    return next(
+        (
+            name
+            for name in compared
+            if ROWS[name].phase == "float"
+            and not ROWS[name].packed_vision
+            and (ROWS[name].method, ROWS[name].nfe) == (spec.method, spec.nfe)
+        ),
+        None,
+    )
+
+
 @torch.no_grad()
 def dtype_diff(args: argparse.Namespace) -> dict:
-    """bf16 vs fp32 actions on the same weights and noise: sample in fp32, convert to pi0.5's bf16, sample again."""
+    """bf16 vs fp32 actions on the same weights and noise: sample in fp32, convert to pi0.5's bf16, sample again.
+
+    Each bf16 row is compared with its own (float twin's) fp32 chunk and, where one runs, with its sampler's fp32
+    chunk on the default kernels (``dtype_reference_row``); every bf16 prefix KV cache with one float32 cache on
+    the default kernels. Vision-bf16 rows run last, after the tower is cast in place.
+    """
     if args.threads:
         torch.set_num_threads(args.threads)
+    compared = dtype_diff_rows(args.rows)
+    if not compared:
+        raise SystemExit(
+            f"--dtype-diff compares cfvla's fast rows; none of {args.rows} is one (try --rows cf2)"
+        )
     policy = build_policy(args)
     log("built in float32")
     rows = Rows(policy, args, args.batch_sizes[0])
-    compared = [
-        row
-        for row in args.rows
-        if ROWS[row].method is not None and ROWS[row].fast and ROWS[row].phase == "float"
-    ]
+
+    def cache(row: str):
+        rows.use(row)
+        return rows.backbone.encode(rows.batch).past_key_values
+
+    float_rows = [row for row in compared if ROWS[row].phase == "float"]
     # seeded (cf's posterior sample draws noise), in the real action dims
-    fp32 = {row: rows.actions(row) for row in compared}
-    fp32_cache = rows.context.past_key_values
+    fp32 = {row: rows.actions(row) for row in float_rows}
+    references = {row: dtype_reference_row(row, compared) for row in compared}
+    cache_row = next((row for row in float_rows if not ROWS[row].packed_vision), float_rows[0])
+    reference_cache = cache(cache_row)
     to_pi05_bfloat16(policy.model.backbone.pi05.paligemma_with_expert)
     log("converted to bfloat16")
     rows.reencode()  # the prefix cache is bf16 now
-    diffs = {}
+    diffs, caches = {}, {}
     for row in compared:
-        bf16 = rows.actions(row)
-        diffs[row] = {
-            "max_abs_diff": float((bf16 - fp32[row]).abs().max()),
-            "mean_abs_diff": float((bf16 - fp32[row]).abs().mean()),
-            "relative_l2": float((bf16 - fp32[row]).norm() / fp32[row].norm()),
-            "fp32_action_std": float(fp32[row].std()),
-        }
-        log(f"  {row}: {diffs[row]}")
+        if ROWS[row].phase != rows.phase:
+            vision_to_bfloat16(policy.model.backbone.pi05.paligemma_with_expert)
+            log("vision tower cast to bfloat16")
+            rows.reencode()
+        bf16, own = rows.actions(row), fp32[float_twin(row)]
+        diffs[row] = {**action_difference(bf16, own), "fp32_action_std": float(own.std())}
+        if references[row] is not None:
+            diffs[row]["against_reference"] = action_difference(bf16, fp32[references[row]])
+        caches[row] = cache_difference(reference_cache, cache(row))
+        log(f"  {row}: {diffs[row]}; prefix cache {caches[row]}")
     return {
         "settings": {
             **vars(args),
@@ -852,7 +919,17 @@ def dtype_diff(args: argparse.Namespace) -> dict:
         },
         "environment": environment(args),
         "dtype_diff": diffs,
-        "prefix_cache_relative_l2": cache_difference(fp32_cache, rows.context.past_key_values),
+        "reference_rows": {row: ref for row, ref in references.items() if ref is not None},
+        # a float32 row against its float32 reference: what reordering float32 sums alone changes (the packed tower)
+        "fp32_against_reference": {
+            row: action_difference(fp32[row], fp32[ref])
+            for row, ref in references.items()
+            if row in fp32 and ref not in (None, row)
+        },
+        "prefix_cache_reference_row": cache_row,
+        # bf16 prefix cache of the first row (the default path) against the float32 one
+        "prefix_cache_relative_l2": caches[compared[0]],
+        "prefix_cache_relative_l2_by_row": caches,
         "peak_rss_mb": peak_rss_mb(),
         "peak_cuda_mb": peak_cuda_mb(args.device),
         "complete": True,

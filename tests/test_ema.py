@@ -55,6 +55,23 @@ def test_swapping_exchanges_weights_and_averages_and_the_trained_weights_come_ba
     torch.testing.assert_close(net[1].weight.detach(), trained)
 
 
+def test_a_swap_counts_as_a_write_even_when_the_same_storage_comes_back():
+    net = _net()
+    ema = WeightAverage(net, decay=0.9)
+    ema.update(net)
+    with torch.no_grad():
+        net[1].weight.add_(1.0)
+    parameter = net[1].weight
+    ema.use_average(net, True)
+    seen = (parameter.data_ptr(), parameter._version, parameter.detach().clone())
+    ema.use_average(net, False)
+    ema.update(net)  # the average moves in place; the trained weight is not written
+    ema.use_average(net, True)
+    # the same storage at the same address, with other values: only the version counter can tell a cache so
+    assert parameter.data_ptr() == seen[0] and not torch.equal(parameter.detach(), seen[2])
+    assert parameter._version != seen[1]
+
+
 def test_low_precision_weights_are_refused():
     net = _net().to(torch.bfloat16)
     with pytest.raises(ValueError, match="float32"):

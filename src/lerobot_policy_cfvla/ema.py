@@ -7,7 +7,8 @@ being dominated by the initialisation). The averages are buffers of the policy, 
 beside the trained weights, so a resumed run continues them.
 
 Sampling uses the average: the policy swaps it into its weights while in evaluation mode and swaps the trained
-weights back for training and saving. The swap exchanges tensor storage (no copy), so it costs nothing per call.
+weights back for training and saving. The swap exchanges tensor storage (no copy), so it costs nothing per call;
+it counts as a write to each weight (its version counter moves), so what is kept per weight version is remade.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from collections.abc import Iterator
 
 import torch
 from torch import nn
+from torch.autograd.graph import increment_version
 from torch.distributed.tensor import DTensor
 
 WARMUP_STEPS = 10  # b_n = n / (n + WARMUP_STEPS)
@@ -82,6 +84,10 @@ class WeightAverage(nn.Module):
         for param, key in self._pairs(module):
             shadow = self._buffers[key]
             self._buffers[key], param.data = param.data, shadow
+            # ``.data =`` keeps the parameter's own version counter, so a shadow that was averaged in place since it
+            # was last swapped in would come back at the same address and version: bump it, as a write would, so
+            # that what is kept per weight version (the pi05 fast paths' memo and packed copies) is remade
+            increment_version(param)
         self.swapped = not self.swapped
         torch.clear_autocast_cache()  # autocast keeps casts per parameter object: they hold the other weights
 

@@ -8,6 +8,7 @@ from helpers import CHUNK, pi05_batch, save_tiny_lerobot_pi05, tiny_pi05_config
 from torch import nn
 
 from lerobot_policy_cfvla import CFVLAPolicy
+from lerobot_policy_cfvla.backbones.pi05_fast_paths import ConditioningLinear, forget_conditioning
 from lerobot_policy_cfvla.backbones.pi05_packed_vision import (
     PackedLinear,
     forget_packed,
@@ -168,6 +169,36 @@ def test_the_policy_actions_match_the_switch_off_up_to_rounding(pi05_dir, method
     torch.testing.assert_close(policy.predict_action_chunk(batch, noise=noise), reference, rtol=0, atol=0)
     policy.reset()  # every episode start: nothing to redo, the copies see changes of the weights themselves
     assert all(holds_copy(m) for m in linears)
+
+
+def test_an_ema_swap_remakes_the_packed_copies_and_the_conditioning_memo(pi05_dir):
+    policy = tiny_policy(pi05_dir, ema_decay=0.9)  # both kept-per-weight caches on (the defaults)
+    ema, backbone = policy.model.ema, policy.model.backbone
+    batch, noise = pi05_batch(with_actions=False), torch.randn(3, CHUNK, 32)
+    policy.train()
+    ema.update(backbone)
+    # the tower and the AdaRMS projections leave their averages (a step that trains them), the time embedding does
+    # not: the projections then see the same input at the next chunk, and only the swap can tell them to recompute
+    conditioning = [m for m in policy.modules() if isinstance(m, ConditioningLinear)]
+    moved = [p for m in vision_linears(policy) + conditioning for p in m.parameters()]
+    assert conditioning and all(
+        name in ema.names for name, p in backbone.named_parameters() if p.requires_grad
+    )
+    with torch.no_grad():
+        for p in moved:
+            p.add_(0.05 * torch.randn_like(p))
+    policy.eval()
+    first = policy.predict_action_chunk(batch, noise=noise)
+    policy.train()
+    ema.update(backbone)  # only the averages move, in place, so the same storage comes back at the next swap
+    policy.eval()
+    again = policy.predict_action_chunk(batch, noise=noise)
+    assert all(holds_copy(m) for m in vision_linears(policy))
+    forget_packed(policy)
+    forget_conditioning(policy)
+    fresh = policy.predict_action_chunk(batch, noise=noise)
+    assert not torch.allclose(again, first)
+    torch.testing.assert_close(again, fresh, rtol=0, atol=0)
 
 
 def test_the_switch_off_keeps_nn_linear_and_the_checkpoint_keys(pi05_dir):

@@ -4,6 +4,7 @@ fast paths give the reference chunk, partial results are written as the run goes
 from __future__ import annotations
 
 import copy
+import json
 import sys
 
 import pytest
@@ -76,12 +77,13 @@ def test_every_row_runs_on_one_module_and_the_fast_paths_give_the_same_chunk(mon
     assert (tmp_path / "latency.png").stat().st_size > 10_000
 
 
+DIFF_KEYS = ("max_abs_diff", "mean_abs_diff", "relative_l2")
+
+
 def test_dtype_diff_reports_bf16_against_fp32_on_the_same_weights(monkeypatch, tmp_path):
     out = tmp_path / "diff.json"
     monkeypatch.setattr(sys, "argv", ["latency_pi05.py", "--size", "tiny", "--dtype-diff", "--out", str(out)])
     latency_pi05.main()
-    import json
-
     diffs = json.loads(out.read_text())["dtype_diff"]
     assert set(diffs) == {
         row
@@ -91,8 +93,38 @@ def test_dtype_diff_reports_bf16_against_fp32_on_the_same_weights(monkeypatch, t
     for diff in diffs.values():  # bf16 rounds, so the actions move, but far less than their own spread
         assert 0 < diff["max_abs_diff"] < diff["fp32_action_std"]
         assert 0 < diff["relative_l2"] < 0.1
-    cache = json.loads(out.read_text())["prefix_cache_relative_l2"]
+    report = json.loads(out.read_text())
+    cache = report["prefix_cache_relative_l2"]
     assert set(cache) == {"keys", "values"} and all(0 < error < 0.1 for error in cache.values())
+    # the cf rows are also held against cf's float32 chunk on PyTorch's default kernels (the tower on MKL)
+    assert report["reference_rows"] == {row: "cf2_unpacked" for row in ("cf2", "cf2_sdpa", "cf2_unpacked")}
+    assert report["prefix_cache_reference_row"] == "cf2_unpacked"
+    for row, diff in diffs.items():
+        assert ("against_reference" in diff) == (row in report["reference_rows"])
+        assert set(report["prefix_cache_relative_l2_by_row"][row]) == {"keys", "values"}
+    assert diffs["cf2_unpacked"]["against_reference"] == {
+        key: diffs["cf2_unpacked"][key] for key in DIFF_KEYS
+    }
+    # in float32 the packed tower only reorders sums: its chunk sits on the reference's, far below bf16's change
+    packed = report["fp32_against_reference"]["cf2"]
+    assert packed["max_abs_diff"] < 1e-4 < diffs["cf2"]["against_reference"]["max_abs_diff"]
+
+
+def test_dtype_diff_weighs_the_vision_cast_against_its_float_twin(monkeypatch, tmp_path):
+    out = tmp_path / "diff.json"
+    argv = ["--size", "tiny", "--dtype-diff", "--rows", "cf2_vbf16", "--out", str(out)]  # cf2 joins it
+    monkeypatch.setattr(sys, "argv", ["latency_pi05.py", *argv])
+    latency_pi05.main()
+    report = json.loads(out.read_text())
+    # its float twin runs first (the cast cannot be undone); without an MKL row there is no reference chunk
+    assert list(report["dtype_diff"]) == ["cf2", "cf2_vbf16"] and report["reference_rows"] == {}
+    assert report["prefix_cache_reference_row"] == "cf2"
+    cast, plain = report["dtype_diff"]["cf2_vbf16"], report["dtype_diff"]["cf2"]
+    assert "against_reference" not in cast and cast != plain  # the cast moved the chunk again
+    assert all(0 < diff["relative_l2"] < 0.1 for diff in (cast, plain))
+    # the bf16 tower moves the cache further from float32 than bf16 Gemma alone does
+    by_row = report["prefix_cache_relative_l2_by_row"]
+    assert by_row["cf2_vbf16"]["keys"] > by_row["cf2"]["keys"] > 0
 
 
 def test_vision_bf16_rows_run_after_the_float_rows_on_the_converted_tower():
