@@ -176,8 +176,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--dtype-diff",
         action="store_true",
-        help="instead of timing: build in float32, sample, convert to pi0.5's bf16 and sample again from the same "
-        "noise; report the action differences",
+        help="instead of timing: build in float32, sample each cfvla row's chunk, convert to pi0.5's bf16 and sample "
+        "again from the same noise; report each bf16 chunk against its own float32 one and against its sampler's "
+        "float32 chunk on the default kernels (the tower on MKL) where that row runs; vision-bf16 rows last, after "
+        "the tower's cast",
     )
     parser.add_argument(
         "--out", default=None, help="JSON path (default results/latency_<size>_<device>[_<cameras>cam].json)"
@@ -185,6 +187,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.dtype_diff and args.dtype != "float32":
         parser.error("--dtype-diff builds in float32 and converts to bfloat16 itself; leave --dtype out")
+    if args.dtype_diff and "chunk" not in args.kinds:
+        parser.error(
+            "--dtype-diff compares whole chunks (each row encodes its own prefix with its switches); keep 'chunk' "
+            "in --kinds"
+        )
     args.rows = args.rows or default_rows(args.device)
     converted = sorted({ROWS[row].phase for row in args.rows} - {"float"})
     if len(converted) > 1:
@@ -881,7 +888,8 @@ def dtype_diff(args: argparse.Namespace) -> dict:
     compared = dtype_diff_rows(args.rows)
     if not compared:
         raise SystemExit(
-            f"--dtype-diff compares cfvla's fast rows; none of {args.rows} is one (try --rows cf2)"
+            f"--dtype-diff compares cfvla's fast rows on the float or the bf16-vision prefix; none of {args.rows} "
+            "is one (the int8 and PI05Policy rows are not compared; try --rows cf2 cf2_unpacked)"
         )
     policy = build_policy(args)
     log("built in float32")
@@ -927,7 +935,8 @@ def dtype_diff(args: argparse.Namespace) -> dict:
             if row in fp32 and ref not in (None, row)
         },
         "prefix_cache_reference_row": cache_row,
-        # bf16 prefix cache of the first row (the default path) against the float32 one
+        # the first compared row's bf16 prefix cache (with --rows cf2 ...: the default path) against the float32 cache
+        # of prefix_cache_reference_row (before 2026-12-25: against the first row's own float32 cache)
         "prefix_cache_relative_l2": caches[compared[0]],
         "prefix_cache_relative_l2_by_row": caches,
         "peak_rss_mb": peak_rss_mb(),

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -27,13 +28,17 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from benchmarks.latency_pi05 import ROOT, cpu_model, environment, log
 from lerobot_policy_cfvla.backbones.pi05_network import FULL_SIZES, TINY_SIZES, Pi05Sizes
 from lerobot_policy_cfvla.backbones.pi05_packed_vision import (
     install_packed_linears,
     packing_available,
     set_packing,
 )
+
+ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT.parent))  # run as a script: the benchmarks package
+
+from benchmarks.latency_pi05 import cpu_model, environment, log  # noqa: E402
 
 
 def tower_shapes(sizes: Pi05Sizes) -> Counter[tuple[int, int]]:
@@ -50,13 +55,15 @@ def tower_shapes(sizes: Pi05Sizes) -> Counter[tuple[int, int]]:
 def timed_pair(
     calls: dict[str, Callable[[], object]], repeats: int, warmup: int
 ) -> dict[str, dict[str, float]]:
-    """Milliseconds per call of each function (median, min), the functions taking turns in every repeat."""
+    """Milliseconds per call of each function (median, min), the functions taking turns in every repeat (in
+    alternating order, so neither always runs first)."""
     for call in calls.values():
         for _ in range(warmup):
             call()
     times: dict[str, list[float]] = {name: [] for name in calls}
-    for _ in range(repeats):
-        for name, call in calls.items():
+    for repeat in range(repeats):
+        order = list(calls.items())
+        for name, call in order if repeat % 2 == 0 else order[::-1]:
             started = time.perf_counter()
             call()
             times[name].append((time.perf_counter() - started) * 1e3)
@@ -192,7 +199,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     if not args.no_tower:
         report["tower"] = tower_row(sizes, args)
-    out = Path(args.out or ROOT / "benchmarks" / "results" / f"linear_kernels_{args.size}_cpu.json")
+    out = Path(args.out or ROOT / "results" / f"linear_kernels_{args.size}_cpu.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")
     estimate = report["linear_ms_per_camera"]

@@ -55,12 +55,18 @@ def test_swapping_exchanges_weights_and_averages_and_the_trained_weights_come_ba
     torch.testing.assert_close(net[1].weight.detach(), trained)
 
 
-def test_a_swap_counts_as_a_write_even_when_the_same_storage_comes_back():
+def _moved_from_average() -> tuple[nn.Module, WeightAverage]:
+    """A net whose trained weights left their average after its first update."""
     net = _net()
     ema = WeightAverage(net, decay=0.9)
     ema.update(net)
     with torch.no_grad():
         net[1].weight.add_(1.0)
+    return net, ema
+
+
+def test_an_update_counts_as_a_write_so_the_same_storage_comes_back_at_a_new_version():
+    net, ema = _moved_from_average()
     parameter = net[1].weight
     ema.use_average(net, True)
     seen = (parameter.data_ptr(), parameter._version, parameter.detach().clone())
@@ -70,6 +76,16 @@ def test_a_swap_counts_as_a_write_even_when_the_same_storage_comes_back():
     # the same storage at the same address, with other values: only the version counter can tell a cache so
     assert parameter.data_ptr() == seen[0] and not torch.equal(parameter.detach(), seen[2])
     assert parameter._version != seen[1]
+
+
+def test_a_swap_between_forward_and_backward_leaves_the_gradients_alone():
+    net, ema = _moved_from_average()
+    x = torch.randn(5, 3)
+    reference = torch.autograd.grad(net(x).square().sum(), net[1].weight)[0]
+    loss = net(x).square().sum()
+    with ema.holding(net, average=True), torch.no_grad():  # as shortcut_ema_targets' target pass does
+        net(x)
+    torch.testing.assert_close(torch.autograd.grad(loss, net[1].weight)[0], reference)
 
 
 def test_low_precision_weights_are_refused():

@@ -7,8 +7,9 @@ being dominated by the initialisation). The averages are buffers of the policy, 
 beside the trained weights, so a resumed run continues them.
 
 Sampling uses the average: the policy swaps it into its weights while in evaluation mode and swaps the trained
-weights back for training and saving. The swap exchanges tensor storage (no copy), so it costs nothing per call;
-it counts as a write to each weight (its version counter moves), so what is kept per weight version is remade.
+weights back for training and saving. The swap exchanges tensor storage (no copy), so it costs nothing per call.
+An update counts as a write to each weight it averages (its version counter moves), so what is kept per weight
+version is remade at the next swap.
 """
 
 from __future__ import annotations
@@ -77,6 +78,12 @@ class WeightAverage(nn.Module):
                 "and these weights are sharded. Unset ema_decay for an FSDP run, or train with DDP."
             )
         torch._foreach_lerp_(list(shadows), list(params), 1.0 - keep)
+        # The averages changed in place, out of their parameters, and a swap's ``.data =`` keeps each parameter's
+        # own version counter: without this the next swap would bring them back at the same address and version,
+        # and what is kept per weight version (the pi05 AdaRMS memo) would be reused stale. Bumped here, after the
+        # optimizer step, not in ``swap``: a swap inside a forward (shortcut_ema_targets) must leave the versions
+        # that backward checks alone.
+        increment_version(list(params))
         self.updates += 1
 
     def swap(self, module: nn.Module) -> None:
@@ -84,10 +91,6 @@ class WeightAverage(nn.Module):
         for param, key in self._pairs(module):
             shadow = self._buffers[key]
             self._buffers[key], param.data = param.data, shadow
-            # ``.data =`` keeps the parameter's own version counter, so a shadow that was averaged in place since it
-            # was last swapped in would come back at the same address and version: bump it, as a write would, so
-            # that what is kept per weight version (the pi05 fast paths' memo and packed copies) is remade
-            increment_version(param)
         self.swapped = not self.swapped
         torch.clear_autocast_cache()  # autocast keeps casts per parameter object: they hold the other weights
 

@@ -203,3 +203,13 @@ def test_the_bf16_cast_of_the_dtype_check_leaves_pi05s_fp32_parameters_untouched
     assert all(torch.equal(after[name], before[name]) for name in kept)  # not rounded through bf16
     cast = [name for name, p in after.items() if p.dtype == torch.bfloat16]
     assert any("mlp" in name for name in cast) and len(cast) + len(kept) == len(after)
+
+
+def test_dtype_diff_refuses_what_it_cannot_compare(capsys):
+    with pytest.raises(SystemExit):
+        latency_pi05.parse_args(["--dtype-diff", "--kinds", "sampling"])
+    assert "keep 'chunk'" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="int8 and PI05Policy rows are not compared"):
+        latency_pi05.dtype_diff(
+            latency_pi05.parse_args(["--size", "tiny", "--dtype-diff", "--rows", "cf2_int8"])
+        )
