@@ -2,9 +2,9 @@
 
 pi0.5 keeps SigLIP and its projector in float32 even in bf16 mode, and at full size on a CPU that tower is a large
 part of a chunk (~2 s of cf's 5.2 s with one camera, bf16, 2 cores). PyTorch runs a float32 ``nn.Linear`` on a CPU
-through MKL's sgemm, which on the AMD EPYC this project measures on reached 71-89 GFLOP/s on one core; oneDNN's
+through MKL's sgemm, which on the AMD EPYC this project measures on reached 70-89 GFLOP/s on one core; oneDNN's
 matmul with the weight reordered once into its blocked layout (``torch.ops.mkldnn._reorder_linear_weight``, the op
-Inductor's frozen graphs use) reached 164-192, and SigLIP-So400m at 224 px took 1515 against 2942 ms on one thread
+Inductor's frozen graphs use) reached 165-183, and SigLIP-So400m at 224 px took 1508 against 3055 ms on one thread
 (``benchmarks/linear_kernels.py``). Both are float32 throughout: only the order of the sums differs
 (max difference 4.5e-6 on outputs of magnitude ~4), like any change of BLAS.
 
