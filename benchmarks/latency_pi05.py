@@ -532,6 +532,11 @@ class Rows:
         """Rebuild the prefix KV caches (after the prefix was converted)."""
         self.encode()
 
+    def prefix_cache(self, row: str):
+        """The prefix KV cache that ``row``'s switches build (its packed tower, attention and padding), built now."""
+        self.use(row)
+        return self.backbone.encode(self.batch).past_key_values
+
 
 # Rows whose chunks from the same noise and seed should agree (exact paths: up to float rounding)
 AGREEMENT_PAIRS = {
@@ -619,11 +624,6 @@ def packed_vision_difference(
 ) -> dict[str, float | dict[str, float]]:
     """What ``pi05_packed_vision`` changes, on against off: cf's chunk (``on`` / ``off``, ``rows.actions`` of ``cf2``
     and ``cf2_unpacked``) and its prefix KV cache."""
-    caches = {}
-    for packed in (True, False):
-        rows.use("cf2")
-        rows.backbone.packed_vision = packed
-        caches[packed] = rows.backbone.encode(rows.batch).past_key_values
     difference = on - off
     layers = rows.backbone._packed_linears
     return {
@@ -633,7 +633,9 @@ def packed_vision_difference(
         "cf2_mean_abs": float(difference.abs().mean()),
         "cf2_relative_l2": float(difference.norm() / off.norm()),
         "cf2_action_std": float(off.std()),
-        "prefix_cache_relative_l2": cache_difference(caches[False], caches[True]),
+        "prefix_cache_relative_l2": cache_difference(
+            rows.prefix_cache("cf2_unpacked"), rows.prefix_cache("cf2")
+        ),
     }
 
 
@@ -672,9 +674,8 @@ def measure(rows: Rows, names: list[str], report: dict, write) -> None:
         {f"{kind}_{row}": mb for (kind, row), mb in memory.items()}
     )
     agreement = report["agreement"].setdefault(str(batch_size), {})
-    chunks: dict[
-        str, torch.Tensor
-    ] = {}  # each row's chunk from the shared noise and seed, computed once here
+    # each row's chunk from the shared noise and seed, computed once here
+    chunks: dict[str, torch.Tensor] = {}
 
     def chunk(row: str) -> torch.Tensor:
         if row not in chunks:
@@ -894,17 +895,12 @@ def dtype_diff(args: argparse.Namespace) -> dict:
     policy = build_policy(args)
     log("built in float32")
     rows = Rows(policy, args, args.batch_sizes[0])
-
-    def cache(row: str):
-        rows.use(row)
-        return rows.backbone.encode(rows.batch).past_key_values
-
     float_rows = [row for row in compared if ROWS[row].phase == "float"]
     # seeded (cf's posterior sample draws noise), in the real action dims
     fp32 = {row: rows.actions(row) for row in float_rows}
     references = {row: dtype_reference_row(row, compared) for row in compared}
     cache_row = next((row for row in float_rows if not ROWS[row].packed_vision), float_rows[0])
-    reference_cache = cache(cache_row)
+    reference_cache = rows.prefix_cache(cache_row)
     to_pi05_bfloat16(policy.model.backbone.pi05.paligemma_with_expert)
     log("converted to bfloat16")
     rows.reencode()  # the prefix cache is bf16 now
@@ -918,7 +914,7 @@ def dtype_diff(args: argparse.Namespace) -> dict:
         diffs[row] = {**action_difference(bf16, own), "fp32_action_std": float(own.std())}
         if references[row] is not None:
             diffs[row]["against_reference"] = action_difference(bf16, fp32[references[row]])
-        caches[row] = cache_difference(reference_cache, cache(row))
+        caches[row] = cache_difference(reference_cache, rows.prefix_cache(row))
         log(f"  {row}: {diffs[row]}; prefix cache {caches[row]}")
     return {
         "settings": {

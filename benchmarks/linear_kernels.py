@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
 import time
 from collections import Counter
@@ -38,7 +37,7 @@ from lerobot_policy_cfvla.backbones.pi05_packed_vision import (
 ROOT = Path(__file__).resolve().parent
 sys.path.insert(0, str(ROOT.parent))  # run as a script: the benchmarks package
 
-from benchmarks.latency_pi05 import cpu_model, environment, log  # noqa: E402
+from benchmarks.latency_pi05 import cpu_model, environment, log, summary  # noqa: E402
 
 
 def tower_shapes(sizes: Pi05Sizes) -> Counter[tuple[int, int]]:
@@ -55,8 +54,8 @@ def tower_shapes(sizes: Pi05Sizes) -> Counter[tuple[int, int]]:
 def timed_pair(
     calls: dict[str, Callable[[], object]], repeats: int, warmup: int
 ) -> dict[str, dict[str, float]]:
-    """Milliseconds per call of each function (median, min), the functions taking turns in every repeat (in
-    alternating order, so neither always runs first)."""
+    """Milliseconds per call of each function (``summary``: median, mean, p90, min), the functions taking turns in
+    every repeat (in alternating order, so neither always runs first)."""
     for call in calls.values():
         for _ in range(warmup):
             call()
@@ -67,7 +66,7 @@ def timed_pair(
             started = time.perf_counter()
             call()
             times[name].append((time.perf_counter() - started) * 1e3)
-    return {name: {"median": statistics.median(t), "min": min(t), "n": len(t)} for name, t in times.items()}
+    return {name: summary(t) for name, t in times.items()}
 
 
 @torch.no_grad()

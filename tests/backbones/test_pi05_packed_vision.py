@@ -38,6 +38,11 @@ def holds_copy(layer: PackedLinear) -> bool:
     return "_packed" in layer.__dict__
 
 
+def assert_same_up_to_rounding(actual: torch.Tensor, expected: torch.Tensor) -> None:
+    """Equal but for float32 summation order, the packed path's only difference from nn.Linear."""
+    torch.testing.assert_close(actual, expected, rtol=1e-5, atol=1e-5)
+
+
 @pytest.mark.parametrize("bias", [True, False])
 @pytest.mark.parametrize("shape", [(5, 24), (2, 7, 24), (3, 2, 4, 24)])
 def test_the_packed_path_gives_nn_linear_numbers(bias, shape):
@@ -46,9 +51,9 @@ def test_the_packed_path_gives_nn_linear_numbers(bias, shape):
     with torch.no_grad():
         out = packed(x)
         assert holds_copy(packed)
-        torch.testing.assert_close(out, reference(x), rtol=1e-5, atol=1e-5)
+        assert_same_up_to_rounding(out, reference(x))
         strided = torch.randn(*shape[:-1], 48)[..., ::2]  # not contiguous
-        torch.testing.assert_close(packed(strided), reference(strided), rtol=1e-5, atol=1e-5)
+        assert_same_up_to_rounding(packed(strided), reference(strided))
 
 
 def test_a_layer_that_needs_autograd_is_nn_linear_and_trains_the_same():
@@ -77,13 +82,13 @@ def test_changed_weights_are_packed_again():
     optimizer.step()  # in place: a new version of the same storage
     reference.load_state_dict(packed.state_dict())
     with torch.no_grad():
-        torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
+        assert_same_up_to_rounding(packed(x), reference(x))
         packed.load_state_dict({"weight": packed.weight + 1.0, "bias": packed.bias})
         reference.load_state_dict(packed.state_dict())
-        torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
+        assert_same_up_to_rounding(packed(x), reference(x))
         packed.weight.data = packed.weight.data * 2  # new storage
         reference.weight.data = reference.weight.data * 2
-        torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
+        assert_same_up_to_rounding(packed(x), reference(x))
 
 
 def test_data_writes_are_seen_moves_and_loads_forget_and_mode_flips_keep():
@@ -95,10 +100,10 @@ def test_data_writes_are_seen_moves_and_loads_forget_and_mode_flips_keep():
             1.0  # bypasses the version counter (as PEFT's merge does): the probe entries see it
         )
         reference.weight.data += 1.0
-        torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
+        assert_same_up_to_rounding(packed(x), reference(x))
         forget_packed(packed)
         assert not holds_copy(packed)
-        torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
+        assert_same_up_to_rounding(packed(x), reference(x))
     for change in (lambda: packed.to("cpu"), lambda: packed.load_state_dict(reference.state_dict())):
         with torch.no_grad():
             packed(x)
@@ -164,7 +169,7 @@ def test_the_policy_actions_match_the_switch_off_up_to_rounding(pi05_dir, method
     policy.model.backbone.packed_vision = True
     packed = policy.predict_action_chunk(batch, noise=noise)
     assert all(holds_copy(m) for m in linears)
-    torch.testing.assert_close(packed, reference, rtol=1e-5, atol=1e-5)
+    assert_same_up_to_rounding(packed, reference)
     policy.model.backbone.packed_vision = False  # switched off: nn.Linear again, the copies kept for later
     torch.testing.assert_close(policy.predict_action_chunk(batch, noise=noise), reference, rtol=0, atol=0)
     policy.reset()  # every episode start: nothing to redo, the copies see changes of the weights themselves
@@ -221,7 +226,7 @@ def test_a_row_written_through_data_is_seen_on_a_wide_layer():
         packed(x)
         for layer in (packed, reference):
             layer.weight.data[7] += 1.0  # one output row, far from any strided probe entry
-        torch.testing.assert_close(packed(x), reference(x), rtol=1e-5, atol=1e-5)
+        assert_same_up_to_rounding(packed(x), reference(x))
 
 
 def test_a_layer_with_a_packed_copy_deep_copies_and_pickles():
@@ -234,6 +239,6 @@ def test_a_layer_with_a_packed_copy_deep_copies_and_pickles():
         packed(x)
         clone = copy.deepcopy(packed)
         assert holds_copy(packed) and not holds_copy(clone)
-        torch.testing.assert_close(clone(x), reference(x), rtol=1e-5, atol=1e-5)
+        assert_same_up_to_rounding(clone(x), reference(x))
         assert pickle.dumps(packed)  # an MKLDNN tensor in the state would raise here (it has no storage)
         assert holds_copy(packed)

@@ -75,6 +75,18 @@ class ReadOnlyPrefixCache(DynamicCache):
         return torch.cat([layer.keys, key_states], dim=-2), torch.cat([layer.values, value_states], dim=-2)
 
 
+def weights_key(*tensors: Tensor | None) -> tuple[tuple[int, int, torch.dtype], ...] | None:
+    """Return what a result kept from ``tensors`` is checked against before reuse.
+
+    That is each tensor's address, version counter and dtype (``None`` entries skipped), or None for tensors made
+    under ``torch.inference_mode()``, which have no version counter: keep nothing computed from them.
+    """
+    try:
+        return tuple((t.data_ptr(), t._version, t.dtype) for t in tensors if t is not None)
+    except RuntimeError:
+        return None
+
+
 class ForgetsOnChange(nn.Module):
     """A module that keeps what it computed from its weights, and drops it (``forget``) when they could change.
 
@@ -111,11 +123,8 @@ class ConditioningLinear(ForgetsOnChange, nn.Linear):
         if key is None or torch.is_grad_enabled() or self.__dict__.get("_wrapped"):
             return super().forward(cond)
         key = (key, torch.is_autocast_enabled(cond.device.type), torch.get_autocast_dtype(cond.device.type))
-        try:
-            weights = tuple(
-                (p.data_ptr(), p._version, p.dtype) for p in (self.weight, self.bias) if p is not None
-            )
-        except RuntimeError:  # weights made under torch.inference_mode() have no version counter: never reuse
+        weights = weights_key(self.weight, self.bias)
+        if weights is None:  # made under torch.inference_mode(): never reuse
             return super().forward(cond)
         memo = self.__dict__.setdefault("_memo", {})
         if self.__dict__.get("_memo_weights") != weights:

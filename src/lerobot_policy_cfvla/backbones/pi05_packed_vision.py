@@ -31,7 +31,7 @@ import logging
 import torch
 from torch import Tensor, nn
 
-from .pi05_fast_paths import ForgetsOnChange
+from .pi05_fast_paths import ForgetsOnChange, weights_key
 
 logger = logging.getLogger(__name__)
 
@@ -75,9 +75,8 @@ class PackedLinear(ForgetsOnChange, nn.Linear):
     def _packed_weight(self) -> Tensor | None:
         """Return the packed copy of the current weight (made now if it changed); None without a version counter."""
         weight = self.weight.detach()  # shares the weight's storage and version counter
-        try:
-            key = (weight.data_ptr(), weight._version)
-        except RuntimeError:  # made under torch.inference_mode(): no version counter, so never keep a copy
+        key = weights_key(weight)
+        if key is None:  # made under torch.inference_mode(): never keep a copy
             return None
         # Entries compared on every call, so that a dense write through .data (which bypasses the version counter,
         # as PEFT's merge does) is seen: the first column (one entry per output row) and PROBE_ENTRIES spread over
